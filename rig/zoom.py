@@ -1,0 +1,52 @@
+"""Zoom levels (SPEC §2): level n = 0..16 keeps the centred window of
+(1 − n/20) of the width and height. Digital zoom crops that window and scales
+it back to the sensor size, so every frame has the same size and a level-n
+frame is exactly what a lens of focal length f₀ / (1 − n/20) would see; an
+optical-zoom backend maps level n to that focal length instead."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+Z_MAX = 16
+
+
+def window_fraction(level: int) -> float:
+    """Share of the width (and height) a zoom level keeps."""
+    return 1.0 - level / 20.0
+
+
+def focal_scale(level: int) -> float:
+    """How much a zoom level multiplies the focal length."""
+    return 1.0 / window_fraction(level)
+
+
+def check_level(level: int) -> int:
+    if not isinstance(level, (int, np.integer)) or not 0 <= level <= Z_MAX:
+        raise ValueError(f"zoom level must be an integer 0..{Z_MAX}, got {level!r}")
+    return int(level)
+
+
+def clamp_level(level: int) -> int:
+    return int(min(max(level, 0), Z_MAX))
+
+
+class DigitalZoom:
+    """Zoom by centre crop, as the thesis rig did (its lens was fixed)."""
+
+    def __init__(self, level: int = 0):
+        self.level = check_level(level)
+
+    def set_level(self, level: int) -> None:
+        self.level = check_level(level)
+
+    def apply(self, frame: np.ndarray) -> np.ndarray:
+        if self.level == 0:
+            return frame
+        height, width = frame.shape[:2]
+        keep = window_fraction(self.level)
+        crop_w, crop_h = round(width * keep), round(height * keep)
+        x0, y0 = (width - crop_w) // 2, (height - crop_h) // 2
+        crop = frame[y0:y0 + crop_h, x0:x0 + crop_w]
+        return cv2.resize(crop, (width, height), interpolation=cv2.INTER_LINEAR)

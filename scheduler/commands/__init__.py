@@ -1,0 +1,2 @@
+"""One module per ``selfcam`` subcommand. Each exposes ``NAME``, ``HELP``,
+``add_arguments(parser)`` and ``run(args) -> int``."""
