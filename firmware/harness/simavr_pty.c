@@ -1,0 +1,518 @@
+/*
+ * simavr_pty: run an Arduino Uno sketch (ATmega328P, 16 MHz) under simavr and
+ * bridge its UART0 to a pseudo-terminal, so that host software talks to it
+ * exactly as to a USB-connected board.
+ *
+ *   simavr_pty [--link PATH] [--speed X] [--boot-ms N] firmware.elf
+ *
+ * Why a harness of our own: simavr 1.6's bundled uart_pty stops delivering
+ * input for good after ~511 bytes, and the simavr command cannot feed UART
+ * input at all.
+ *
+ * What it emulates besides the UART:
+ *  - DTR auto-reset: a real Uno resets when the host opens the port.  The
+ *    master side runs in packet mode and watches for the slave being opened
+ *    (POLLHUP goes away); the AVR is then reset and held "in the bootloader"
+ *    until the host's open-time input flush (TIOCPKT_FLUSHREAD) or --boot-ms,
+ *    so the banner printed by setup() reaches the host instead of being
+ *    flushed away by pyserial's open().  A thread blocked in poll() counts
+ *    hang-ups as they happen, so a close quickly followed by an open (a
+ *    reconnecting driver) still resets the board.
+ *  - A USB replug on SIGUSR1: the pty is replaced by a new one (the --link
+ *    symlink is moved to it), the host's open descriptor sees a hang-up.
+ *  - The stepper drivers: step/dir/enable pins of the CNC Shield V3 (X: step
+ *    D2, dir D5; Y: step D3, dir D6; enable D8, active low) are watched and
+ *    every finished motion is reported on stdout (see print_motion()).
+ *
+ * stdout (line buffered), one event per line:
+ *   PTY <slave path>                      ready, host may open the port
+ *   RESET sim_us=<t>                      DTR reset on open
+ *   REPLUG <slave path>                   after SIGUSR1
+ *   MOTION t0_us=.. t1_us=.. ...          a motion ended (no step for 50 ms)
+ */
+#define _GNU_SOURCE
+#include <errno.h>
+#include <fcntl.h>
+#include <poll.h>
+#include <pthread.h>
+#include <pty.h>
+#include <stdarg.h>
+#include <stdatomic.h>
+#include <signal.h>
+#include <stdint.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <sys/ioctl.h>
+#include <sys/prctl.h>
+#include <termios.h>
+#include <time.h>
+#include <unistd.h>
+
+#include <avr_ioport.h>
+#include <avr_uart.h>
+#include <sim_avr.h>
+#include <sim_elf.h>
+#include <sim_irq.h>
+
+#define MCU "atmega328p"
+#define F_CPU_HZ 16000000UL
+#define CHUNK_CYCLES 16000UL           /* 1 ms of simulated time between pty services */
+#define MOTION_QUIET_CYCLES (F_CPU_HZ / 20) /* 50 ms without a step ends a motion */
+#define STEP_PULSE_MIN_CYCLES 31       /* DRV8825: STEP high >= 1.9 us */
+#define DIR_SETUP_MIN_CYCLES 11        /* DRV8825: DIR stable >= 650 ns before STEP */
+#define RX_BACKLOG 4096
+
+/* ---- simulated stepper drivers ---------------------------------------- */
+
+typedef struct {
+	const char *name;
+	int dir_level;            /* DIR pin level: high = positive steps */
+	int step_level;
+	uint64_t dir_changed_at;  /* cycle of the last DIR edge */
+	uint64_t step_rose_at;    /* cycle of the last STEP rising edge */
+	long position;            /* net steps since the harness started (the motor) */
+	long pulses;              /* rising edges in the current motion */
+	uint64_t first_edge, second_edge;
+	uint64_t min_interval;
+} axis_t;
+
+static avr_t *avr;
+static axis_t axes[2] = { { .name = "pan" }, { .name = "tilt" } };
+static int drivers_enabled;      /* EN (D8) low */
+static long violations;          /* timing or enable faults a real driver would miss */
+static uint64_t cycle_offset;    /* keeps simulated time monotonic across resets */
+static uint64_t motion_start, last_step_at;
+static int motion_active;
+
+static uint64_t sim_cycles(void) { return cycle_offset + avr->cycle; }
+static uint64_t cycles_to_us(uint64_t c) { return c / (F_CPU_HZ / 1000000UL); }
+
+static void on_step(struct avr_irq_t *irq, uint32_t value, void *param)
+{
+	(void)irq;
+	axis_t *a = param;
+	uint64_t now = sim_cycles();
+	int rising = value && !a->step_level;
+	int falling = !value && a->step_level;
+	a->step_level = value ? 1 : 0;
+	if (falling && now - a->step_rose_at < STEP_PULSE_MIN_CYCLES)
+		violations++;
+	if (!rising)
+		return;
+	if (!drivers_enabled || now - a->dir_changed_at < DIR_SETUP_MIN_CYCLES)
+		violations++;
+	a->position += a->dir_level ? 1 : -1;
+	if (a->pulses == 0)
+		a->first_edge = now;
+	else if (a->pulses == 1)
+		a->second_edge = now;
+	if (a->pulses > 0 && (a->min_interval == 0 || now - a->step_rose_at < a->min_interval))
+		a->min_interval = now - a->step_rose_at;
+	a->pulses++;
+	a->step_rose_at = now;
+	if (!motion_active) {
+		motion_active = 1;
+		motion_start = now;
+	}
+	last_step_at = now;
+}
+
+static void on_dir(struct avr_irq_t *irq, uint32_t value, void *param)
+{
+	(void)irq;
+	axis_t *a = param;
+	int level = value ? 1 : 0;
+	if (level != a->dir_level)
+		a->dir_changed_at = sim_cycles();
+	a->dir_level = level;
+}
+
+static void on_enable(struct avr_irq_t *irq, uint32_t value, void *param)
+{
+	(void)irq; (void)param;
+	drivers_enabled = value ? 0 : 1;   /* active low */
+}
+
+static uint64_t first_interval_us(const axis_t *a)
+{
+	return a->pulses > 1 ? cycles_to_us(a->second_edge - a->first_edge) : 0;
+}
+
+/* One line per finished motion: where the motors are, how many pulses each
+ * got, the first step interval (long when starting from rest under an
+ * acceleration limit) and the shortest one (the top speed reached). */
+static void print_motion(void)
+{
+	printf("MOTION t0_us=%llu t1_us=%llu", (unsigned long long)cycles_to_us(motion_start),
+	       (unsigned long long)cycles_to_us(last_step_at));
+	for (int i = 0; i < 2; i++) {
+		axis_t *a = &axes[i];
+		printf(" %s_pos=%ld %s_pulses=%ld %s_first_us=%llu %s_min_us=%llu",
+		       a->name, a->position, a->name, a->pulses,
+		       a->name, (unsigned long long)first_interval_us(a),
+		       a->name, (unsigned long long)cycles_to_us(a->min_interval));
+		a->pulses = 0;
+		a->min_interval = 0;
+	}
+	printf(" enabled=%d violations=%ld\n", drivers_enabled, violations);
+	motion_active = 0;
+}
+
+static void watch_pin(char port, int pin, avr_irq_notify_t fn, void *param)
+{
+	avr_irq_t *irq = avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ(port), pin);
+	avr_irq_register_notify(irq, fn, param);
+}
+
+/* ---- UART <-> pty bridge ------------------------------------------------ */
+
+static _Atomic int master_fd = -1;
+static atomic_long hangups;      /* slave closes seen by the watcher thread */
+static long hangups_handled;
+static char slave_path[256];
+static const char *link_path;
+static int host_open;            /* the slave side is open */
+static int booting;              /* held in reset after a DTR pulse */
+static struct timespec boot_deadline;
+static long boot_ms = 250;
+
+static uint8_t rx_buf[RX_BACKLOG]; /* host -> AVR bytes not yet taken by the UART */
+static size_t rx_head, rx_len;
+static uint8_t tx_buf[4096];       /* AVR -> host bytes of the current chunk */
+static size_t tx_len;
+static int uart_xoff;
+static avr_irq_t *uart_input;
+
+static void on_uart_output(struct avr_irq_t *irq, uint32_t value, void *param)
+{
+	(void)irq; (void)param;
+	if (tx_len < sizeof tx_buf)
+		tx_buf[tx_len++] = (uint8_t)value;
+}
+
+static void on_uart_xon(struct avr_irq_t *irq, uint32_t value, void *param)
+{
+	(void)irq; (void)value; (void)param;
+	uart_xoff = 0;
+}
+
+static void on_uart_xoff(struct avr_irq_t *irq, uint32_t value, void *param)
+{
+	(void)irq; (void)value; (void)param;
+	uart_xoff = 1;
+}
+
+static void feed_uart(void)
+{
+	while (rx_len > 0 && !uart_xoff) {
+		uint8_t byte = rx_buf[rx_head];
+		rx_head = (rx_head + 1) % RX_BACKLOG;
+		rx_len--;
+		avr_raise_irq(uart_input, byte);
+	}
+}
+
+static void queue_input(const uint8_t *data, size_t n)
+{
+	for (size_t i = 0; i < n && rx_len < RX_BACKLOG; i++, rx_len++)
+		rx_buf[(rx_head + rx_len) % RX_BACKLOG] = data[i];
+}
+
+/* Like a USB-serial bridge with nobody listening: output is dropped while
+ * the port is closed or the host does not read. */
+static void flush_output(void)
+{
+	if (tx_len && host_open) {
+		ssize_t n = write(master_fd, tx_buf, tx_len);
+		(void)n;
+	}
+	tx_len = 0;
+}
+
+static struct timespec now_mono(void)
+{
+	struct timespec t;
+	clock_gettime(CLOCK_MONOTONIC, &t);
+	return t;
+}
+
+static double seconds_between(struct timespec a, struct timespec b)
+{
+	return (double)(b.tv_sec - a.tv_sec) + (double)(b.tv_nsec - a.tv_nsec) * 1e-9;
+}
+
+static void start_boot(void)
+{
+	uint64_t before = sim_cycles();
+	avr_reset(avr);
+	cycle_offset = before - avr->cycle;
+	rx_len = 0;
+	tx_len = 0;
+	uart_xoff = 0;
+	booting = 1;
+	boot_deadline = now_mono();
+	boot_deadline.tv_nsec += boot_ms * 1000000L;
+	boot_deadline.tv_sec += boot_deadline.tv_nsec / 1000000000L;
+	boot_deadline.tv_nsec %= 1000000000L;
+	printf("RESET sim_us=%llu\n", (unsigned long long)cycles_to_us(sim_cycles()));
+}
+
+/* Packet mode: every read starts with a control byte; 0 means data follows. */
+static void read_master(void)
+{
+	uint8_t buf[1025];
+	ssize_t n = read(master_fd, buf, sizeof buf);
+	if (n <= 0)
+		return;
+	if (buf[0] == TIOCPKT_DATA) {
+		if (!booting)   /* the bootloader would eat bytes sent during reset */
+			queue_input(buf + 1, (size_t)n - 1);
+	} else if ((buf[0] & TIOCPKT_FLUSHREAD) && booting) {
+		booting = 0;   /* the host has flushed its input: safe to print the banner */
+	}
+}
+
+/* Blocks in poll() until the slave side hangs up, so that even a close that
+ * is followed by an open within microseconds is counted. */
+static void *watch_hangups(void *unused)
+{
+	(void)unused;
+	int closed = 1;
+	for (;;) {
+		struct pollfd p = { .fd = master_fd, .events = 0 };
+		int n = poll(&p, 1, 100);
+		int hup = n > 0 && (p.revents & POLLHUP);
+		if (hup && !closed)
+			atomic_fetch_add(&hangups, 1);
+		closed = hup || (n > 0 && (p.revents & POLLNVAL));
+		if (closed) {
+			struct timespec d = { 0, 1000000L };
+			nanosleep(&d, NULL);
+		}
+	}
+	return NULL;
+}
+
+static void service_pty(void)
+{
+	struct pollfd p = { .fd = master_fd, .events = POLLIN };
+	if (poll(&p, 1, 0) < 0)
+		return;
+	int open_now = !(p.revents & POLLHUP);
+	long hups = atomic_load(&hangups);
+	if (open_now && (!host_open || hups != hangups_handled))
+		start_boot();
+	if (open_now)
+		hangups_handled = hups;
+	host_open = open_now;
+	if (open_now && (p.revents & POLLIN))
+		read_master();
+	if (booting && seconds_between(boot_deadline, now_mono()) >= 0)
+		booting = 0;
+}
+
+static void publish_link(void)
+{
+	if (!link_path)
+		return;
+	char tmp[512];
+	snprintf(tmp, sizeof tmp, "%s.%d.tmp", link_path, (int)getpid());
+	unlink(tmp);
+	if (symlink(slave_path, tmp) != 0 || rename(tmp, link_path) != 0) {
+		fprintf(stderr, "simavr_pty: cannot create link %s -> %s: %s\n",
+		        link_path, slave_path, strerror(errno));
+		exit(1);
+	}
+}
+
+static void open_pty(void)
+{
+	int master, slave_fd;
+	if (openpty(&master, &slave_fd, slave_path, NULL, NULL) != 0) {
+		perror("simavr_pty: openpty");
+		exit(1);
+	}
+	struct termios t;
+	tcgetattr(slave_fd, &t);
+	cfmakeraw(&t);
+	cfsetspeed(&t, B115200);
+	tcsetattr(slave_fd, TCSANOW, &t);
+	/* Only the host holds the slave open, so POLLHUP tells us when it is. */
+	close(slave_fd);
+	int on = 1;
+	ioctl(master, TIOCPKT, &on);
+	fcntl(master, F_SETFL, fcntl(master, F_GETFL) | O_NONBLOCK);
+	master_fd = master;
+	host_open = 0;
+	publish_link();
+}
+
+/* ---- signals and main loop --------------------------------------------- */
+
+static volatile sig_atomic_t stop_requested, replug_requested;
+
+static void on_stop_signal(int sig) { (void)sig; stop_requested = 1; }
+static void on_replug_signal(int sig) { (void)sig; replug_requested = 1; }
+
+static void replug(void)
+{
+	replug_requested = 0;
+	int old = master_fd;
+	open_pty();
+	close(old);
+	printf("REPLUG %s\n", slave_path);
+}
+
+/* simavr logs to stdout; keep stdout for our events and drop its chatter. */
+static void log_to_stderr(avr_t *unused, const int level, const char *format, va_list ap)
+{
+	(void)unused;
+	if (level <= LOG_WARNING)
+		vfprintf(stderr, format, ap);
+}
+
+static void load_firmware(const char *elf_path)
+{
+	elf_firmware_t fw;
+	memset(&fw, 0, sizeof fw);
+	if (elf_read_firmware(elf_path, &fw) != 0) {
+		fprintf(stderr, "simavr_pty: cannot read firmware %s\n", elf_path);
+		exit(1);
+	}
+	/* An Arduino ELF carries no .mmcu section: name the Uno's chip and clock. */
+	strcpy(fw.mmcu, MCU);
+	fw.frequency = F_CPU_HZ;
+	avr = avr_make_mcu_by_name(fw.mmcu);
+	if (!avr || avr_init(avr) != 0) {
+		fprintf(stderr, "simavr_pty: simavr does not know %s\n", MCU);
+		exit(1);
+	}
+	avr_load_firmware(avr, &fw);
+	avr->frequency = F_CPU_HZ;
+}
+
+static void attach_uart(void)
+{
+	uint32_t flags = 0;   /* no stdio echo, no usleep on UDR polling */
+	avr_ioctl(avr, AVR_IOCTL_UART_SET_FLAGS('0'), &flags);
+	uart_input = avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_INPUT);
+	avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_OUTPUT),
+	                        on_uart_output, NULL);
+	avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_OUT_XON),
+	                        on_uart_xon, NULL);
+	avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_OUT_XOFF),
+	                        on_uart_xoff, NULL);
+}
+
+static void attach_drivers(void)
+{
+	watch_pin('D', 2, on_step, &axes[0]);
+	watch_pin('D', 3, on_step, &axes[1]);
+	watch_pin('D', 5, on_dir, &axes[0]);
+	watch_pin('D', 6, on_dir, &axes[1]);
+	watch_pin('B', 0, on_enable, NULL);
+}
+
+/* Keep simulated time from running ahead of speed x wall time; a simulation
+ * that falls far behind (busy machine) is not allowed to sprint later. */
+static void throttle(double speed, struct timespec *wall_ref, uint64_t *cycle_ref)
+{
+	if (speed <= 0)
+		return;
+	double sim_s = (double)(sim_cycles() - *cycle_ref) / F_CPU_HZ;
+	double wall_s = seconds_between(*wall_ref, now_mono());
+	double ahead = sim_s / speed - wall_s;
+	if (ahead > 0.002) {
+		struct timespec d = { (time_t)ahead, (long)((ahead - (double)(time_t)ahead) * 1e9) };
+		nanosleep(&d, NULL);
+	} else if (ahead < -0.1) {
+		*wall_ref = now_mono();
+		*cycle_ref = sim_cycles();
+	}
+}
+
+static int run_chunk(void)
+{
+	uint64_t end = avr->cycle + CHUNK_CYCLES;
+	while (avr->cycle < end) {
+		int state = avr_run(avr);
+		if (state == cpu_Done || state == cpu_Crashed) {
+			fprintf(stderr, "simavr_pty: firmware stopped (state %d) at %llu us\n", state,
+			        (unsigned long long)cycles_to_us(sim_cycles()));
+			return -1;
+		}
+	}
+	return 0;
+}
+
+static void usage(void)
+{
+	fprintf(stderr, "usage: simavr_pty [--link PATH] [--speed X] [--boot-ms N] firmware.elf\n"
+	                "  --link PATH  also make PATH a symlink to the pty (default: none)\n"
+	                "  --speed X    simulated seconds per wall second, 0 = unthrottled (default 1)\n"
+	                "  --boot-ms N  longest hold in reset after the port opens (default 250)\n");
+	exit(2);
+}
+
+int main(int argc, char **argv)
+{
+	double speed = 1.0;
+	const char *elf = NULL;
+	for (int i = 1; i < argc; i++) {
+		if (!strcmp(argv[i], "--link") && i + 1 < argc)
+			link_path = argv[++i];
+		else if (!strcmp(argv[i], "--speed") && i + 1 < argc)
+			speed = atof(argv[++i]);
+		else if (!strcmp(argv[i], "--boot-ms") && i + 1 < argc)
+			boot_ms = atol(argv[++i]);
+		else if (argv[i][0] != '-' && !elf)
+			elf = argv[i];
+		else
+			usage();
+	}
+	if (!elf)
+		usage();
+	setvbuf(stdout, NULL, _IOLBF, 0);
+	prctl(PR_SET_PDEATHSIG, SIGTERM);   /* never outlive the test or shell that started us */
+	signal(SIGTERM, on_stop_signal);
+	signal(SIGINT, on_stop_signal);
+	signal(SIGUSR1, on_replug_signal);
+
+	avr_global_logger_set(log_to_stderr);
+	load_firmware(elf);
+	attach_uart();
+	attach_drivers();
+	open_pty();
+	pthread_t watcher;
+	pthread_create(&watcher, NULL, watch_hangups, NULL);
+	printf("PTY %s\n", slave_path);
+
+	struct timespec wall_ref = now_mono();
+	uint64_t cycle_ref = sim_cycles();
+	int rc = 0;
+	while (!stop_requested) {
+		if (replug_requested)
+			replug();
+		service_pty();
+		if (booting) {
+			struct timespec d = { 0, 1000000L };
+			nanosleep(&d, NULL);
+			wall_ref = now_mono();
+			cycle_ref = sim_cycles();
+			continue;
+		}
+		feed_uart();
+		if (run_chunk() != 0) {
+			rc = 1;
+			break;
+		}
+		flush_output();
+		if (motion_active && sim_cycles() - last_step_at > MOTION_QUIET_CYCLES)
+			print_motion();
+		throttle(speed, &wall_ref, &cycle_ref);
+	}
+	if (link_path)
+		unlink(link_path);
+	return rc;
+}
