@@ -1,0 +1,131 @@
+"""The labels CSV schema (SPEC §7): round trip, and every kind of bad row named."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from rig.labels import (COLUMNS, LabelRow, append_labels, format_labels, read_labels,
+                        resolve_image, write_labels)
+from rig.problems import BadInput
+
+
+def row(image: str = "offset/mug_1.jpg", **changes) -> LabelRow:
+    values = dict(image=image, object_id="mug", scene_id="kitchen", subset="train", is_plant=False,
+                  x_px=-96.0, y_px=36.0, width=1280, height=720, zoom=4, source="phone",
+                  centred_image="centred/mug.jpg", matches=412, inliers=398)
+    values.update(changes)
+    return LabelRow.from_pixels(**values)
+
+
+def problems_of(path: Path) -> list[str]:
+    with pytest.raises(BadInput) as caught:
+        read_labels(path)
+    return [str(problem) for problem in caught.value.problems]
+
+
+def test_from_pixels_normalises_by_half_the_image_size():
+    label = row()
+    assert label.dx == pytest.approx(-96.0 / 640.0)
+    assert label.dy == pytest.approx(36.0 / 360.0)
+
+
+def test_rows_survive_a_write_and_read(tmp_path):
+    rows = [row(), row("centred/mug.jpg", x_px=0.0, y_px=0.0, centred_image="", matches=None, inliers=None),
+            row("sim/0001.png", source="sim", true_dx=-0.15, true_dy=0.1, is_plant=True)]
+    path = tmp_path / "labels.csv"
+    write_labels(path, rows)
+    assert path.read_text().splitlines()[0] == ",".join(COLUMNS)
+    assert read_labels(path) == rows
+
+
+def test_optional_columns_may_be_missing_from_the_header(tmp_path):
+    path = tmp_path / "labels.csv"
+    text = format_labels([row(centred_image="", matches=None, inliers=None)])
+    header, line = (line.split(",") for line in text.splitlines())
+    keep = [i for i, name in enumerate(header) if name not in ("centred_image", "matches", "inliers")]
+    path.write_text("\n".join(",".join(cells[i] for i in keep) for cells in (header, line)) + "\n")
+    assert read_labels(path)[0].matches is None
+
+
+def test_missing_and_unknown_columns_are_named(tmp_path):
+    path = tmp_path / "labels.csv"
+    path.write_text("image,object_id,dx,dy,colour\nmug.jpg,mug,0.1,0.2,red\n")
+    found = problems_of(path)
+    assert any("missing column(s) scene_id, subset, is_plant, x_px, y_px, zoom, width, height, source"
+               in p and ":1" in p for p in found)
+    assert any("colour" in p and "unknown column" in p for p in found)
+
+
+def test_every_bad_value_is_reported_with_line_column_and_value(tmp_path):
+    path = tmp_path / "labels.csv"
+    good = format_labels([row()]).splitlines()
+    cells = good[1].split(",")
+    header = good[0].split(",")
+    cells[header.index("subset")] = "holdout"
+    cells[header.index("zoom")] = "17"
+    bad_second = good[1].split(",")
+    bad_second[header.index("image")] = "offset/mug_2.jpg"
+    bad_second[header.index("is_plant")] = "yes"
+    path.write_text("\n".join([good[0], ",".join(cells), ",".join(bad_second)]) + "\n")
+    found = problems_of(path)
+    assert any(":2" in p and "subset = 'holdout'" in p and "train, val, test" in p for p in found)
+    assert any(":2" in p and "zoom = '17'" in p and "0..16" in p for p in found)
+    assert any(":3" in p and "is_plant = 'yes'" in p and "0 or 1" in p for p in found)
+
+
+def test_dx_that_disagrees_with_x_px_is_reported(tmp_path):
+    path = tmp_path / "labels.csv"
+    text = format_labels([row()]).replace("-0.150000", "0.150000")
+    path.write_text(text)
+    assert any("dx = 0.15" in p and "x_px / (width/2)" in p for p in problems_of(path))
+
+
+def test_simulated_rows_need_their_truth():
+    assert any(name == "true_dx" for name, _, _ in row(source="sim").problems())
+    with pytest.raises(ValueError, match="true_dx"):
+        format_labels([row(source="sim")])
+
+
+def test_duplicate_images_and_ragged_rows_are_reported(tmp_path):
+    path = tmp_path / "labels.csv"
+    text = format_labels([row(), row()])
+    path.write_text(text + "a.jpg,too,few\n")
+    found = problems_of(path)
+    assert any(":3" in p and "duplicate image" in p and "line 2" in p for p in found)
+    assert any(":4" in p and "fewer cells" in p for p in found)
+
+
+def test_a_refused_write_leaves_the_old_file_untouched(tmp_path):
+    path = tmp_path / "labels.csv"
+    write_labels(path, [row()])
+    before = path.read_bytes()
+    with pytest.raises(ValueError):
+        write_labels(path, [row("b.jpg"), row("c.jpg", zoom=40)])
+    assert path.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["labels.csv"]
+
+
+def test_append_adds_rows_and_refuses_an_image_twice(tmp_path):
+    path = tmp_path / "labels.csv"
+    append_labels(path, [row("a.jpg")])
+    append_labels(path, [row("b.jpg")])
+    assert [r.image for r in read_labels(path)] == ["a.jpg", "b.jpg"]
+    before = path.read_bytes()
+    with pytest.raises(BadInput, match="labelled twice"):
+        append_labels(path, [row("c.jpg"), row("a.jpg")])
+    assert path.read_bytes() == before
+
+
+def test_missing_empty_and_non_utf8_files(tmp_path):
+    assert "not found" in problems_of(tmp_path / "nope.csv")[0]
+    (tmp_path / "empty.csv").write_text("")
+    assert "is empty" in problems_of(tmp_path / "empty.csv")[0]
+    (tmp_path / "latin.csv").write_bytes("image\ncaf\xe9.jpg\n".encode("latin-1"))
+    assert "not UTF-8" in problems_of(tmp_path / "latin.csv")[0]
+
+
+def test_relative_images_resolve_against_the_csv_folder(tmp_path):
+    assert resolve_image(tmp_path / "set" / "labels.csv", "offset/a.jpg") == tmp_path / "set" / "offset" / "a.jpg"
+    assert resolve_image(tmp_path / "labels.csv", "/data/a.jpg") == Path("/data/a.jpg")
