@@ -70,7 +70,7 @@ $(BUILD)/gimbal.hex: $(BUILD)/gimbal.elf
 $(BUILD)/simavr_pty: $(HARNESS_SRC)
 	@mkdir -p $(@D)
 	cc -O2 -Wall -Wextra -o $@ $< $$(pkg-config --cflags simavr simavrparts) \
-		$$(pkg-config --libs simavr) -lelf -lutil -pthread
+		$$(pkg-config --libs simavr) -lelf -lutil
 
 size: $(BUILD)/gimbal.elf
 	avr-size -C --mcu=atmega328p $<

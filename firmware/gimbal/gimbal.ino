@@ -13,6 +13,7 @@
 
 #include <Arduino.h>
 #include <avr/eeprom.h>
+#include <avr/sleep.h>
 #include <errno.h>
 #include <stddef.h>
 #include <math.h>
@@ -431,4 +432,12 @@ void loop() {
     moving = false;
   }
   readSerial();
+  // At rest, sleep until the next interrupt (serial byte, or the 1 kHz
+  // millis() tick): a byte that arrives just before sleeping waits at most
+  // 1 ms.  Timers and the UART keep running in idle mode; under simavr this
+  // lets the simulation skip the idle time instead of running a busy loop.
+  if (!moving) {
+    set_sleep_mode(SLEEP_MODE_IDLE);
+    sleep_mode();
+  }
 }

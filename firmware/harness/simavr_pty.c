@@ -11,13 +11,14 @@
  *
  * What it emulates besides the UART:
  *  - DTR auto-reset: a real Uno resets when the host opens the port.  The
- *    master side runs in packet mode and watches for the slave being opened
- *    (POLLHUP goes away); the AVR is then reset and held "in the bootloader"
- *    until the host's open-time input flush (TIOCPKT_FLUSHREAD) or --boot-ms,
+ *    harness watches the slave device with inotify (open and close events
+ *    are queued, so even a close followed by an open within microseconds is
+ *    seen, which polling for POLLHUP would miss); on the first open the AVR
+ *    is reset and held "in the bootloader" until the host's open-time input
+ *    flush (TIOCPKT_FLUSHREAD, the master runs in packet mode) or --boot-ms,
  *    so the banner printed by setup() reaches the host instead of being
- *    flushed away by pyserial's open().  A thread blocked in poll() counts
- *    hang-ups as they happen, so a close quickly followed by an open (a
- *    reconnecting driver) still resets the board.
+ *    flushed away by pyserial's open().  --no-dtr emulates a board whose
+ *    auto-reset is disabled (or an adapter without DTR).
  *  - A USB replug on SIGUSR1: the pty is replaced by a new one (the --link
  *    symlink is moved to it), the host's open descriptor sees a hang-up.
  *  - The stepper drivers: step/dir/enable pins of the CNC Shield V3 (X: step
@@ -34,21 +35,21 @@
 #include <errno.h>
 #include <fcntl.h>
 #include <poll.h>
-#include <pthread.h>
 #include <pty.h>
 #include <stdarg.h>
-#include <stdatomic.h>
 #include <signal.h>
 #include <stdint.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <sys/inotify.h>
 #include <sys/ioctl.h>
 #include <sys/prctl.h>
 #include <termios.h>
 #include <time.h>
 #include <unistd.h>
 
+#include <avr_extint.h>
 #include <avr_ioport.h>
 #include <avr_uart.h>
 #include <sim_avr.h>
@@ -159,6 +160,16 @@ static void print_motion(void)
 	motion_active = 0;
 }
 
+/* INT0 and INT1 share PD2/PD3 with the step pins.  simavr 1.6 polls a
+ * low-level external interrupt every cycle while the pin is low, even with
+ * the interrupt disabled, which keeps the simulated CPU from sleeping: the
+ * sketch uses neither, so turn that polling off. */
+static void stop_extint_polling(void)
+{
+	avr_extint_set_strict_lvl_trig(avr, 0, 0);
+	avr_extint_set_strict_lvl_trig(avr, 1, 0);
+}
+
 static void watch_pin(char port, int pin, avr_irq_notify_t fn, void *param)
 {
 	avr_irq_t *irq = avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ(port), pin);
@@ -167,12 +178,13 @@ static void watch_pin(char port, int pin, avr_irq_notify_t fn, void *param)
 
 /* ---- UART <-> pty bridge ------------------------------------------------ */
 
-static _Atomic int master_fd = -1;
-static atomic_long hangups;      /* slave closes seen by the watcher thread */
-static long hangups_handled;
+static int master_fd = -1;
+static int inotify_fd = -1;
+static int watch_id = -1;
 static char slave_path[256];
 static const char *link_path;
-static int host_open;            /* the slave side is open */
+static int host_opens;           /* open descriptions of the slave (host side) */
+static int dtr_reset = 1;        /* reset the AVR when the port is opened */
 static int booting;              /* held in reset after a DTR pulse */
 static struct timespec boot_deadline;
 static long boot_ms = 250;
@@ -223,7 +235,7 @@ static void queue_input(const uint8_t *data, size_t n)
  * the port is closed or the host does not read. */
 static void flush_output(void)
 {
-	if (tx_len && host_open) {
+	if (tx_len && host_opens > 0) {
 		ssize_t n = write(master_fd, tx_buf, tx_len);
 		(void)n;
 	}
@@ -246,6 +258,7 @@ static void start_boot(void)
 {
 	uint64_t before = sim_cycles();
 	avr_reset(avr);
+	stop_extint_polling();
 	cycle_offset = before - avr->cycle;
 	rx_len = 0;
 	tx_len = 0;
@@ -273,40 +286,32 @@ static void read_master(void)
 	}
 }
 
-/* Blocks in poll() until the slave side hangs up, so that even a close that
- * is followed by an open within microseconds is counted. */
-static void *watch_hangups(void *unused)
+/* Open and close events of the slave device, in order. */
+static void read_open_events(void)
 {
-	(void)unused;
-	int closed = 1;
-	for (;;) {
-		struct pollfd p = { .fd = master_fd, .events = 0 };
-		int n = poll(&p, 1, 100);
-		int hup = n > 0 && (p.revents & POLLHUP);
-		if (hup && !closed)
-			atomic_fetch_add(&hangups, 1);
-		closed = hup || (n > 0 && (p.revents & POLLNVAL));
-		if (closed) {
-			struct timespec d = { 0, 1000000L };
-			nanosleep(&d, NULL);
+	char buf[4096] __attribute__((aligned(__alignof__(struct inotify_event))));
+	ssize_t n;
+	while ((n = read(inotify_fd, buf, sizeof buf)) > 0) {
+		for (char *p = buf; p < buf + n; p += sizeof(struct inotify_event) + ((struct inotify_event *)p)->len) {
+			const struct inotify_event *ev = (const struct inotify_event *)p;
+			if (ev->wd != watch_id)
+				continue;
+			if (ev->mask & IN_OPEN) {
+				if (host_opens++ == 0 && dtr_reset)
+					start_boot();
+			} else if (ev->mask & (IN_CLOSE_WRITE | IN_CLOSE_NOWRITE)) {
+				if (host_opens > 0)
+					host_opens--;
+			}
 		}
 	}
-	return NULL;
 }
 
 static void service_pty(void)
 {
+	read_open_events();
 	struct pollfd p = { .fd = master_fd, .events = POLLIN };
-	if (poll(&p, 1, 0) < 0)
-		return;
-	int open_now = !(p.revents & POLLHUP);
-	long hups = atomic_load(&hangups);
-	if (open_now && (!host_open || hups != hangups_handled))
-		start_boot();
-	if (open_now)
-		hangups_handled = hups;
-	host_open = open_now;
-	if (open_now && (p.revents & POLLIN))
+	if (host_opens > 0 && poll(&p, 1, 0) > 0 && (p.revents & POLLIN))
 		read_master();
 	if (booting && seconds_between(boot_deadline, now_mono()) >= 0)
 		booting = 0;
@@ -338,13 +343,19 @@ static void open_pty(void)
 	cfmakeraw(&t);
 	cfsetspeed(&t, B115200);
 	tcsetattr(slave_fd, TCSANOW, &t);
-	/* Only the host holds the slave open, so POLLHUP tells us when it is. */
-	close(slave_fd);
+	close(slave_fd);   /* from now on every open and close is the host's */
 	int on = 1;
 	ioctl(master, TIOCPKT, &on);
 	fcntl(master, F_SETFL, fcntl(master, F_GETFL) | O_NONBLOCK);
 	master_fd = master;
-	host_open = 0;
+	host_opens = 0;
+	if (watch_id >= 0)
+		inotify_rm_watch(inotify_fd, watch_id);
+	watch_id = inotify_add_watch(inotify_fd, slave_path, IN_OPEN | IN_CLOSE_WRITE | IN_CLOSE_NOWRITE);
+	if (watch_id < 0) {
+		fprintf(stderr, "simavr_pty: cannot watch %s: %s\n", slave_path, strerror(errno));
+		exit(1);
+	}
 	publish_link();
 }
 
@@ -372,6 +383,13 @@ static void log_to_stderr(avr_t *unused, const int level, const char *format, va
 		vfprintf(stderr, format, ap);
 }
 
+/* simavr's default sleep callback usleep()s through every AVR sleep to keep
+ * wall time; throttle() does that here, in larger and fewer waits. */
+static void skip_sleep(avr_t *unused, avr_cycle_count_t how_long)
+{
+	(void)unused; (void)how_long;
+}
+
 static void load_firmware(const char *elf_path)
 {
 	elf_firmware_t fw;
@@ -390,6 +408,7 @@ static void load_firmware(const char *elf_path)
 	}
 	avr_load_firmware(avr, &fw);
 	avr->frequency = F_CPU_HZ;
+	avr->sleep = skip_sleep;
 }
 
 static void attach_uart(void)
@@ -412,6 +431,17 @@ static void attach_drivers(void)
 	watch_pin('D', 5, on_dir, &axes[0]);
 	watch_pin('D', 6, on_dir, &axes[1]);
 	watch_pin('B', 0, on_enable, NULL);
+	stop_extint_polling();
+}
+
+/* Wait up to `seconds`, waking early for the host: input on the pty (polled
+ * only while the host holds it open, else POLLHUP would return at once) or
+ * an open/close of the port. */
+static void wait_for_host(double seconds)
+{
+	struct pollfd fds[2] = { { .fd = inotify_fd, .events = POLLIN },
+	                         { .fd = master_fd, .events = POLLIN } };
+	poll(fds, host_opens > 0 ? 2 : 1, (int)(seconds * 1000));
 }
 
 /* Keep simulated time from running ahead of speed x wall time; a simulation
@@ -423,9 +453,8 @@ static void throttle(double speed, struct timespec *wall_ref, uint64_t *cycle_re
 	double sim_s = (double)(sim_cycles() - *cycle_ref) / F_CPU_HZ;
 	double wall_s = seconds_between(*wall_ref, now_mono());
 	double ahead = sim_s / speed - wall_s;
-	if (ahead > 0.002) {
-		struct timespec d = { (time_t)ahead, (long)((ahead - (double)(time_t)ahead) * 1e9) };
-		nanosleep(&d, NULL);
+	if (ahead > 0.005) {
+		wait_for_host(ahead);
 	} else if (ahead < -0.1) {
 		*wall_ref = now_mono();
 		*cycle_ref = sim_cycles();
@@ -448,10 +477,11 @@ static int run_chunk(void)
 
 static void usage(void)
 {
-	fprintf(stderr, "usage: simavr_pty [--link PATH] [--speed X] [--boot-ms N] firmware.elf\n"
+	fprintf(stderr, "usage: simavr_pty [--link PATH] [--speed X] [--boot-ms N] [--no-dtr] firmware.elf\n"
 	                "  --link PATH  also make PATH a symlink to the pty (default: none)\n"
 	                "  --speed X    simulated seconds per wall second, 0 = unthrottled (default 1)\n"
-	                "  --boot-ms N  longest hold in reset after the port opens (default 250)\n");
+	                "  --boot-ms N  longest hold in reset after the port opens (default 250)\n"
+	                "  --no-dtr     do not reset when the port opens (auto-reset disabled)\n");
 	exit(2);
 }
 
@@ -466,6 +496,8 @@ int main(int argc, char **argv)
 			speed = atof(argv[++i]);
 		else if (!strcmp(argv[i], "--boot-ms") && i + 1 < argc)
 			boot_ms = atol(argv[++i]);
+		else if (!strcmp(argv[i], "--no-dtr"))
+			dtr_reset = 0;
 		else if (argv[i][0] != '-' && !elf)
 			elf = argv[i];
 		else
@@ -483,9 +515,12 @@ int main(int argc, char **argv)
 	load_firmware(elf);
 	attach_uart();
 	attach_drivers();
+	inotify_fd = inotify_init1(IN_NONBLOCK | IN_CLOEXEC);
+	if (inotify_fd < 0) {
+		perror("simavr_pty: inotify_init1");
+		return 1;
+	}
 	open_pty();
-	pthread_t watcher;
-	pthread_create(&watcher, NULL, watch_hangups, NULL);
 	printf("PTY %s\n", slave_path);
 
 	struct timespec wall_ref = now_mono();
@@ -496,8 +531,7 @@ int main(int argc, char **argv)
 			replug();
 		service_pty();
 		if (booting) {
-			struct timespec d = { 0, 1000000L };
-			nanosleep(&d, NULL);
+			wait_for_host(0.001);
 			wall_ref = now_mono();
 			cycle_ref = sim_cycles();
 			continue;

@@ -1,0 +1,369 @@
+"""Gimbal backend for the project's own Arduino sketch (``firmware/gimbal/gimbal.ino``).
+
+The sketch speaks a line protocol over USB serial (documented in
+``firmware/README.md``): one command line, one reply line, ``ok ...`` or
+``err <code> <text>``.  Positions are whole motor steps; this driver converts
+degrees with :class:`rig.gimbal.StepSize`, sends the site's soft limits and
+motion settings on every connection, and polls ``S`` until a move is done.
+
+Opening the port resets an Uno (DTR), so every connection starts by waiting
+for the banner ``selfcam-gimbal <version> position=<restored|power-on>``.  The
+sketch keeps its position in EEPROM between moves, which is what lets this
+driver recover a lost link: it reconnects, re-reads the position and retries
+the command, unless the board came back without its position (it was reset in
+mid-move), which is reported as an error with the motors stopped.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import serial
+
+from rig.gimbal import Gimbal, GimbalError, GimbalLimits, LimitError, StepSize
+
+BANNER_PREFIX = "selfcam-gimbal "
+SUPPORTED_MAJOR = 1
+MAX_REPLY_BYTES = 256
+READ_SLICE_S = 0.05  # serial read timeout; longer waits loop until their own deadline
+MAX_JUNK_LINES = 3  # lines other than the banner before a device is judged not to be the sketch
+FLASH_HINT = "flash firmware/gimbal/gimbal.ino onto the Uno (make -C firmware flash PORT={port})"
+
+# What the sketch's error codes mean for whoever reads the message.
+ERROR_HINTS = {
+    1: "the firmware does not know this command: it is older than this driver; " + FLASH_HINT,
+    2: "the firmware could not parse the line: a driver bug, please report it",
+    3: "outside the firmware's limits; nothing was moved",
+    4: "the gimbal is still moving; wait until it is done",
+    5: "the line is longer than the firmware accepts: a driver bug, please report it",
+}
+
+
+class PortUnavailable(GimbalError):
+    """The serial port could not be opened (wrong name, unplugged, in use)."""
+
+
+class LinkLost(GimbalError):
+    """The serial link failed: an I/O error, no reply in time, or a board reset."""
+
+
+class SketchError(GimbalError):
+    """The sketch answered ``err <code> <text>``."""
+
+    def __init__(self, message: str, code: int):
+        super().__init__(message)
+        self.code = code
+
+
+@dataclass(frozen=True)
+class MotionProfile:
+    """Top speed (steps/s) and acceleration (steps/s²) of each axis, as the sketch applies them."""
+
+    pan_speed: int = 800
+    tilt_speed: int = 800
+    pan_accel: int = 1600
+    tilt_accel: int = 1600
+
+    def move_seconds(self, pan_steps: int, tilt_steps: int) -> float:
+        """Duration of a move from rest to rest: the slower axis of two trapezoids."""
+        return max(_trapezoid_seconds(abs(pan_steps), self.pan_speed, self.pan_accel),
+                   _trapezoid_seconds(abs(tilt_steps), self.tilt_speed, self.tilt_accel))
+
+
+def _trapezoid_seconds(distance: int, speed: float, accel: float) -> float:
+    if distance * accel >= speed * speed:  # reaches top speed
+        return distance / speed + speed / accel
+    return 2.0 * math.sqrt(distance / accel)
+
+
+class SketchLink:
+    """One open connection to the sketch: handshake on open, then request/reply.
+
+    The host sends a line only after the previous reply came, so at most one
+    short line sits in the Uno's 64-byte receive buffer.
+    """
+
+    def __init__(self, port: str, baud: int = 115200, *, banner_timeout: float = 3.0,
+                 reply_timeout: float = 1.0):
+        self.port = port
+        self.reply_timeout = reply_timeout
+        self._serial = _open_port(port, baud)
+        try:
+            self.banner = self._handshake(banner_timeout)
+        except BaseException:
+            self._serial.close()
+            raise
+        self.version = self.banner.split()[1]
+        self.position_restored = "position=restored" in self.banner.split()
+
+    def request(self, line: str) -> str:
+        """Send one command; return the reply after ``ok`` or raise SketchError/LinkLost."""
+        try:
+            self._serial.write(line.encode("ascii") + b"\n")
+            reply = self._read_line(time.monotonic() + self.reply_timeout)
+        except (serial.SerialException, OSError) as exc:
+            raise LinkLost(f"{self.port}: serial link failed during {line!r}: {exc}") from exc
+        if reply is None:
+            raise LinkLost(f"{self.port}: no reply to {line!r} within {self.reply_timeout:.1f} s")
+        return self._parse_reply(line, reply)
+
+    def close(self) -> None:
+        self._serial.close()
+
+    def _parse_reply(self, line: str, reply: str) -> str:
+        if reply == "ok" or reply.startswith("ok "):
+            return reply[3:]
+        if reply.startswith("err "):
+            raise self._error(line, reply)
+        if reply.startswith(BANNER_PREFIX):
+            raise LinkLost(f"{self.port}: the board reset by itself (banner {reply!r} instead of a "
+                           f"reply to {line!r}): check the motor power supply for brown-outs")
+        raise GimbalError(f"{self.port}: unexpected reply {reply!r} to {line!r}; is another program "
+                          f"using the port?")
+
+    def _error(self, line: str, reply: str) -> SketchError:
+        parts = reply.split(maxsplit=2)
+        code = int(parts[1]) if len(parts) > 1 and parts[1].isdigit() else 0
+        text = parts[2] if len(parts) > 2 else ""
+        hint = ERROR_HINTS.get(code, "unknown error code").format(port=self.port)
+        message = f"{self.port}: the gimbal sketch refused {line!r}: {text} ({hint})"
+        return LimitError(message) if code == 3 else SketchError(message, code)
+
+    def _read_line(self, deadline: float) -> str | None:
+        """One line without its line ending, or None if it did not end in time."""
+        buffer = b""
+        while not buffer.endswith(b"\n") and len(buffer) < MAX_REPLY_BYTES:
+            if time.monotonic() > deadline:
+                return None
+            buffer += self._serial.read_until(b"\n", MAX_REPLY_BYTES - len(buffer))
+        return buffer.decode("ascii", errors="replace").strip()
+
+    def _handshake(self, timeout: float) -> str:
+        deadline = time.monotonic() + timeout
+        received = []
+        while len(received) < MAX_JUNK_LINES and (line := self._read_line(deadline)) is not None:
+            # Noise on the line at reset may precede the banner on the same line.
+            if BANNER_PREFIX in line:
+                return self._checked_banner(line[line.index(BANNER_PREFIX):])
+            if line:
+                received.append(line)
+        if received:
+            raise GimbalError(_not_a_sketch_message(self.port, received))
+        return self._checked_banner(self._ask_for_identity(timeout))
+
+    def _ask_for_identity(self, waited: float) -> str:
+        """No banner: the board may not reset on open (no DTR); ask it who it is."""
+        try:
+            reply = self.request("I")
+        except LinkLost:
+            reply = None
+        except GimbalError as exc:
+            raise GimbalError(_not_a_sketch_message(self.port, [str(exc)])) from exc
+        if reply is None or not reply.startswith(BANNER_PREFIX):
+            raise GimbalError(
+                f"{self.port}: no banner from the gimbal within {waited:.1f} s and no answer to 'I'. "
+                f"The board is not running the selfcam sketch, is still starting, or hangs: press "
+                f"the Uno's reset button and retry, raise banner_timeout, or "
+                + FLASH_HINT.format(port=self.port) + ".")
+        return reply
+
+    def _checked_banner(self, banner: str) -> str:
+        fields = banner.split()
+        major = fields[1].split(".")[0] if len(fields) > 1 else ""
+        if major != str(SUPPORTED_MAJOR):
+            raise GimbalError(f"{self.port}: firmware {banner!r} is not supported by this driver "
+                              f"(needs {BANNER_PREFIX}{SUPPORTED_MAJOR}.x): "
+                              + FLASH_HINT.format(port=self.port) + " from this checkout")
+        return banner
+
+
+def _open_port(port: str, baud: int) -> serial.Serial:
+    try:
+        return serial.Serial(port, baud, timeout=READ_SLICE_S, write_timeout=1.0)
+    except (serial.SerialException, OSError, ValueError) as exc:
+        raise PortUnavailable(
+            f"cannot open the gimbal port {port!r}: {exc}. List the boards with "
+            f"`ls /dev/serial/by-id/` (or /dev/ttyACM*, /dev/ttyUSB*), set gimbal.port in the "
+            f"site file, and close any other program using the port (e.g. a serial monitor)."
+        ) from exc
+
+
+def _not_a_sketch_message(port: str, received: list[str]) -> str:
+    sample = " | ".join(received[:3])[:120]
+    grbl = " It runs GRBL: set gimbal.backend = \"grbl\"." if "grbl" in sample.lower() else ""
+    return (f"{port}: this is not a selfcam gimbal sketch: it said {sample!r} instead of the banner "
+            f"'{BANNER_PREFIX}{SUPPORTED_MAJOR}.x'.{grbl} Check that the port is the gimbal's "
+            f"Uno, or " + FLASH_HINT.format(port=port) + ".")
+
+
+class SketchGimbal(Gimbal):
+    """The pan-tilt head driven by ``firmware/gimbal/gimbal.ino``.
+
+    ``move_to`` returns once both motors stopped.  A lost link (cable pulled,
+    board hung) is recovered once per command by reopening the port within
+    ``reconnect_timeout``; a failure leaves the motors stopped.
+    """
+
+    def __init__(self, port: str, limits: GimbalLimits = GimbalLimits(), steps: StepSize = StepSize(),
+                 baud: int = 115200, *, profile: MotionProfile = MotionProfile(),
+                 banner_timeout: float = 3.0, reply_timeout: float = 1.0,
+                 reconnect_timeout: float = 5.0, poll_interval: float = 0.02):
+        super().__init__(limits, steps)
+        self.port, self.baud, self.profile = port, baud, profile
+        self.banner_timeout, self.reply_timeout = banner_timeout, reply_timeout
+        self.reconnect_timeout, self.poll_interval = reconnect_timeout, poll_interval
+        self._moving = False
+        self._last_steps = (0, 0)
+        self._target_steps = (0, 0)
+        self._link = self._connect()
+
+    # -- Gimbal interface ------------------------------------------------------
+
+    def _move_to(self, pan: float, tilt: float) -> None:
+        target = self._to_steps(pan, tilt)
+        self._request(f"M {target[0]} {target[1]}")
+        self._moving = True
+        self._target_steps = target
+
+    def wait_until_idle(self, timeout: float | None = None) -> None:
+        if timeout is None:
+            timeout = self._expected_move_seconds() * 2.0 + 2.0
+        deadline = time.monotonic() + timeout
+        while self._status() == "busy":
+            if time.monotonic() > deadline:
+                self._stop_and_settle()
+                raise GimbalError(
+                    f"{self.port}: the gimbal did not finish its move within {timeout:.1f} s; it was "
+                    f"told to stop at pan {self._last_steps[0]}, tilt {self._last_steps[1]} steps. "
+                    f"Check the firmware's speed settings and the motor power supply.")
+            time.sleep(self.poll_interval)
+        self._moving = False
+
+    def position(self) -> tuple[float, float]:
+        pan_steps, tilt_steps = self._read_steps("P", self._request("P").split())
+        return pan_steps * self.steps.pan, tilt_steps * self.steps.tilt
+
+    def describe(self) -> dict[str, object]:
+        info = super().describe()
+        info.update(port=self.port, firmware=self._link.banner.split()[1],
+                    position_source="restored" if self._link.position_restored else "power-on",
+                    state=self._status())
+        return info
+
+    def close(self) -> None:
+        """Stop any motion, then release the port."""
+        if self._link is None:
+            return
+        try:
+            if self._moving:
+                self._stop_and_settle()
+        finally:
+            self._link.close()
+            self._link = None
+
+    # -- extras of this backend ------------------------------------------------
+
+    def stop(self) -> None:
+        """Decelerate both motors to rest now (they keep their position)."""
+        self._stop_and_settle()
+
+    def zero(self) -> None:
+        """Declare the current physical position to be pan 0°, tilt 0° (the sketch saves it)."""
+        self._request("Z")
+        self._last_steps = self._target_steps = (0, 0)
+
+    # -- helpers ---------------------------------------------------------------
+
+    def _to_steps(self, pan: float, tilt: float) -> tuple[int, int]:
+        """Nearest whole steps, kept inside the limits (rounding may cross them by half a step)."""
+        (pan_lo, pan_hi), (tilt_lo, tilt_hi) = self._limit_steps()
+        pan_steps = min(max(round(pan / self.steps.pan), pan_lo), pan_hi)
+        tilt_steps = min(max(round(tilt / self.steps.tilt), tilt_lo), tilt_hi)
+        return pan_steps, tilt_steps
+
+    def _limit_steps(self) -> tuple[tuple[int, int], tuple[int, int]]:
+        lim, eps = self.limits, 1e-9
+        return ((math.ceil(lim.pan_min / self.steps.pan - eps), math.floor(lim.pan_max / self.steps.pan + eps)),
+                (math.ceil(lim.tilt_min / self.steps.tilt - eps), math.floor(lim.tilt_max / self.steps.tilt + eps)))
+
+    def _expected_move_seconds(self) -> float:
+        return self.profile.move_seconds(self._target_steps[0] - self._last_steps[0],
+                                         self._target_steps[1] - self._last_steps[1])
+
+    def _status(self) -> str:
+        fields = self._request("S").split()
+        if len(fields) != 3 or fields[0] not in ("busy", "done"):
+            raise GimbalError(f"{self.port}: malformed status reply {' '.join(fields)!r}")
+        self._last_steps = self._read_steps("S", fields[1:])
+        return fields[0]
+
+    def _read_steps(self, command: str, fields: list[str]) -> tuple[int, int]:
+        try:
+            pan_steps, tilt_steps = (int(f) for f in fields)
+        except ValueError:
+            raise GimbalError(f"{self.port}: malformed reply {' '.join(fields)!r} to {command!r}") from None
+        self._last_steps = (pan_steps, tilt_steps)
+        return self._last_steps
+
+    def _stop_and_settle(self) -> None:
+        """Tell the sketch to stop and wait (bounded) until the motors are at rest."""
+        self._request("X")
+        p = self.profile
+        deadline = time.monotonic() + 2.0 + max(p.pan_speed / p.pan_accel, p.tilt_speed / p.tilt_accel)
+        while self._status() == "busy" and time.monotonic() < deadline:
+            time.sleep(self.poll_interval)
+        self._moving = False
+
+    def _request(self, line: str) -> str:
+        if self._link is None:
+            raise GimbalError(f"{self.port}: the gimbal is not connected (closed, or reconnecting failed); "
+                              f"open a new SketchGimbal")
+        try:
+            return self._link.request(line)
+        except LinkLost as lost:
+            self._reconnect(lost)
+            return self._link.request(line)  # every command is absolute, so a retry is safe
+
+    def _connect(self) -> SketchLink:
+        link = SketchLink(self.port, self.baud, banner_timeout=self.banner_timeout,
+                          reply_timeout=self.reply_timeout)
+        try:
+            self._configure(link)
+        except BaseException:
+            link.close()
+            raise
+        return link
+
+    def _configure(self, link: SketchLink) -> None:
+        (pan_lo, pan_hi), (tilt_lo, tilt_hi) = self._limit_steps()
+        p = self.profile
+        for line in (f"L {pan_lo} {pan_hi} {tilt_lo} {tilt_hi}", f"V {p.pan_speed} {p.tilt_speed}",
+                     f"A {p.pan_accel} {p.tilt_accel}"):
+            try:
+                link.request(line)
+            except SketchError as exc:
+                raise GimbalError(f"{exc} — check the gimbal limits and motion settings of the site") from exc
+        if not link.position_restored and (self._moving or self._last_steps != (0, 0)):
+            raise GimbalError(
+                f"{self.port}: the gimbal came back without its position (it was reset while "
+                f"{'moving' if self._moving else 'away from zero'}); its motors are stopped. Centre it "
+                f"by hand and call zero(), then run again.")
+        self._last_steps = self._read_steps("P", link.request("P").split())
+
+    def _reconnect(self, lost: LinkLost) -> None:
+        self._link.close()
+        self._link = None
+        deadline = time.monotonic() + self.reconnect_timeout
+        while True:
+            time.sleep(0.2)  # let the board re-enumerate; also a clean close-open for its DTR reset
+            try:
+                self._link = self._connect()
+                self._moving = False  # the reset stopped the motors
+                return
+            except PortUnavailable as exc:
+                if time.monotonic() > deadline:
+                    raise GimbalError(f"{lost} — reconnecting failed: {exc}") from exc
+            except GimbalError as exc:
+                raise GimbalError(f"{lost} — reconnecting failed: {exc}") from exc
