@@ -6,6 +6,8 @@ optical-zoom backend maps level n to that focal length instead."""
 
 from __future__ import annotations
 
+import math
+
 import cv2
 import numpy as np
 
@@ -50,3 +52,12 @@ class DigitalZoom:
         x0, y0 = (width - crop_w) // 2, (height - crop_h) // 2
         crop = frame[y0:y0 + crop_h, x0:x0 + crop_w]
         return cv2.resize(crop, (width, height), interpolation=cv2.INTER_LINEAR)
+
+
+def framing_level(extent_w: float, extent_h: float, level: int, fill: float = 0.8) -> int:
+    """The zoom level that frames a subject whole: the highest level at which
+    its extent fills at most ``fill`` of the frame's width and height.
+    ``extent_w``/``extent_h`` are fractions of the current frame, seen at ``level``."""
+    keep = window_fraction(level)
+    needed = max(extent_w * keep, extent_h * keep) / fill
+    return clamp_level(int(math.floor(20.0 * (1.0 - needed) + 1e-9)))

@@ -1,0 +1,57 @@
+"""The rig: a camera, a gimbal and a zoom moved together on one clock.
+
+``move_to`` returns once the motors have stopped, and ``frame`` only ever
+returns a frame exposed after that moment, whatever the camera buffered
+while the head was swinging.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from rig.camera import Camera, check_frame
+from rig.clock import Clock
+from rig.gimbal import Gimbal
+
+
+class Zoom(Protocol):
+    level: int
+
+    def set_level(self, level: int) -> None: ...
+    def apply(self, frame: np.ndarray) -> np.ndarray: ...
+
+
+@dataclass(frozen=True)
+class Pose:
+    pan: float
+    tilt: float
+    zoom: int
+
+
+class Rig:
+    def __init__(self, camera: Camera, gimbal: Gimbal, zoom: Zoom, clock: Clock):
+        self.camera, self.gimbal, self.zoom, self.clock = camera, gimbal, zoom, clock
+        self._settled_at = clock.now()
+
+    def pose(self) -> Pose:
+        pan, tilt = self.gimbal.position()
+        return Pose(pan, tilt, self.zoom.level)
+
+    def move_to(self, pan: float, tilt: float, zoom_level: int) -> Pose:
+        self.zoom.set_level(zoom_level)
+        self.gimbal.move_to(pan, tilt)
+        self._settled_at = self.clock.now()
+        return self.pose()
+
+    def frame(self) -> np.ndarray:
+        raw = self.camera.grab(not_before=self._settled_at)
+        return check_frame(self.zoom.apply(raw), type(self.camera).__name__)
+
+    def close(self) -> None:
+        try:
+            self.camera.close()
+        finally:
+            self.gimbal.close()
