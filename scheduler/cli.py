@@ -14,6 +14,7 @@ from rig.problems import BadInput
 COMMAND_MODULES = [
     "scheduler.commands.night",
     "scheduler.commands.roster",
+    "scheduler.commands.calibrate",
 ]
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
