@@ -1,0 +1,682 @@
+"""The gimbal on GRBL 1.1 (Arduino Uno + CNC Shield V3), over USB serial.
+
+GRBL is a CNC firmware, so the driver makes one "mm" one degree: ``$100`` and
+``$101`` (steps per unit) are set from the rig's step sizes, X is pan and Y is
+tilt, and every move is ``G1 X<pan> Y<tilt> F<deg/min>`` in absolute work
+coordinates. What the protocol asks of a host, and how this driver does it:
+
+* opening the port resets the Uno (DTR): wait for ``Grbl 1.1x ['$' for help]``;
+  where no banner comes (no DTR), send a soft reset (0x18) and wait again;
+* lines are streamed by character counting, never more than GRBL's 128-byte RX
+  buffer holds (bytes beyond it are silently dropped); EEPROM writes
+  (``$N=value``, ``G10``) are sent one at a time, as GRBL's docs ask;
+* ``ok`` / ``error:N`` answer each line, ``ALARM:N`` can come at any time:
+  both become exceptions carrying GRBL's own meaning of the code;
+* a move is over when the real-time ``?`` report (polled at 5 Hz at most)
+  says ``Idle`` at the target;
+* on any failure the head is stopped: feed hold, then a soft reset once the
+  hold is complete, which keeps GRBL's position (a reset in motion would not);
+* every read has a timeout; a lost port (USB unplugged) is reopened and the
+  position re-synced from a status report before the move is sent again.
+
+The settings a user flashes by hand, wiring and homing: ``docs/grbl.md``.
+"""
+
+from __future__ import annotations
+
+import errno
+import logging
+import math
+import re
+import time
+from collections import deque
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+
+import serial
+import serial.tools.list_ports
+
+from rig.gimbal import Gimbal, GimbalError, GimbalLimits, StepSize
+from rig.problems import BadInput, Problem
+
+log = logging.getLogger(__name__)
+
+GRBL_BAUD = 115200
+RX_BUFFER_BYTES = 128  # GRBL 1.1 on an ATmega328P (RX_BUFFER_SIZE)
+MIN_STATUS_INTERVAL_S = 0.2  # GRBL's docs: status reports at no more than 5 Hz
+SOFT_RESET = b"\x18"
+FEED_HOLD = b"!"
+STATUS_QUERY = b"?"
+
+BANNER_RE = re.compile(r"Grbl (\d+\.\d+)(\w*) \['\$' for help\]")
+SETTING_RE = re.compile(r"^\$(\d+)=(-?[\d.]+)")
+
+# GRBL 1.1 error codes: (short name, GRBL's description), from gnea/grbl doc/csv/error_codes_en_US.csv.
+GRBL_ERRORS: dict[int, tuple[str, str]] = {
+    1: ("Expected command letter", "G-code words consist of a letter and a value. Letter was not found."),
+    2: ("Bad number format", "Missing the expected G-code word value or numeric value format is not valid."),
+    3: ("Invalid statement", "Grbl '$' system command was not recognized or supported."),
+    4: ("Value < 0", "Negative value received for an expected positive value."),
+    5: ("Setting disabled", "Homing cycle failure. Homing is not enabled via settings."),
+    6: ("Value < 3 usec", "Minimum step pulse time must be greater than 3usec."),
+    7: ("EEPROM read fail. Using defaults",
+        "An EEPROM read failed. Auto-restoring affected EEPROM to default values."),
+    8: ("Not idle", "Grbl '$' command cannot be used unless Grbl is IDLE. Ensures smooth operation during a job."),
+    9: ("G-code lock", "G-code commands are locked out during alarm or jog state."),
+    10: ("Homing not enabled", "Soft limits cannot be enabled without homing also enabled."),
+    11: ("Line overflow", "Max characters per line exceeded. Received command line was not executed."),
+    12: ("Step rate > 30kHz", "Grbl '$' setting value cause the step rate to exceed the maximum supported."),
+    13: ("Check Door", "Safety door detected as opened and door state initiated."),
+    14: ("Line length exceeded", "Build info or startup line exceeded EEPROM line length limit. Line not stored."),
+    15: ("Travel exceeded", "Jog target exceeds machine travel. Jog command has been ignored."),
+    16: ("Invalid jog command", "Jog command has no '=' or contains prohibited g-code."),
+    17: ("Setting disabled", "Laser mode requires PWM output."),
+    20: ("Unsupported command", "Unsupported or invalid g-code command found in block."),
+    21: ("Modal group violation", "More than one g-code command from same modal group found in block."),
+    22: ("Undefined feed rate", "Feed rate has not yet been set or is undefined."),
+    23: ("Invalid gcode ID:23", "G-code command in block requires an integer value."),
+    24: ("Invalid gcode ID:24", "More than one g-code command that requires axis words found in block."),
+    25: ("Invalid gcode ID:25", "Repeated g-code word found in block."),
+    26: ("Invalid gcode ID:26",
+         "No axis words found in block for g-code command or current modal state which requires them."),
+    27: ("Invalid gcode ID:27", "Line number value is invalid."),
+    28: ("Invalid gcode ID:28", "G-code command is missing a required value word."),
+    29: ("Invalid gcode ID:29", "G59.x work coordinate systems are not supported."),
+    30: ("Invalid gcode ID:30", "G53 only allowed with G0 and G1 motion modes."),
+    31: ("Invalid gcode ID:31", "Axis words found in block when no command or current modal state uses them."),
+    32: ("Invalid gcode ID:32", "G2 and G3 arcs require at least one in-plane axis word."),
+    33: ("Invalid gcode ID:33", "Motion command target is invalid."),
+    34: ("Invalid gcode ID:34", "Arc radius value is invalid."),
+    35: ("Invalid gcode ID:35", "G2 and G3 arcs require at least one in-plane offset word."),
+    36: ("Invalid gcode ID:36", "Unused value words found in block."),
+    37: ("Invalid gcode ID:37", "G43.1 dynamic tool length offset is not assigned to configured tool length axis."),
+    38: ("Invalid gcode ID:38", "Tool number greater than max supported value."),
+}
+
+# GRBL 1.1 alarm codes, from gnea/grbl doc/csv/alarm_codes_en_US.csv.
+GRBL_ALARMS: dict[int, tuple[str, str]] = {
+    1: ("Hard limit", "Hard limit has been triggered. Machine position is likely lost due to sudden halt. "
+                      "Re-homing is highly recommended."),
+    2: ("Soft limit", "Soft limit alarm. G-code motion target exceeds machine travel. Machine position "
+                      "retained. Alarm may be safely unlocked."),
+    3: ("Abort during cycle", "Reset while in motion. Machine position is likely lost due to sudden halt. "
+                              "Re-homing is highly recommended."),
+    4: ("Probe fail", "Probe fail. Probe is not in the expected initial state before starting probe cycle "
+                      "when G38.2 and G38.3 is not triggered and G38.4 and G38.5 is triggered."),
+    5: ("Probe fail", "Probe fail. Probe did not contact the workpiece within the programmed travel for "
+                      "G38.2 and G38.4."),
+    6: ("Homing fail", "Homing fail. The active homing cycle was reset."),
+    7: ("Homing fail", "Homing fail. Safety door was opened during homing cycle."),
+    8: ("Homing fail", "Homing fail. Pull off travel failed to clear limit switch. Try increasing pull-off "
+                       "setting or check wiring."),
+    9: ("Homing fail", "Homing fail. Could not find limit switch within search distances. Try increasing max "
+                       "travel, decreasing pull-off distance, or check wiring."),
+}
+
+HOMING_FAILURES = frozenset({6, 7, 8, 9})  # homing again would fail again: stay locked, tell the user
+POSITION_LOST = frozenset({1, 3})  # GRBL's words: "Re-homing is highly recommended"
+
+# What a gimbal user should do about an alarm, beyond GRBL's own words.
+ALARM_ADVICE: dict[int, str] = {
+    1: "a limit switch closed during a move: check that nothing blocks the head and the switch wiring",
+    2: "GRBL's own travel limits ($130/$131, machine coordinates) refused a target inside the site's soft "
+       "limits: make the two agree (docs/grbl.md)",
+    3: "the board was reset while moving; the position may be off by a few steps",
+    8: "raise $27 (homing pull-off) or check the limit switch wiring",
+    9: "check that the limit switches are wired and that $130/$131 cover the whole travel",
+}
+
+
+class GrblError(GimbalError):
+    """GRBL refused a line with ``error:N``."""
+
+    def __init__(self, code: int, line: str):
+        self.code, self.line = code, line
+        name, meaning = GRBL_ERRORS.get(code, ("unknown error", "not in GRBL 1.1's error table"))
+        self.name, self.meaning = name, meaning
+        super().__init__(f"GRBL answered error:{code} ({name}: {meaning}) to {line!r}")
+
+
+class GrblAlarm(GimbalError):
+    """GRBL reported ``ALARM:N``: it stopped and locked out motion."""
+
+    def __init__(self, code: int, context: str = ""):
+        self.code = code
+        name, meaning = GRBL_ALARMS.get(code, ("unknown alarm", "not in GRBL 1.1's alarm table"))
+        self.name, self.meaning = name, meaning
+        advice = ALARM_ADVICE.get(code)
+        super().__init__(f"GRBL ALARM:{code} ({name}: {meaning})" + (f" {context}" if context else "")
+                         + (f"; what to do: {advice}" if advice else ""))
+
+
+class LinkLost(GimbalError):
+    """The serial port failed (USB unplugged, board power lost)."""
+
+
+@dataclass(frozen=True)
+class GrblStatus:
+    """One real-time status report, e.g. ``<Idle|MPos:1.000,2.000,0.000|FS:0,0|WCO:0.000,0.000,0.000>``."""
+
+    state: str  # Idle, Run, Hold, Jog, Alarm, Door, Check, Home, Sleep
+    substate: int | None
+    mpos: tuple[float, ...] | None
+    wpos: tuple[float, ...] | None
+    wco: tuple[float, ...] | None
+    planner_free: int | None  # Bf: available planner blocks ($10 bit 1)
+    rx_free: int | None  # Bf: available RX buffer bytes
+    fields: dict[str, str] = field(default_factory=dict)
+
+    def work_position(self, wco: tuple[float, ...] | None) -> tuple[float, ...]:
+        """WPos = MPos - WCO (GRBL sends one of the two, and WCO only now and then)."""
+        if self.wpos is not None:
+            return self.wpos
+        offset = self.wco or wco or (0.0,) * len(self.mpos)
+        return tuple(m - o for m, o in zip(self.mpos, offset))
+
+
+def _axes(text: str) -> tuple[float, ...]:
+    return tuple(float(v) for v in text.split(","))
+
+
+def parse_status(line: str) -> GrblStatus:
+    """Parse a GRBL 1.1 status report; ValueError if ``line`` is not one."""
+    if not (line.startswith("<") and line.endswith(">")):
+        raise ValueError(f"not a GRBL 1.1 status report: {line!r}")
+    state_text, *parts = line[1:-1].split("|")
+    state, _, sub = state_text.partition(":")
+    fields = dict(part.partition(":")[::2] for part in parts)
+    if "MPos" not in fields and "WPos" not in fields:
+        raise ValueError(f"status report without MPos or WPos: {line!r}")
+    buffers = _axes(fields["Bf"]) if "Bf" in fields else (None, None)
+    return GrblStatus(
+        state=state, substate=int(sub) if sub else None,
+        mpos=_axes(fields["MPos"]) if "MPos" in fields else None,
+        wpos=_axes(fields["WPos"]) if "WPos" in fields else None,
+        wco=_axes(fields["WCO"]) if "WCO" in fields else None,
+        planner_free=None if buffers[0] is None else int(buffers[0]),
+        rx_free=None if buffers[1] is None else int(buffers[1]),
+        fields=fields)
+
+
+class _Link:
+    """One open serial port: writes, and lines read with a deadline. Serial
+    failures become LinkLost so the gimbal can tell a lost port from a GRBL fault."""
+
+    READ_SLICE_S = 0.05  # the port's own timeout: no read ever blocks longer
+
+    def __init__(self, port: str, baud: int, write_timeout: float):
+        self.port = port
+        self._serial = serial.Serial(port=None, baudrate=baud, timeout=self.READ_SLICE_S,
+                                     write_timeout=write_timeout, dsrdtr=False, rtscts=False)
+        self._serial.port = port
+        self._serial.open()  # opening asserts DTR, which resets an Uno
+        self._buffer = bytearray()
+        self.received: list[str] = []  # everything read so far, for error messages
+
+    def write(self, data: bytes) -> None:
+        try:
+            self._serial.write(data)
+            self._serial.flush()
+        except (serial.SerialException, OSError) as error:
+            raise LinkLost(f"writing to {self.port} failed: {error}") from error
+
+    def read_line(self, deadline: float) -> str | None:
+        """The next whole line (without CR/LF), or None once ``deadline`` passes."""
+        while True:
+            newline = self._buffer.find(b"\n")
+            if newline >= 0:
+                raw = bytes(self._buffer[:newline])
+                del self._buffer[:newline + 1]
+                line = raw.decode("latin-1").strip("\r\x00 ")
+                self.received.append(line)
+                return line
+            if time.monotonic() >= deadline:
+                return None
+            try:
+                self._buffer += self._serial.read(max(1, self._serial.in_waiting))
+            except (serial.SerialException, OSError) as error:
+                raise LinkLost(f"reading from {self.port} failed: {error}") from error
+
+    def unread_text(self) -> str:
+        return self._buffer.decode("latin-1")
+
+    def close(self) -> None:
+        try:
+            self._serial.close()
+        except (serial.SerialException, OSError):
+            pass  # the port is already gone; nothing left to release
+
+
+def available_ports() -> list[str]:
+    return sorted(p.device for p in serial.tools.list_ports.comports())
+
+
+def _port_problem(port: str, message: str) -> BadInput:
+    return BadInput([Problem("gimbal", message, key="port", value=port)])
+
+
+class GrblGimbal(Gimbal):
+    """A pan-tilt head driven by GRBL 1.1: X is pan, Y is tilt, one "mm" one degree.
+
+    Connects in the constructor. ``homing=True`` runs GRBL's ``$H`` whenever GRBL
+    is locked in alarm (always after power-up when ``$22=1``) and then declares
+    the head to be at ``homed_position`` (pan, tilt in degrees). Without homing
+    an alarm is unlocked with ``$X``. ``settings`` are extra GRBL settings the
+    driver makes sure of at connect (written only where they differ), e.g.
+    ``{110: 1800, 111: 1200, 120: 60, 121: 40}``; ``$100``/``$101`` always follow
+    ``steps``.
+    """
+
+    def __init__(self, port: str, *, baud: int = GRBL_BAUD, limits: GimbalLimits = GimbalLimits(),
+                 steps: StepSize = StepSize(), feed_rate: float = 1200.0,
+                 settings: Mapping[int, float] | None = None, homing: bool = False,
+                 homed_position: tuple[float, float] | None = None,
+                 banner_timeout: float = 3.0, command_timeout: float = 5.0, move_timeout: float = 60.0,
+                 homing_timeout: float = 120.0, reconnect_timeout: float = 20.0,
+                 status_interval: float = MIN_STATUS_INTERVAL_S):
+        super().__init__(limits, steps)
+        _check_parameters(port, baud, feed_rate, status_interval, homed_position)
+        self.port, self.baud, self.feed_rate = port, baud, float(feed_rate)
+        self.extra_settings = dict(settings or {})
+        self.homing, self.homed_position = homing, homed_position
+        self.banner_timeout, self.command_timeout = banner_timeout, command_timeout
+        self.move_timeout, self.homing_timeout = move_timeout, homing_timeout
+        self.reconnect_timeout, self.status_interval = reconnect_timeout, status_interval
+        self.version: str | None = None
+        self.grbl_settings: dict[int, float] = {}
+        self.messages: deque[str] = deque(maxlen=50)  # GRBL's [MSG:...] feedback, newest last
+        self._link: _Link | None = None
+        self._responses: deque[str] = deque()
+        self._feedback: list[str] = []  # non-report lines that came with the current command's answer
+        self._synced = False  # False while (re)connecting: reports must not overwrite the last known pose
+        self._wco: tuple[float, ...] | None = None
+        self._status: GrblStatus | None = None
+        self._status_is_current = False  # no command sent since the last Idle report
+        self._last_query = -math.inf
+        self._target: tuple[float, float] | None = None
+        self._last_known: tuple[float, float] | None = None
+        self._idle_not_at_target = 0
+        self._connect(first=True)
+
+    # -- the Gimbal interface ----------------------------------------------------------
+
+    def move_to(self, pan: float, tilt: float) -> tuple[float, float]:
+        self.limits.check(pan, tilt)  # refuse before anything reaches the port
+        return self._with_reconnect(lambda: super(GrblGimbal, self).move_to(pan, tilt))
+
+    def _move_to(self, pan: float, tilt: float) -> None:
+        self._target = (pan, tilt)
+        self.stream([f"G1 X{pan:.3f} Y{tilt:.3f} F{self.feed_rate:.1f}"], timeout=self.move_timeout)
+
+    def wait_until_idle(self, timeout: float | None = None) -> None:
+        deadline = time.monotonic() + (self.move_timeout if timeout is None else timeout)
+        while True:
+            status = self._query_status(deadline)
+            if status.state == "Alarm":
+                self._make_safe()
+                raise GimbalError(f"GRBL is in alarm while moving to {self._target}; it has been reset")
+            if status.state == "Idle" and self._at_target(status):
+                self._target = None
+                return
+            self._count_idle_elsewhere(status)
+            if time.monotonic() >= deadline:
+                self._make_safe()
+                raise GimbalError(
+                    f"the gimbal did not reach {self._target} within {self.move_timeout:.0f} s (GRBL last said "
+                    f"{status.state} at {self._work_position(status)}); it has been stopped with a feed hold "
+                    f"and a soft reset. Check that the motors are powered and free to turn.")
+
+    def _count_idle_elsewhere(self, status: GrblStatus) -> None:
+        # Right after "ok" GRBL may still say Idle before its cycle starts; three such
+        # reports in a row mean the move was lost (e.g. a reset from the front panel).
+        self._idle_not_at_target = self._idle_not_at_target + 1 if status.state == "Idle" else 0
+        if self._idle_not_at_target >= 3:
+            self._idle_not_at_target = 0
+            raise GimbalError(f"GRBL is idle at {self._work_position(status)} but was sent to {self._target}: "
+                              "the move was dropped (was the board reset?)")
+
+    def position(self) -> tuple[float, float]:
+        return self._with_reconnect(self._current_position)
+
+    def describe(self) -> dict[str, object]:
+        status = self._with_reconnect(lambda: self._query_status(time.monotonic() + self.command_timeout))
+        pan, tilt = self._work_position(status)
+        return {"backend": type(self).__name__, "port": self.port, "firmware": f"Grbl {self.version}",
+                "state": status.state, "pan": pan, "tilt": tilt, "homing": self.homing,
+                "settings": {f"${k}": v for k, v in sorted(self.grbl_settings.items()) if k >= 100}}
+
+    def close(self) -> None:
+        if self._link is not None:
+            self._link.close()
+            self._link = None
+
+    # -- public GRBL operations ----------------------------------------------------------
+
+    def stream(self, lines: Iterable[str], timeout: float | None = None) -> None:
+        """Send G-code lines by character counting: the bytes not yet answered never
+        exceed GRBL's RX buffer. On ``error:N`` the head is stopped and GrblError raised."""
+        self._send(lines, window=RX_BUFFER_BYTES - 1, timeout=timeout)
+
+    def status(self) -> GrblStatus:
+        return self._query_status(time.monotonic() + self.command_timeout)
+
+    def declare_position(self, pan: float, tilt: float) -> None:
+        """Make GRBL report the head's current pose as (pan, tilt): sets the G54
+        offset (``G10 L20 P1``), which GRBL keeps in EEPROM."""
+        self._send_one(f"G10 L20 P1 X{pan:.3f} Y{tilt:.3f}")
+        self._last_known = (pan, tilt)
+
+    def run_homing_cycle(self) -> None:
+        """GRBL's ``$H``; afterwards the pose is ``homed_position`` if configured."""
+        self._synced = False
+        try:
+            self._send_one("$H", timeout=self.homing_timeout)
+        except GrblError as error:
+            if error.code == 5:
+                raise _port_problem(self.port, "homing = true, but GRBL's homing is disabled ($22=0): wire the "
+                                    "limit switches and flash $22=1, or set homing = false") from error
+            raise
+        if self.homed_position is not None:
+            self.declare_position(*self.homed_position)
+        self._resync_position(trust_grbl=True)
+
+    # -- connecting ------------------------------------------------------------------------
+
+    def _connect(self, first: bool) -> None:
+        self._synced = False
+        self._link = self._open_link(first)
+        self._responses.clear()
+        self._wco, self._status = None, None
+        try:
+            self.version = self._await_version(first)
+            self.grbl_settings = self._read_settings()
+            self._ensure_settings()
+            self._set_up_after_reset()
+        except BaseException:
+            self.close()
+            raise
+
+    def _set_up_after_reset(self, rehome: bool = True) -> None:
+        homed = self._leave_alarm(self._query_status(time.monotonic() + self.command_timeout), rehome)
+        self.stream(["G21 G90 G54 G94"])  # mm (= degrees), absolute, work coordinates, units per minute
+        if not homed:
+            self._resync_position(trust_grbl=False)
+
+    def _open_link(self, first: bool) -> _Link:
+        try:
+            return _Link(self.port, self.baud, write_timeout=self.command_timeout)
+        except serial.SerialException as error:
+            if not first:
+                raise LinkLost(f"cannot reopen {self.port}: {error}") from error
+            raise self._open_problem(error) from error
+
+    def _open_problem(self, error: serial.SerialException) -> BadInput:
+        code = getattr(error, "errno", None)
+        ports = ", ".join(available_ports()) or "none found"
+        if code == errno.ENOENT:
+            return _port_problem(self.port, f"no such serial port; ports on this computer: {ports}. "
+                                            "Plug the gimbal in, or set port to the one that appears when you do")
+        if code == errno.EACCES:
+            return _port_problem(self.port, "permission denied: add your user to the 'dialout' group "
+                                            "(sudo usermod -aG dialout $USER, then log in again)")
+        return _port_problem(self.port, f"cannot open the port ({error}); ports on this computer: {ports}")
+
+    def _await_version(self, first: bool) -> str:
+        """Wait for the banner; if opening did not reset the board, reset it ourselves."""
+        version = self._await_banner(self.banner_timeout)
+        if version is None:
+            self._link.write(SOFT_RESET)
+            version = self._await_banner(self.banner_timeout)
+        if version is None:
+            raise self._no_banner_error(first)
+        if not version.startswith("1.1"):
+            raise _port_problem(self.port, f"found Grbl {version}; this driver speaks GRBL 1.1's protocol: "
+                                           "flash GRBL 1.1h (docs/grbl.md)")
+        return version
+
+    def _await_banner(self, timeout: float) -> str | None:
+        deadline = time.monotonic() + timeout
+        while (line := self._link.read_line(deadline)) is not None:
+            if match := BANNER_RE.search(line):
+                return match.group(1) + match.group(2)
+        return None
+
+    def _no_banner_error(self, first: bool) -> GimbalError | BadInput:
+        heard = " | ".join(self._link.received + [self._link.unread_text()]).strip(" |")
+        self.close()
+        wait = f"{2 * self.banner_timeout:.1f} s"
+        if heard:
+            return _port_problem(self.port, f"answered {heard[:120]!r} instead of GRBL's banner "
+                                 f"\"Grbl 1.1h ['$' for help]\": this is not GRBL 1.1 at {self.baud} baud. Check the "
+                                 "port, that the baud rate is 115200, and that the board runs GRBL 1.1 (the "
+                                 "project's own sketch has its own backend)")
+        message = (f"no GRBL banner within {wait}, even after a soft reset: check that the board is powered "
+                   "and runs GRBL 1.1, and that this is its port")
+        if first:
+            return _port_problem(self.port, message + f" (ports on this computer: {', '.join(available_ports())})")
+        return GimbalError(f"{self.port}: {message}")
+
+    def _read_settings(self) -> dict[int, float]:
+        found: dict[int, float] = {}
+        for line in self._send_one("$$"):  # "$0=10", "$1=25", ... then "ok"
+            if match := SETTING_RE.match(line):
+                found[int(match.group(1))] = float(match.group(2))
+        return found
+
+    def _wanted_settings(self) -> dict[int, float]:
+        return {**self.extra_settings, 100: 1.0 / self.steps.pan, 101: 1.0 / self.steps.tilt}
+
+    def _ensure_settings(self) -> None:
+        wanted = self._wanted_settings()
+        # $20 (soft limits) is refused (error:10) until $22 (homing) is on, so it goes last.
+        for key in sorted(wanted, key=lambda k: (k == 20, k)):
+            if math.isclose(self.grbl_settings.get(key, math.nan), wanted[key], rel_tol=1e-3, abs_tol=1e-3):
+                continue
+            text = f"{wanted[key]:.0f}" if float(wanted[key]).is_integer() else f"{wanted[key]:.3f}"
+            try:
+                self._send_one(f"${key}={text}")  # an EEPROM write: one at a time, as GRBL asks
+            except GrblError as error:
+                raise BadInput([Problem("gimbal", f"GRBL refused it: {error.name}: {error.meaning}",
+                                        key=f"settings.${key}", value=wanted[key])]) from error
+            self.grbl_settings[key] = float(text)
+            log.info("GRBL setting $%d set to %s", key, text)
+
+    def _leave_alarm(self, status: GrblStatus, rehome: bool) -> bool:
+        """Home (if configured and the position may be lost) or unlock a GRBL locked
+        in alarm; True if it homed."""
+        if status.state != "Alarm":
+            return False
+        if self.homing and rehome:
+            self.run_homing_cycle()
+            return True
+        log.warning("GRBL on %s was locked in alarm; unlocking with $X", self.port)
+        self._send_one("$X")
+        return False
+
+    def _resync_position(self, trust_grbl: bool) -> None:
+        """Take the pose from a status report. After a reset GRBL may have lost it
+        (a board that lost power counts from zero, a soft reset in motion may drop
+        steps): unless it has just homed, put the last known pose back."""
+        reported = self._work_position(self._query_status(time.monotonic() + self.command_timeout))
+        if not (trust_grbl or self._last_known is None or self._at(reported, self._last_known)):
+            log.warning("GRBL on %s reports %s after a reset; restoring the last known pose %s",
+                        self.port, reported, self._last_known)
+            self.declare_position(*self._last_known)
+            reported = self._work_position(self._query_status(time.monotonic() + self.command_timeout))
+        self._last_known = reported
+        self._synced = True
+
+    def _with_reconnect(self, operation):
+        """Run ``operation``; if the port is lost, reconnect once and run it again."""
+        try:
+            return operation()
+        except LinkLost as error:
+            log.warning("lost the gimbal on %s (%s); reconnecting", self.port, error)
+            self._reconnect(error)
+            return operation()
+
+    def _reconnect(self, cause: LinkLost) -> None:
+        self.close()
+        deadline = time.monotonic() + self.reconnect_timeout
+        while True:
+            try:
+                self._connect(first=False)
+                return
+            except LinkLost:
+                self.close()
+                if time.monotonic() >= deadline:
+                    raise GimbalError(
+                        f"lost the gimbal on {self.port} ({cause}) and it did not come back within "
+                        f"{self.reconnect_timeout:.0f} s: check the USB cable and the board's power") from cause
+                time.sleep(0.1)
+
+    # -- talking ---------------------------------------------------------------------------
+
+    def _send(self, lines: Iterable[str], window: int, timeout: float | None) -> list[str]:
+        """Send lines keeping at most ``window`` unanswered bytes in GRBL's buffer;
+        return the feedback lines that came with the answers."""
+        self._status_is_current = False
+        self._feedback = []
+        timeout = self.command_timeout if timeout is None else timeout
+        in_flight: deque[tuple[str, int]] = deque()
+        for line in lines:
+            data = (line.strip() + "\n").encode("ascii")
+            while in_flight and sum(n for _, n in in_flight) + len(data) > window:
+                self._answer(in_flight.popleft()[0], timeout)
+            self._link.write(data)
+            in_flight.append((line, len(data)))
+        while in_flight:
+            self._answer(in_flight.popleft()[0], timeout)
+        return self._feedback
+
+    def _send_one(self, line: str, timeout: float | None = None) -> list[str]:
+        return self._send([line], window=0, timeout=timeout)
+
+    def _answer(self, line: str, timeout: float) -> None:
+        deadline = time.monotonic() + timeout
+        while not self._responses:
+            self._pump(deadline, f"the answer to {line!r}")
+        answer = self._responses.popleft()
+        if answer.startswith("error:"):
+            self._make_safe()
+            raise GrblError(int(answer[6:]), line)
+
+    def _pump(self, deadline: float, waiting_for: str) -> None:
+        """Read one line and file it: answers queue up, reports update the status,
+        an alarm or an unexpected reset raises."""
+        line = self._link.read_line(deadline)
+        if line is None:
+            raise GimbalError(f"GRBL on {self.port} sent nothing for {waiting_for} in time; the board may "
+                              "have hung: power-cycle it")
+        if line == "ok" or line.startswith("error:"):
+            self._responses.append(line)
+        elif line.startswith("<"):
+            self._file_status(parse_status(line))
+        elif line.startswith("ALARM:"):
+            self._on_alarm(int(line[6:]))
+        elif BANNER_RE.search(line):
+            raise LinkLost(f"GRBL on {self.port} reset itself unexpectedly")
+        elif line:
+            self._feedback.append(line)
+            if line.startswith("[MSG:"):
+                self.messages.append(line)
+
+    def _on_alarm(self, code: int) -> None:
+        """After ALARM:N GRBL either waits for a reset (limits) or has reset itself
+        and sits locked: reset it, then unlock or home as configured so the next
+        move can run, and raise. A failed homing cycle is left locked."""
+        context = f"while moving to {self._target}" if self._target else ""
+        self._synced = False
+        try:
+            self._soft_reset()
+            if code not in HOMING_FAILURES:
+                self._set_up_after_reset(rehome=code in POSITION_LOST)
+        except GimbalError as error:
+            log.error("GRBL on %s stays in alarm: %s", self.port, error)
+        raise GrblAlarm(code, context)
+
+    def _file_status(self, status: GrblStatus) -> None:
+        self._status = status
+        if status.wco is not None:
+            self._wco = status.wco
+        if self._synced:
+            self._last_known = self._work_position(status)
+
+    def _query_status(self, deadline: float) -> GrblStatus:
+        # Rate-limit to GRBL's recommended 5 Hz (or the configured interval).
+        time.sleep(max(0.0, self._last_query + self.status_interval - time.monotonic()))
+        self._last_query = time.monotonic()
+        self._status = None
+        self._link.write(STATUS_QUERY)
+        while self._status is None:
+            self._pump(deadline, "a status report")
+        self._status_is_current = self._status.state == "Idle"
+        return self._status
+
+    def _current_position(self) -> tuple[float, float]:
+        status = self._status if self._status_is_current and self._status else self.status()
+        return self._work_position(status)
+
+    def _work_position(self, status: GrblStatus) -> tuple[float, float]:
+        pan, tilt, *_ = status.work_position(self._wco)
+        return pan, tilt
+
+    def _at(self, a: tuple[float, float], b: tuple[float, float]) -> bool:
+        # GRBL rounds targets to whole steps and reports three decimals.
+        return (abs(a[0] - b[0]) <= 0.5 * self.steps.pan + 2e-3
+                and abs(a[1] - b[1]) <= 0.5 * self.steps.tilt + 2e-3)
+
+    def _at_target(self, status: GrblStatus) -> bool:
+        return self._target is None or self._at(self._work_position(status), self._target)
+
+    # -- stopping safely -----------------------------------------------------------------
+
+    def _make_safe(self) -> None:
+        """Stop the head without losing position: feed hold, wait for the hold to
+        complete, then soft reset (which clears the queue and any pending lines)."""
+        try:
+            self._link.write(FEED_HOLD)
+            self._await_hold_complete(time.monotonic() + self.command_timeout)
+            self._soft_reset()
+        except GimbalError as error:  # includes a lost link: nothing more can be done from here
+            log.error("could not stop GRBL on %s cleanly: %s", self.port, error)
+
+    def _await_hold_complete(self, deadline: float) -> None:
+        while True:
+            status = self._query_status(deadline)
+            stopped = status.state in ("Idle", "Alarm") or (status.state == "Hold" and status.substate == 0)
+            if stopped or time.monotonic() >= deadline:
+                return
+
+    def _soft_reset(self) -> None:
+        """Ctrl-X, then wait for the banner and let the lines after it pass: GRBL may
+        have reset itself as well (after some alarms), so a second banner can follow."""
+        self._link.write(SOFT_RESET)
+        if self._await_banner(self.command_timeout) is None:
+            raise GimbalError(f"GRBL on {self.port} did not come back after a soft reset")
+        deadline = time.monotonic() + self.command_timeout
+        while time.monotonic() < deadline and (line := self._link.read_line(time.monotonic() + 0.05)) is not None:
+            if line.startswith("[MSG:"):
+                self.messages.append(line)
+        self._responses.clear()
+        self._target = None
+
+
+def _check_parameters(port: str, baud: int, feed_rate: float, status_interval: float,
+                      homed_position: tuple[float, float] | None) -> None:
+    problems = []
+    if not port:
+        problems.append(Problem("gimbal", "a serial port is required, e.g. /dev/ttyACM0", key="port", value=port))
+    if baud <= 0:
+        problems.append(Problem("gimbal", "GRBL 1.1 talks at 115200 baud", key="baud", value=baud))
+    if not feed_rate > 0:
+        problems.append(Problem("gimbal", "the feed rate is in degrees per minute and must be > 0",
+                                key="feed_rate", value=feed_rate))
+    if not status_interval > 0:
+        problems.append(Problem("gimbal", "the status poll interval must be > 0 s (GRBL recommends >= 0.2 s)",
+                                key="status_interval", value=status_interval))
+    if homed_position is not None and len(homed_position) != 2:
+        problems.append(Problem("gimbal", "homed_position is [pan, tilt] in degrees",
+                                key="homed_position", value=homed_position))
+    if problems:
+        raise BadInput(problems)
