@@ -29,6 +29,8 @@ SUPPORTED_MAJOR = 1
 MAX_REPLY_BYTES = 256
 READ_SLICE_S = 0.05  # serial read timeout; longer waits loop until their own deadline
 MAX_JUNK_LINES = 3  # lines other than the banner before a device is judged not to be the sketch
+SPEED_RANGE = (1, 4000)  # steps/s, as firmware/gimbal/gimbal.ino accepts
+ACCEL_RANGE = (1, 100000)  # steps/s²
 FLASH_HINT = "flash firmware/gimbal/gimbal.ino onto the Uno (make -C firmware flash PORT={port})"
 
 # What the sketch's error codes mean for whoever reads the message.
@@ -65,6 +67,13 @@ class MotionProfile:
     tilt_speed: int = 800
     pan_accel: int = 1600
     tilt_accel: int = 1600
+
+    def __post_init__(self) -> None:
+        for name, (low, high) in (("pan_speed", SPEED_RANGE), ("tilt_speed", SPEED_RANGE),
+                                  ("pan_accel", ACCEL_RANGE), ("tilt_accel", ACCEL_RANGE)):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and low <= value <= high):
+                raise ValueError(f"{name} = {value!r}: the sketch accepts whole numbers from {low} to {high}")
 
     def move_seconds(self, pan_steps: int, tilt_steps: int) -> float:
         """Duration of a move from rest to rest: the slower axis of two trapezoids."""
@@ -191,7 +200,7 @@ def _open_port(port: str, baud: int) -> serial.Serial:
 
 
 def _not_a_sketch_message(port: str, received: list[str]) -> str:
-    sample = " | ".join(received[:3])[:120]
+    sample = " | ".join(dict.fromkeys(received))[:120]  # each distinct line once
     grbl = " It runs GRBL: set gimbal.backend = \"grbl\"." if "grbl" in sample.lower() else ""
     return (f"{port}: this is not a selfcam gimbal sketch: it said {sample!r} instead of the banner "
             f"'{BANNER_PREFIX}{SUPPORTED_MAJOR}.x'.{grbl} Check that the port is the gimbal's "
@@ -217,7 +226,7 @@ class SketchGimbal(Gimbal):
         self._moving = False
         self._last_steps = (0, 0)
         self._target_steps = (0, 0)
-        self._link = self._connect()
+        self._link: SketchLink | None = self._connect()
 
     # -- Gimbal interface ------------------------------------------------------
 
@@ -233,11 +242,11 @@ class SketchGimbal(Gimbal):
         deadline = time.monotonic() + timeout
         while self._status() == "busy":
             if time.monotonic() > deadline:
-                self._stop_and_settle()
+                self._halt(self._connected_link())
                 raise GimbalError(
                     f"{self.port}: the gimbal did not finish its move within {timeout:.1f} s; it was "
-                    f"told to stop at pan {self._last_steps[0]}, tilt {self._last_steps[1]} steps. "
-                    f"Check the firmware's speed settings and the motor power supply.")
+                    f"told to stop and came to rest at pan {self._last_steps[0]}, tilt "
+                    f"{self._last_steps[1]} steps. Check the motion settings and the motor power supply.")
             time.sleep(self.poll_interval)
         self._moving = False
 
@@ -246,10 +255,11 @@ class SketchGimbal(Gimbal):
         return pan_steps * self.steps.pan, tilt_steps * self.steps.tilt
 
     def describe(self) -> dict[str, object]:
+        state = self._status()
+        link = self._connected_link()
         info = super().describe()
-        info.update(port=self.port, firmware=self._link.banner.split()[1],
-                    position_source="restored" if self._link.position_restored else "power-on",
-                    state=self._status())
+        info.update(port=self.port, firmware=link.version, state=state,
+                    position_source="restored" if link.position_restored else "power-on")
         return info
 
     def close(self) -> None:
@@ -258,7 +268,7 @@ class SketchGimbal(Gimbal):
             return
         try:
             if self._moving:
-                self._stop_and_settle()
+                self._halt(self._link)
         finally:
             self._link.close()
             self._link = None
@@ -267,14 +277,14 @@ class SketchGimbal(Gimbal):
 
     def stop(self) -> None:
         """Decelerate both motors to rest now (they keep their position)."""
-        self._stop_and_settle()
+        self._halt(self._connected_link())
 
     def zero(self) -> None:
         """Declare the current physical position to be pan 0°, tilt 0° (the sketch saves it)."""
         self._request("Z")
         self._last_steps = self._target_steps = (0, 0)
 
-    # -- helpers ---------------------------------------------------------------
+    # -- steps and limits ------------------------------------------------------
 
     def _to_steps(self, pan: float, tilt: float) -> tuple[int, int]:
         """Nearest whole steps, kept inside the limits (rounding may cross them by half a step)."""
@@ -292,11 +302,17 @@ class SketchGimbal(Gimbal):
         return self.profile.move_seconds(self._target_steps[0] - self._last_steps[0],
                                          self._target_steps[1] - self._last_steps[1])
 
+    # -- replies ---------------------------------------------------------------
+
     def _status(self) -> str:
-        fields = self._request("S").split()
+        return self._read_status(self._request("S"))
+
+    def _read_status(self, reply: str) -> str:
+        """``busy|done <pan> <tilt>``: remember the position, return the state."""
+        fields = reply.split()
         if len(fields) != 3 or fields[0] not in ("busy", "done"):
-            raise GimbalError(f"{self.port}: malformed status reply {' '.join(fields)!r}")
-        self._last_steps = self._read_steps("S", fields[1:])
+            raise GimbalError(f"{self.port}: malformed status reply {reply!r}")
+        self._read_steps("S", fields[1:])
         return fields[0]
 
     def _read_steps(self, command: str, fields: list[str]) -> tuple[int, int]:
@@ -307,24 +323,29 @@ class SketchGimbal(Gimbal):
         self._last_steps = (pan_steps, tilt_steps)
         return self._last_steps
 
-    def _stop_and_settle(self) -> None:
-        """Tell the sketch to stop and wait (bounded) until the motors are at rest."""
-        self._request("X")
-        p = self.profile
-        deadline = time.monotonic() + 2.0 + max(p.pan_speed / p.pan_accel, p.tilt_speed / p.tilt_accel)
-        while self._status() == "busy" and time.monotonic() < deadline:
-            time.sleep(self.poll_interval)
-        self._moving = False
+    # -- the link --------------------------------------------------------------
+
+    def _connected_link(self) -> SketchLink:
+        if self._link is None:
+            raise GimbalError(f"{self.port}: the gimbal is not connected (closed, or reconnecting "
+                              f"failed); open a new SketchGimbal")
+        return self._link
 
     def _request(self, line: str) -> str:
-        if self._link is None:
-            raise GimbalError(f"{self.port}: the gimbal is not connected (closed, or reconnecting failed); "
-                              f"open a new SketchGimbal")
         try:
-            return self._link.request(line)
+            return self._connected_link().request(line)
         except LinkLost as lost:
             self._reconnect(lost)
-            return self._link.request(line)  # every command is absolute, so a retry is safe
+            return self._connected_link().request(line)  # every command is absolute: a retry is safe
+
+    def _halt(self, link: SketchLink) -> None:
+        """Tell the sketch to stop and wait (bounded) until the motors are at rest."""
+        link.request("X")
+        p = self.profile
+        deadline = time.monotonic() + 2.0 + max(p.pan_speed / p.pan_accel, p.tilt_speed / p.tilt_accel)
+        while self._read_status(link.request("S")) == "busy" and time.monotonic() < deadline:
+            time.sleep(self.poll_interval)
+        self._moving = False
 
     def _connect(self) -> SketchLink:
         link = SketchLink(self.port, self.baud, banner_timeout=self.banner_timeout,
@@ -337,23 +358,25 @@ class SketchGimbal(Gimbal):
         return link
 
     def _configure(self, link: SketchLink) -> None:
+        """Bring a fresh connection to a known state: at rest, with the site's limits and motion."""
+        if not link.position_restored and (self._moving or self._last_steps != (0, 0)):
+            raise GimbalError(
+                f"{self.port}: the gimbal came back without its position (it was reset while "
+                f"{'moving' if self._moving else 'away from zero'}); its motors are stopped. Centre it "
+                f"by hand and call zero(), then run again.")
+        if self._read_status(link.request("S")) == "busy":  # a board that did not reset on open
+            self._halt(link)
         (pan_lo, pan_hi), (tilt_lo, tilt_hi) = self._limit_steps()
         p = self.profile
         for line in (f"L {pan_lo} {pan_hi} {tilt_lo} {tilt_hi}", f"V {p.pan_speed} {p.tilt_speed}",
                      f"A {p.pan_accel} {p.tilt_accel}"):
             try:
                 link.request(line)
-            except SketchError as exc:
+            except (SketchError, LimitError) as exc:
                 raise GimbalError(f"{exc} — check the gimbal limits and motion settings of the site") from exc
-        if not link.position_restored and (self._moving or self._last_steps != (0, 0)):
-            raise GimbalError(
-                f"{self.port}: the gimbal came back without its position (it was reset while "
-                f"{'moving' if self._moving else 'away from zero'}); its motors are stopped. Centre it "
-                f"by hand and call zero(), then run again.")
-        self._last_steps = self._read_steps("P", link.request("P").split())
 
     def _reconnect(self, lost: LinkLost) -> None:
-        self._link.close()
+        self._connected_link().close()
         self._link = None
         deadline = time.monotonic() + self.reconnect_timeout
         while True:
