@@ -209,6 +209,22 @@ def test_zero_declares_the_current_position_the_origin_and_keeps_it(board, gimba
         assert again.position() == (0.0, 0.0)
 
 
+def test_the_saved_position_survives_the_eeprom_ring_wrapping_around(board):
+    link = SketchLink(board.port)
+    for _ in range(70):  # each Z appends a record: more than the ring's 64 slots
+        link.request("Z")
+    link.request("M 3 -2")
+    while link.request("S").startswith("busy"):
+        time.sleep(0.02)
+    link.close()
+    again = SketchLink(board.port)
+    try:
+        assert again.position_restored
+        assert again.request("P") == "3 -2"
+    finally:
+        again.close()
+
+
 def test_site_limits_beyond_what_the_firmware_accepts_are_refused_on_connect(board):
     huge = GimbalLimits(pan_min=-20000.0, pan_max=20000.0)  # > 100000 steps of 0.107°
     with pytest.raises(GimbalError, match="check the gimbal limits and motion settings of the site"):

@@ -40,21 +40,25 @@ const long DEFAULT_ACCEL = 1600;
 const uint8_t MAX_LINE = 48;
 
 // The position is kept in EEPROM so that the DTR reset that comes with every
-// opening of the port does not lose it.  A "moving" mark is written before a
-// move starts and replaced by the final position once both axes stopped, so
-// a reset in mid-move is recognised: the position is then counted from where
-// the motors stand at power-on.
+// opening of the port does not lose it.  Each finished move appends a record
+// (sequence number, position, state "still") to a ring of 64 slots; before a
+// move starts, the state byte of the newest record is changed to "moving".  A
+// reset in mid-move is so recognised, and the position is then counted from
+// where the motors stand at power-on.  The ring spreads the wear: a move costs
+// about one record, so each cell sees one write per ~32 moves, and the
+// 100,000-write endurance of the ATmega328P's EEPROM lasts ~3 million moves.
 struct SavedPosition {
-  uint16_t magic;
+  uint32_t seq;
   int32_t pan;
   int32_t tilt;
-  uint8_t check;
+  uint8_t check;  // over seq, pan and tilt
+  uint8_t state;
 };
-uint8_t *const SAVED_POSITION_ADDR = (uint8_t *)0;
-uint8_t *const MOTION_FLAG_ADDR = (uint8_t *)16;
-const uint16_t SAVED_MAGIC = 0x5C01;
-const uint8_t FLAG_STILL = 0x5A;
-const uint8_t FLAG_MOVING = 0xA5;
+const uint8_t SLOT_SIZE = 16;
+const uint8_t SLOT_COUNT = 64;  // 64 x 16 bytes: the whole 1 KiB EEPROM
+const uint32_t EMPTY_SEQ = 0xFFFFFFFF;  // erased EEPROM
+const uint8_t STATE_STILL = 0x5A;
+const uint8_t STATE_MOVING = 0xA5;
 
 struct Axis {
   uint8_t stepPin;
@@ -77,6 +81,7 @@ Axis pan;
 Axis tilt;
 bool moving = false;          // a move is in progress (until its position is saved)
 bool positionRestored = false;
+uint32_t newestSeq = EMPTY_SEQ;  // the newest position record, EMPTY_SEQ if none
 
 char line[MAX_LINE + 1];
 uint8_t lineLength = 0;
@@ -169,6 +174,8 @@ bool axisAtRest(const Axis &a) { return a.interval == 0 && a.target == a.positio
 
 // ---- position memory -------------------------------------------------------
 
+uint8_t *slotAddress(uint32_t seq) { return (uint8_t *)(uint16_t)((seq % SLOT_COUNT) * SLOT_SIZE); }
+
 uint8_t positionCheck(const SavedPosition &p) {
   const uint8_t *bytes = (const uint8_t *)&p;
   uint8_t sum = 0xA7;
@@ -177,19 +184,30 @@ uint8_t positionCheck(const SavedPosition &p) {
 }
 
 void savePosition() {
-  SavedPosition p = {SAVED_MAGIC, pan.position, tilt.position, 0};
+  uint32_t seq = newestSeq == EMPTY_SEQ ? 0 : newestSeq + 1;
+  SavedPosition p = {seq, pan.position, tilt.position, 0, STATE_STILL};
   p.check = positionCheck(p);
-  eeprom_update_block(&p, SAVED_POSITION_ADDR, sizeof p);
-  eeprom_update_byte(MOTION_FLAG_ADDR, FLAG_STILL);
+  eeprom_update_block(&p, slotAddress(seq), sizeof p);
+  newestSeq = seq;
+}
+
+void markMoving() {
+  if (newestSeq != EMPTY_SEQ)
+    eeprom_update_byte(slotAddress(newestSeq) + offsetof(SavedPosition, state), STATE_MOVING);
 }
 
 void restorePosition() {
-  SavedPosition p;
-  eeprom_read_block(&p, SAVED_POSITION_ADDR, sizeof p);
-  positionRestored = p.magic == SAVED_MAGIC && p.check == positionCheck(p) &&
-                     eeprom_read_byte(MOTION_FLAG_ADDR) == FLAG_STILL;
-  pan.position = pan.target = positionRestored ? p.pan : 0;
-  tilt.position = tilt.target = positionRestored ? p.tilt : 0;
+  SavedPosition newest = {EMPTY_SEQ, 0, 0, 0, 0};
+  for (uint8_t slot = 0; slot < SLOT_COUNT; slot++) {
+    SavedPosition p;
+    eeprom_read_block(&p, (const void *)(uint16_t)(slot * SLOT_SIZE), sizeof p);
+    bool valid = p.seq != EMPTY_SEQ && p.check == positionCheck(p);
+    if (valid && (newest.seq == EMPTY_SEQ || p.seq > newest.seq)) newest = p;
+  }
+  newestSeq = newest.seq;
+  positionRestored = newest.seq != EMPTY_SEQ && newest.state == STATE_STILL;
+  pan.position = pan.target = positionRestored ? newest.pan : 0;
+  tilt.position = tilt.target = positionRestored ? newest.tilt : 0;
 }
 
 // ---- replies ---------------------------------------------------------------
@@ -267,7 +285,7 @@ void commandMove(const char *args) {
   pan.target = v[0];
   tilt.target = v[1];
   if (!moving && !(axisAtRest(pan) && axisAtRest(tilt))) {
-    eeprom_update_byte(MOTION_FLAG_ADDR, FLAG_MOVING);
+    markMoving();
     moving = true;
   }
   if (pan.interval == 0) planNextStep(pan);

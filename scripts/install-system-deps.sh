@@ -1,0 +1,33 @@
+#!/bin/sh
+# Install the Debian packages that the firmware tests need (the gimbal sketch
+# built with avr-gcc and run under simavr: tests/test_sketch_gimbal.py).
+#
+# Idempotent and quiet: does nothing when every package is already installed.
+# Installs only when run as root on a system with apt-get; otherwise it prints
+# the command to run and exits 0, and those tests skip naming what is missing.
+set -eu
+
+PACKAGES="gcc make pkg-config gcc-avr avr-libc arduino-core-avr simavr libsimavr-dev libelf-dev"
+
+missing=""
+for package in $PACKAGES; do
+    if ! dpkg-query -W -f='${Status}' "$package" 2>/dev/null | grep -q "install ok installed"; then
+        missing="$missing $package"
+    fi
+done
+[ -z "$missing" ] && exit 0
+
+if [ "$(id -u)" -ne 0 ] || ! command -v apt-get >/dev/null 2>&1; then
+    echo "install-system-deps: missing Debian packages:$missing"
+    echo "install-system-deps: run as root: apt-get install -y$missing"
+    exit 0
+fi
+
+echo "install-system-deps: installing$missing"
+export DEBIAN_FRONTEND=noninteractive
+# Try the current package lists first; refresh them only if that fails.
+# shellcheck disable=SC2086
+if ! apt-get install -y -qq --no-install-recommends $missing >/dev/null 2>&1; then
+    apt-get update -qq
+    apt-get install -y -qq --no-install-recommends $missing >/dev/null
+fi
