@@ -309,12 +309,14 @@ class GrblGimbal(Gimbal):
         self.stream([f"G1 X{pan:.3f} Y{tilt:.3f} F{self.feed_rate:.1f}"], timeout=self.move_timeout)
 
     def wait_until_idle(self, timeout: float | None = None) -> None:
-        deadline = time.monotonic() + (self.move_timeout if timeout is None else timeout)
+        timeout = self.move_timeout if timeout is None else timeout
+        deadline = time.monotonic() + timeout
+        target = self._target
         while True:
-            status = self._query_status(deadline)
+            status = self._query_status()
             if status.state == "Alarm":
                 self._make_safe()
-                raise GimbalError(f"GRBL is in alarm while moving to {self._target}; it has been reset")
+                raise GimbalError(f"GRBL is in alarm while moving to {target}; it has been reset")
             if status.state == "Idle" and self._at_target(status):
                 self._target = None
                 return
@@ -322,9 +324,9 @@ class GrblGimbal(Gimbal):
             if time.monotonic() >= deadline:
                 self._make_safe()
                 raise GimbalError(
-                    f"the gimbal did not reach {self._target} within {self.move_timeout:.0f} s (GRBL last said "
-                    f"{status.state} at {self._work_position(status)}); it has been stopped with a feed hold "
-                    f"and a soft reset. Check that the motors are powered and free to turn.")
+                    f"the gimbal did not reach {target} within {timeout:g} s (GRBL last said {status.state} "
+                    f"at {self._work_position(status)}); it has been stopped with a feed hold and a soft "
+                    "reset. Check that the motors are powered and free to turn, or raise move_timeout.")
 
     def _count_idle_elsewhere(self, status: GrblStatus) -> None:
         # Right after "ok" GRBL may still say Idle before its cycle starts; three such
@@ -339,7 +341,7 @@ class GrblGimbal(Gimbal):
         return self._with_reconnect(self._current_position)
 
     def describe(self) -> dict[str, object]:
-        status = self._with_reconnect(lambda: self._query_status(time.monotonic() + self.command_timeout))
+        status = self._with_reconnect(self._query_status)
         pan, tilt = self._work_position(status)
         return {"backend": type(self).__name__, "port": self.port, "firmware": f"Grbl {self.version}",
                 "state": status.state, "pan": pan, "tilt": tilt, "homing": self.homing,
@@ -358,7 +360,7 @@ class GrblGimbal(Gimbal):
         self._send(lines, window=RX_BUFFER_BYTES - 1, timeout=timeout)
 
     def status(self) -> GrblStatus:
-        return self._query_status(time.monotonic() + self.command_timeout)
+        return self._query_status()
 
     def declare_position(self, pan: float, tilt: float) -> None:
         """Make GRBL report the head's current pose as (pan, tilt): sets the G54
@@ -369,13 +371,7 @@ class GrblGimbal(Gimbal):
     def run_homing_cycle(self) -> None:
         """GRBL's ``$H``; afterwards the pose is ``homed_position`` if configured."""
         self._synced = False
-        try:
-            self._send_one("$H", timeout=self.homing_timeout)
-        except GrblError as error:
-            if error.code == 5:
-                raise _port_problem(self.port, "homing = true, but GRBL's homing is disabled ($22=0): wire the "
-                                    "limit switches and flash $22=1, or set homing = false") from error
-            raise
+        self._send_one("$H", timeout=self.homing_timeout)
         if self.homed_position is not None:
             self.declare_position(*self.homed_position)
         self._resync_position(trust_grbl=True)
@@ -390,17 +386,18 @@ class GrblGimbal(Gimbal):
         try:
             self.version = self._await_version(first)
             self.grbl_settings = self._read_settings()
+            self._check_homing_enabled()
             self._ensure_settings()
             self._set_up_after_reset()
         except BaseException:
             self.close()
             raise
 
-    def _set_up_after_reset(self, rehome: bool = True) -> None:
-        homed = self._leave_alarm(self._query_status(time.monotonic() + self.command_timeout), rehome)
+    def _set_up_after_reset(self, rehome: bool = True, trust_grbl: bool = False) -> None:
+        homed = self._leave_alarm(self._query_status(), rehome)
         self.stream(["G21 G90 G54 G94"])  # mm (= degrees), absolute, work coordinates, units per minute
         if not homed:
-            self._resync_position(trust_grbl=False)
+            self._resync_position(trust_grbl)
 
     def _open_link(self, first: bool) -> _Link:
         try:
@@ -463,6 +460,12 @@ class GrblGimbal(Gimbal):
                 found[int(match.group(1))] = float(match.group(2))
         return found
 
+    def _check_homing_enabled(self) -> None:
+        if self.homing and not self.grbl_settings.get(22) and not self.extra_settings.get(22):
+            raise BadInput([Problem("gimbal", "homing = true, but GRBL's homing is disabled ($22=0): wire the "
+                                    "limit switches and flash $22=1 (docs/grbl.md), or set homing = false",
+                                    key="homing", value=True)])
+
     def _wanted_settings(self) -> dict[int, float]:
         return {**self.extra_settings, 100: 1.0 / self.steps.pan, 101: 1.0 / self.steps.tilt}
 
@@ -494,15 +497,16 @@ class GrblGimbal(Gimbal):
         return False
 
     def _resync_position(self, trust_grbl: bool) -> None:
-        """Take the pose from a status report. After a reset GRBL may have lost it
-        (a board that lost power counts from zero, a soft reset in motion may drop
-        steps): unless it has just homed, put the last known pose back."""
-        reported = self._work_position(self._query_status(time.monotonic() + self.command_timeout))
+        """Take the pose from a status report. After a reconnect the board may have
+        been reset (DTR, power loss) and count from zero: unless GRBL is to be
+        trusted (it has just homed, or only had a soft reset), put the last known
+        pose back."""
+        reported = self._work_position(self._query_status())
         if not (trust_grbl or self._last_known is None or self._at(reported, self._last_known)):
             log.warning("GRBL on %s reports %s after a reset; restoring the last known pose %s",
                         self.port, reported, self._last_known)
             self.declare_position(*self._last_known)
-            reported = self._work_position(self._query_status(time.monotonic() + self.command_timeout))
+            reported = self._work_position(self._query_status())
         self._last_known = reported
         self._synced = True
 
@@ -590,7 +594,8 @@ class GrblGimbal(Gimbal):
         try:
             self._soft_reset()
             if code not in HOMING_FAILURES:
-                self._set_up_after_reset(rehome=code in POSITION_LOST)
+                # A soft reset keeps GRBL's step count: it knows better than our last poll.
+                self._set_up_after_reset(rehome=code in POSITION_LOST, trust_grbl=True)
         except GimbalError as error:
             log.error("GRBL on %s stays in alarm: %s", self.port, error)
         raise GrblAlarm(code, context)
@@ -602,10 +607,11 @@ class GrblGimbal(Gimbal):
         if self._synced:
             self._last_known = self._work_position(status)
 
-    def _query_status(self, deadline: float) -> GrblStatus:
+    def _query_status(self) -> GrblStatus:
         # Rate-limit to GRBL's recommended 5 Hz (or the configured interval).
         time.sleep(max(0.0, self._last_query + self.status_interval - time.monotonic()))
         self._last_query = time.monotonic()
+        deadline = self._last_query + self.command_timeout
         self._status = None
         self._link.write(STATUS_QUERY)
         while self._status is None:
@@ -643,7 +649,7 @@ class GrblGimbal(Gimbal):
 
     def _await_hold_complete(self, deadline: float) -> None:
         while True:
-            status = self._query_status(deadline)
+            status = self._query_status()
             stopped = status.state in ("Idle", "Alarm") or (status.state == "Hold" and status.substate == 0)
             if stopped or time.monotonic() >= deadline:
                 return

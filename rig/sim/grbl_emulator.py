@@ -10,7 +10,9 @@ What it does as GRBL 1.1h documents (gnea/grbl doc/markdown, source 1.1h):
 * a DTR reset when the host opens the port: the pty is in packet mode and
   pyserial's ``open()`` flushes its input, which the master sees as a
   TIOCPKT_FLUSHREAD packet; the board then "boots" (``boot_delay``) and prints
-  the banner. ``reset_on_open=False`` plays an adapter without DTR;
+  the banner. (So a host that flushes its input mid-session resets the board
+  too; this project's driver never does.) ``reset_on_open=False`` plays an
+  adapter without DTR;
 * ``ok`` / ``error:N`` per line; lines filtered as GRBL does (spaces and
   comments dropped, upper-cased, 80-character line buffer: error:11); ``\\r`` and
   ``\\n`` each end a line;
@@ -163,6 +165,7 @@ class GrblEmulator:
         self.settings = {**DEFAULT_SETTINGS, **(settings or {})}
         self.coordinate_systems = [[0.0, 0.0, 0.0] for _ in range(6)]  # G54..G59
         self._head = [float(head[0]), float(head[1]), 0.0]
+        self._switches_closed = self._switches()
         # What tests inspect:
         self.dropped_bytes = 0
         self.lines: list[str] = []  # every line GRBL executed, as filtered
@@ -333,10 +336,12 @@ class GrblEmulator:
                 raise
             self._host_open = False
             return
-        if not self._host_open:
-            self._host_open = True
-            if self.reset_on_open:
-                self._hardware_reset()  # DTR pulses the Uno's reset line when the port opens
+        # pyserial's open() flushes input: a FLUSHREAD packet. It also marks a reopen
+        # whose close this thread did not see, so it counts as the DTR edge too.
+        opened = not self._host_open or (packet[:1] not in (b"", b"\0") and packet[0] & TIOCPKT_FLUSHREAD)
+        self._host_open = True
+        if opened and self.reset_on_open:
+            self._hardware_reset()  # DTR pulses the Uno's reset line when the port opens
         if packet[:1] == b"\0":
             self._receive(packet[1:])
 
@@ -590,20 +595,33 @@ class GrblEmulator:
         self._hold = None
         self._homing_until = None
 
-    def _hard_limit_check(self) -> bool:
-        if not self.settings[21] or self.limit_switches is None:
-            return False
+    def _switches(self) -> tuple[bool, bool]:
+        """Which limit switches are closed (the head at or beyond them)."""
+        if self.limit_switches is None:
+            return False, False
+        closed = []
         for axis in (0, 1):
-            switch = self.limit_switches[axis]
-            towards_negative = bool(int(self.settings[23]) & (1 << axis))
-            if (self._head[axis] <= switch) if towards_negative else (self._head[axis] >= switch):
-                # The switch stops the motors where it closes, not where the next service finds them.
-                overshoot = self._head[axis] - switch
-                self._head[axis] = switch
+            negative = bool(int(self.settings[23]) & (1 << axis))
+            head, switch = self._head[axis], self.limit_switches[axis]
+            closed.append(head <= switch if negative else head >= switch)
+        return closed[0], closed[1]
+
+    def _hard_limit_check(self) -> bool:
+        """GRBL's limit pin-change interrupt: any edge, closing or opening, halts
+        everything with ALARM:1 (HARD_LIMIT_FORCE_STATE_CHECK is off by default)."""
+        switches = self._switches()
+        changed = [a for a in (0, 1) if switches[a] != self._switches_closed[a]]
+        self._switches_closed = switches
+        if not changed or not self.settings[21] or self._state == "Alarm":
+            return False
+        for axis in changed:
+            if switches[axis]:  # the motors stop where the switch closes, not where this check finds them
+                overshoot = self._head[axis] - self.limit_switches[axis]
+                self._head[axis] -= overshoot
                 self._steps[axis] -= round(overshoot * self.settings[100 + axis])
-                self._raise_alarm(1, critical=True)
-                return True
-        return False
+                self._switches_closed = self._switches()
+        self._raise_alarm(1, critical=True)
+        return True
 
     def _next_event(self, now: float) -> float:
         events = [self._booting_until if now < self._booting_until else math.inf]
@@ -848,6 +866,7 @@ class GrblEmulator:
             machine = (pull_off - self.settings[130 + axis]) if negative else -pull_off
             self._steps[axis] = round(machine * self.settings[100 + axis])
         self._parser_mm = list(self._machine_mm())
+        self._switches_closed = self._switches()  # limits are off while homing: these edges do not count
         self._state = "Idle"
         self._say("ok")
         self._answer_deferred_status(now)
