@@ -303,6 +303,10 @@ def test_a_board_that_does_not_reset_on_open_is_asked_who_it_is(build, tmp_path)
 
 # ---- ports that are not the sketch -------------------------------------------
 
+def open_descriptors() -> set[str]:
+    return set(os.listdir("/proc/self/fd"))
+
+
 class FakeDevice:
     """A pseudo-terminal whose other end says ``chatter`` every 20 ms (or nothing)."""
 
@@ -334,9 +338,11 @@ class FakeDevice:
 def test_a_device_that_is_not_the_sketch_is_named_as_such(chatter, hint):
     device = FakeDevice(chatter)
     try:
+        fds = open_descriptors()
         with pytest.raises(GimbalError, match="is not a selfcam gimbal sketch") as caught:
             SketchGimbal(device.port, LIMITS, STEPS, banner_timeout=1.0)
         assert hint in str(caught.value)
+        assert open_descriptors() == fds  # the port was released
     finally:
         device.close()
 
@@ -344,11 +350,13 @@ def test_a_device_that_is_not_the_sketch_is_named_as_such(chatter, hint):
 def test_a_silent_device_times_out_with_advice():
     device = FakeDevice()
     try:
+        fds = open_descriptors()
         started = time.monotonic()
         with pytest.raises(GimbalError, match=r"no banner from the gimbal within 0.3 s and no answer to 'I'") as caught:
             SketchGimbal(device.port, LIMITS, STEPS, banner_timeout=0.3, reply_timeout=0.3)
         assert time.monotonic() - started < 2.0
         assert "reset button" in str(caught.value)
+        assert open_descriptors() == fds
     finally:
         device.close()
 
