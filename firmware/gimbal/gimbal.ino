@@ -200,7 +200,7 @@ void restorePosition() {
   SavedPosition newest = {EMPTY_SEQ, 0, 0, 0, 0};
   for (uint8_t slot = 0; slot < SLOT_COUNT; slot++) {
     SavedPosition p;
-    eeprom_read_block(&p, (const void *)(uint16_t)(slot * SLOT_SIZE), sizeof p);
+    eeprom_read_block(&p, slotAddress(slot), sizeof p);
     bool valid = p.seq != EMPTY_SEQ && p.check == positionCheck(p);
     if (valid && (newest.seq == EMPTY_SEQ || p.seq > newest.seq)) newest = p;
   }
