@@ -97,11 +97,24 @@ def estimate_offset(centred_bgr: np.ndarray, offset_bgr: np.ndarray, *,
     check_image(centred_bgr, "centred image")
     check_image(offset_bgr, "offset image")
     matches = match_features(centred_bgr, offset_bgr, settings)
-    centre = (centred_bgr.shape[1] / 2.0, centred_bgr.shape[0] / 2.0)
-    size = (offset_bgr.shape[1], offset_bgr.shape[0])
+    return estimate_from_matches(matches, _size(centred_bgr), _size(offset_bgr), method=method,
+                                 settings=settings)
+
+
+def estimate_from_matches(matches: Matches, centred_size: tuple[int, int], offset_size: tuple[int, int],
+                          *, method: str = "homography",
+                          settings: OffsetSettings = OffsetSettings()) -> OffsetEstimate:
+    """The label from matches already found; sizes are (width, height)."""
+    centre = (centred_size[0] / 2.0, centred_size[1] / 2.0)
     if method == "mean":
-        return _mean_estimate(matches, centre, size, centred_bgr.shape[:2], settings)
-    return _homography_estimate(matches, centre, size, settings)
+        return _mean_estimate(matches, centre, offset_size, centred_size, settings)
+    if method == "homography":
+        return _homography_estimate(matches, centre, offset_size, settings)
+    raise ValueError(f"unknown offset method {method!r}; allowed: {', '.join(METHODS)}")
+
+
+def _size(image: np.ndarray) -> tuple[int, int]:
+    return image.shape[1], image.shape[0]
 
 
 def check_image(image: np.ndarray, name: str) -> None:
@@ -258,12 +271,12 @@ def apply_homography(homography: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 
 def _mean_estimate(matches: Matches, centre: tuple[float, float], size: tuple[int, int],
-                   centred_shape: tuple[int, int], settings: OffsetSettings) -> OffsetEstimate:
+                   centred_size: tuple[int, int], settings: OffsetSettings) -> OffsetEstimate:
     """The thesis's label: the centre moved by the mean match displacement.
     It assumes both images have the same resolution, as the thesis's did."""
-    if centred_shape != (size[1], size[0]):
+    if centred_size != size:
         raise ValueError(f"the thesis's mean method needs equal resolutions, got "
-                         f"{centred_shape[1]}×{centred_shape[0]} and {size[0]}×{size[1]}")
+                         f"{centred_size[0]}×{centred_size[1]} and {size[0]}×{size[1]}")
     reason = _too_few(matches, settings)
     if reason:
         return _failed(reason, matches, size, "mean")

@@ -14,6 +14,10 @@ textured ground, "plain" one object on a smooth, nearly uniform surface,
 "blank" the surface alone (nothing to match: every label must be refused).
 Each view gets its own exposure, sensor noise and JPEG compression.
 
+``sim_world_pair`` takes the pair from the project's simulated world
+(rig/sim/world.py) instead: its camera is the same pinhole on the same head,
+so the same geometry gives its exact answer.
+
 Pixel coordinates are edge-based, as in rig/offsets.py: the centre of a W×H
 image is (W/2, H/2).
 """
@@ -307,3 +311,23 @@ def render_pair(centred: View, offset: View, scene: str, rng: np.random.Generato
         canvas_image = plain_canvas(library, size, subject, subject_px, rng)
     return Pair(expose(render(canvas_image, canvas, centred), rng),
                 expose(render(canvas_image, canvas, offset), rng), centred, offset, scene)
+
+
+def sim_world_pair(world, subject_id: str, day: int, pan: float, tilt: float, width: int, height: int,
+                   rng: np.random.Generator) -> Pair:
+    """The centred view frames ``subject_id`` (the world's own centring pose);
+    the offset view is turned by (pan, tilt) degrees from it. The world's
+    camera matrix puts the principal point at (W/2, H/2) of OpenCV's
+    centre-based pixels, which is half a pixel on in edge-based ones."""
+    from rig.sim.world import View as WorldView  # the simulator is needed only here
+
+    pan0, tilt0 = world.centring_pose(subject_id, day)
+    views = []
+    for view_pan, view_tilt in ((pan0, tilt0), (pan0 + pan, tilt0 + tilt)):
+        seen = WorldView(view_pan, view_tilt, 0, width, height)
+        K = world.camera_matrix(seen)
+        views.append((world.render(seen, day, rng),
+                      View(width, height, float(K[0, 0]), view_pan, view_tilt,
+                           cx=float(K[0, 2]) + 0.5, cy=float(K[1, 2]) + 0.5)))
+    scene = "cluttered" if world.config.cluttered else "plain"
+    return Pair(views[0][0], views[1][0], views[0][1], views[1][1], f"sim {scene}")
