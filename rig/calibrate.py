@@ -311,10 +311,7 @@ def build_calibration(views: Sequence[View], pattern: Pattern, image_size: tuple
     reference = reference_view(views, image_size)
     rotations, shifts = board_rotations(fit, reference), board_shifts(views, reference)
     thesis = average_degrees_per_pixel(rotations, shifts, image_size)
-    if thesis.x is None or thesis.y is None:
-        raise bad_input(source, "the board hardly moves across the views (it must shift by at least "
-                                f"{MIN_SHIFT_FRACTION:.0%} of the image both ways in some views to measure "
-                                "degrees per pixel): add views with the board left, right, up and down")
+    measured = thesis.x is not None and thesis.y is not None
     extra = {
         "created": dt.datetime.now().astimezone().isoformat(timespec="seconds"),
         "source": source,
@@ -329,10 +326,13 @@ def build_calibration(views: Sequence[View], pattern: Pattern, image_size: tuple
     }
     if all(view.pose is not None for view in views):
         gimbal = average_degrees_per_pixel(gimbal_rotations(views, reference), shifts, image_size)
-        extra["degrees_per_pixel_gimbal"] = [gimbal.x, gimbal.y]
+        if gimbal.x is not None and gimbal.y is not None:
+            extra["degrees_per_pixel_gimbal"] = [gimbal.x, gimbal.y]
     now = dt.date.today().isoformat()
+    # K stands without the thesis figure; where the board never moved far
+    # enough along an axis it is left out (null) rather than guessed.
     return Calibration(K=fit.K, image_size=image_size, dist=fit.dist,
-                       degrees_per_pixel=(thesis.x, thesis.y), rms=fit.rms,
+                       degrees_per_pixel=(thesis.x, thesis.y) if measured else None, rms=fit.rms,
                        rig_id=rig_id, date=now, extra=extra)
 
 

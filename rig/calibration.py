@@ -108,7 +108,11 @@ class Calibration:
                     tilt + math.degrees(math.atan(y_px / K[1, 1])))
         if method == "thesis":
             if self.degrees_per_pixel is None:
-                raise ValueError(f"calibration {self.id} has no degrees-per-pixel")
+                raise CalibrationMismatch([Problem(
+                    self.source or f"calibration {self.id}",
+                    "has no thesis degrees-per-pixel (the board never moved far enough across its views): "
+                    "use conversion = \"ray\" or recalibrate on the rig with `selfcam calibrate --site`",
+                    key="degrees_per_pixel")])
             sx = self.image_size[0] / width / zoom.focal_scale(zoom_level)
             sy = self.image_size[1] / height / zoom.focal_scale(zoom_level)
             return (pan + x_px * sx * self.degrees_per_pixel[0],

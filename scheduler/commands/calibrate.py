@@ -180,8 +180,11 @@ def summary(calibration: Calibration) -> str:
 
 def _dpp_lines(calibration: Calibration) -> list[str]:
     thesis, from_K = calibration.degrees_per_pixel, calibration.extra.get("degrees_per_pixel_from_K")
-    lines = [f"  degrees per pixel (thesis method): x {thesis[0]:.5f}, y {thesis[1]:.5f}"
-             + (f"; from K at the centre: x {from_K[0]:.5f}, y {from_K[1]:.5f}" if from_K else "")]
+    reference = f"; from K at the centre: x {from_K[0]:.5f}, y {from_K[1]:.5f}" if from_K else ""
+    if thesis is None:
+        return [f"  degrees per pixel (thesis method): not measured, the board moved less than "
+                f"{cal.MIN_SHIFT_FRACTION:.0%} of the image along an axis{reference}"]
+    lines = [f"  degrees per pixel (thesis method): x {thesis[0]:.5f}, y {thesis[1]:.5f}{reference}"]
     if "degrees_per_pixel_gimbal" in calibration.extra:
         gimbal = calibration.extra["degrees_per_pixel_gimbal"]
         lines.append(f"  degrees per pixel of gimbal travel: pan {gimbal[0]:.5f}, tilt {gimbal[1]:.5f}")
