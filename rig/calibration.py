@@ -36,9 +36,9 @@ from rig.problems import BadInput, Problem, ProblemList, bad_input
 METHODS = ("ray", "atan", "thesis")
 
 
-class CalibrationMismatch(BadInput, ValueError):
-    """Frames that a calibration does not describe (another sensor window).
-    A BadInput, so the CLI prints it and exits 2; a ValueError for library use."""
+class CalibrationMismatch(BadInput):
+    """A calibration that cannot serve the frames or the conversion asked of
+    it. Bad input, not a failure of one plant: the CLI prints it and exits 2."""
 
 
 @dataclass(frozen=True)

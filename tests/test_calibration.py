@@ -153,7 +153,7 @@ def test_calibration_at_another_resolution_is_refused(tmp_path):
         calibration.check_resolution(1920, 1080)
     message = str(error.value)
     assert str(path) in message and "640×480" in message and "recalibrate" in message
-    with pytest.raises(ValueError):  # library callers may catch it as a ValueError
+    with pytest.raises(CalibrationMismatch):
         calibration.offset_to_target(0.1, 0.1, width=1920, height=1080, zoom_level=0, pan=0, tilt=0)
     # A binned mode of the same sensor keeps the aspect ratio and scales K.
     np.testing.assert_allclose(calibration.camera_matrix(320, 240)[0, 0], 268.0)
