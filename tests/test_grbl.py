@@ -340,10 +340,11 @@ def test_reconnect_after_unplug_without_power_loss_keeps_grbl_position(tmp_path)
         with connect(emu) as gimbal:
             gimbal.move_to(-15, 8)
             emu.unplug(power_loss=False)  # an externally powered board behind a USB adapter
-            timer = replug_after(emu, 0.2)
-            assert close_to(gimbal.position(), (-15, 8))
-            timer.join()
-            assert close_to(emu.machine_position(), (-15, 8))  # no offset was needed
+            replug_after(emu, 0.2)
+            executed = len(emu.lines)
+            assert close_to(gimbal.move_to(-5, 3), (-5, 3))
+            assert not any(line.startswith("G10") for line in emu.lines[executed:])  # GRBL kept its count
+            assert close_to(emu.machine_position(), (-5, 3)) and close_to(emu.head(), (-5, 3))
 
 
 def test_a_port_that_never_comes_back_is_a_clear_error(emulator):
