@@ -169,17 +169,22 @@ def detect_views(frames: Sequence[tuple[str, np.ndarray]], pattern: Pattern, sou
             missing.append(name)
         else:
             views.append(View(name, corners))
-    if len(views) < max(MIN_VIEWS, math.ceil(len(frames) / 2)):
+    if len(views) < views_needed(len(frames)):
         raise bad_input(source, _missing_board_message(frames, pattern, len(views), missing),
                         key="--pattern", value=str(pattern))
     return views, missing
+
+
+def views_needed(images: int) -> int:
+    """The board must be found in most images, and in enough of them."""
+    return max(MIN_VIEWS, math.ceil(images / 2))
 
 
 def _missing_board_message(frames: Sequence[tuple[str, np.ndarray]], pattern: Pattern,
                            found: int, missing: list[str]) -> str:
     shown = ", ".join(missing[:8]) + (f" and {len(missing) - 8} more" if len(missing) > 8 else "")
     message = (f"a {pattern} chessboard was found in only {found} of {len(frames)} images "
-               f"(need at least {max(MIN_VIEWS, math.ceil(len(frames) / 2))}); not found in {shown}. ")
+               f"(need at least {views_needed(len(frames))}); not found in {shown}. ")
     hint = _pattern_hint(frames, pattern, missing)
     return message + (hint or "Check that --pattern counts INNER corners (a board of 10×7 squares "
                                "is 9x6), and that the whole board is in view, sharp and evenly lit.")
@@ -447,9 +452,12 @@ def calibrate_on_rig(rig: Rig, pattern: Pattern, *, centre: tuple[float, float] 
     for index, (pan, tilt) in enumerate(progress(poses), start=1):
         view, frame = capture_view(rig, pattern, pan, tilt, f"pose{index:02d}")
         _save_frame(frames_dir, f"pose{index:02d}", frame)
-        (views.append(view) if view is not None else missing.append(f"pose{index:02d}"))
+        if view is None:
+            missing.append(f"pose{index:02d}")
+        else:
+            views.append(view)
     rig.move_to(*first.pose, 0)
-    if len(views) < max(MIN_VIEWS, math.ceil((len(poses) + 1) / 2)):
+    if len(views) < views_needed(len(poses) + 1):
         raise bad_input(source, f"the chessboard was found at only {len(views)} of {len(poses) + 1} poses: "
                                 "check the board lies flat, evenly lit, and is not covered")
     calibration = build_calibration(views, pattern, image_size, rig_id=rig_id, source=source, skipped=missing)
@@ -536,9 +544,9 @@ def measure_recentring(rig: Rig, calibration: Calibration, pattern: Pattern, vie
     how far from the centre the corner landed, in motor steps."""
     width, height = rig.camera.resolution
     errors = []
-    for (name, _, _), (view, corner) in zip(points, _nearest_corners(views, points, width, height)):
+    for (name, _, _), (view, corner) in progress(list(zip(points, _nearest_corners(views, points, width, height)))):
         dx, dy = _offset_of(view.corners[corner, 0], width, height)
-        for method in progress(methods):
+        for method in methods:
             errors.append(_recentre_once(rig, calibration, pattern, view, corner, method, name, dx, dy))
     return errors
 
