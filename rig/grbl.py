@@ -296,6 +296,7 @@ class GrblGimbal(Gimbal):
         self._target: tuple[float, float] | None = None
         self._last_known: tuple[float, float] | None = None
         self._idle_not_at_target = 0
+        self._recovering = False
         self._connect(first=True)
 
     # -- the Gimbal interface ----------------------------------------------------------
@@ -312,11 +313,13 @@ class GrblGimbal(Gimbal):
         timeout = self.move_timeout if timeout is None else timeout
         deadline = time.monotonic() + timeout
         target = self._target
+        self._idle_not_at_target = 0
         while True:
             status = self._query_status()
             if status.state == "Alarm":
-                self._make_safe()
-                raise GimbalError(f"GRBL is in alarm while moving to {target}; it has been reset")
+                self._recover(rehome=True)
+                raise GimbalError(f"GRBL went into alarm while moving to {target} (messages: "
+                                  f"{list(self.messages)[-3:]}); it has been reset and unlocked or re-homed")
             if status.state == "Idle" and self._at_target(status):
                 self._target = None
                 return
@@ -590,12 +593,8 @@ class GrblGimbal(Gimbal):
         and sits locked: reset it, then unlock or home as configured so the next
         move can run, and raise. A failed homing cycle is left locked."""
         context = f"while moving to {self._target}" if self._target else ""
-        self._synced = False
         try:
-            self._soft_reset()
-            if code not in HOMING_FAILURES:
-                # A soft reset keeps GRBL's step count: it knows better than our last poll.
-                self._set_up_after_reset(rehome=code in POSITION_LOST, trust_grbl=True)
+            self._recover(rehome=code in POSITION_LOST, set_up=code not in HOMING_FAILURES)
         except GimbalError as error:
             log.error("GRBL on %s stays in alarm: %s", self.port, error)
         raise GrblAlarm(code, context)
@@ -643,9 +642,23 @@ class GrblGimbal(Gimbal):
         try:
             self._link.write(FEED_HOLD)
             self._await_hold_complete(time.monotonic() + self.command_timeout)
-            self._soft_reset()
+            self._recover(rehome=True)
         except GimbalError as error:  # includes a lost link: nothing more can be done from here
             log.error("could not stop GRBL on %s cleanly: %s", self.port, error)
+
+    def _recover(self, rehome: bool, set_up: bool = True) -> None:
+        """Soft reset; then leave any alarm (unlock, or home if ``rehome`` and
+        configured), restore the modal state and take the pose from GRBL, whose
+        step count a soft reset keeps. Not re-entered if setting up fails."""
+        self._synced = False
+        self._soft_reset()
+        if not set_up or self._recovering:
+            return
+        self._recovering = True
+        try:
+            self._set_up_after_reset(rehome=rehome, trust_grbl=True)
+        finally:
+            self._recovering = False
 
     def _await_hold_complete(self, deadline: float) -> None:
         while True:

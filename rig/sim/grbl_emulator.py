@@ -388,7 +388,7 @@ class GrblEmulator:
         self._line_flags: set[str] = set()
         self._blocks: deque[Block] = deque()
         self._hold: Hold | None = None
-        self._pending: Callable[[float], bool] | None = None
+        self._pending: _Wait | None = None  # what blocks the main loop, if anything
         self._locked = False  # GRBL's critical-event loop: only a reset gets out
         self._homing_until: float | None = None
         self._status_deferred = False
