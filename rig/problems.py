@@ -21,16 +21,12 @@ class Problem:
     value: Any = None
 
     def __str__(self) -> str:
+        """``file:line: [item] key = value: message`` with the parts known."""
         where = self.source + (f":{self.line}" if self.line is not None else "")
-        parts = [where]
-        if self.item is not None:
-            parts.append(f"[{self.item}]")
+        what = [f"[{self.item}]"] if self.item is not None else []
         if self.key is not None:
-            value = "" if self.value is None else f" = {self.value!r}"
-            parts.append(f"{self.key}{value}:")
-        else:
-            parts[-1] += ":"
-        return " ".join(parts) + " " + self.message
+            what.append(self.key if self.value is None else f"{self.key} = {self.value!r}")
+        return f"{where}: " + (" ".join(what) + ": " if what else "") + self.message
 
 
 class BadInput(Exception):

@@ -170,7 +170,8 @@ def load_site(path: str | Path | None = None) -> Site:
         table = data.get(name, {})
         if name == "site" and "site" not in data:
             problems.add("missing the [site] table (name, rig_id, timezone)")
-        sections[name] = check_table(table if isinstance(table, dict) else {}, schema, problems, lines, name)
+        sections[name] = check_table(table if isinstance(table, dict) else {}, schema, problems, lines, name,
+                                     item=name)
     _check_cross_fields(sections, problems, lines)
     problems.raise_if_any()
     return Site(path, sections)
@@ -182,11 +183,12 @@ def _check_cross_fields(sections: dict[str, dict[str, Any]], problems: ProblemLi
         low, high = g.get(f"{axis}_min"), g.get(f"{axis}_max")
         if low is not None and high is not None and low >= high:
             problems.add(f"{axis}_min must be below {axis}_max ({high})", line=lines.key_line("gimbal", 0, f"{axis}_min"),
-                         key=f"{axis}_min", value=low)
+                         item="gimbal", key=f"{axis}_min", value=low)
     if g.get("backend") in ("grbl", "sketch") and not g.get("port"):
         problems.add(f"the {g['backend']} gimbal needs a serial port, e.g. port = \"/dev/ttyACM0\"",
-                     line=lines.table_line("gimbal"), key="port")
-    if (g.get("backend") == "sim") != (sections["camera"].get("backend") == "sim"):
+                     line=lines.table_line("gimbal"), item="gimbal", key="port")
+    backends = (g.get("backend"), sections["camera"].get("backend"))
+    if None not in backends and (backends[0] == "sim") != (backends[1] == "sim"):
         problems.add("the simulated gimbal and the simulated camera go together: set both backends to \"sim\" "
-                     "or neither", line=lines.key_line("camera", 0, "backend"), key="backend",
+                     "or neither", line=lines.key_line("camera", 0, "backend"), item="camera", key="backend",
                      value=sections["camera"].get("backend"))

@@ -6,7 +6,7 @@ of the nightly run when a learned model misbehaves:
 1. Saliency from the excess-green vegetation index (2g − r − b on chromatic
    coordinates), thresholded by Otsu's method; where nothing green is found,
    the spectral-residual saliency of Hou & Zhang (2007) instead.
-2. Nearby leaves are merged into plants (a morphological close), and the plant
+2. Nearby leaves are merged into plants (their boxes are grown together), and the plant
    whose area, weighted by closeness to the image centre, is largest is the
    subject: the stored position points roughly at it.
 3. The offset of its bounding-box centre gives (dx, dy); its extent gives the
@@ -35,9 +35,9 @@ class ClassicalConfig:
     min_saturation: int = 50
     min_value: int = 40
     min_exg: float = 0.15  # pale green surfaces (trays, walls) sit around 0.1
-    merge_fraction: float = 0.02  # close gaps up to this share of the width between leaves
-    border_penalty: float = 0.25  # regions cut by the frame edge are mostly background surfaces
+    border_penalty: float = 0.02  # regions cut by the frame edge are mostly background surfaces
     centre_sigma: float = 0.25  # the centre weighting, in half-widths: the stored position is close
+    min_area: float = 0.0005  # smaller regions (share of the frame) are specks of noise
     grow_fraction: float = 0.02  # leaves this close (share of the width) to the plant belong to it
     zoom_gate: tuple[float, float] = (0.25, 0.5)  # zoom only when |dx|, |dy| are below these
     fill: float = 0.8
@@ -59,7 +59,9 @@ class ClassicalPolicy:
     name = "classical"
     model_id = "classical-exg-v1"
 
-    def __init__(self, config: ClassicalConfig = ClassicalConfig(), bands: DeadBands = DeadBands()):
+    # Framing is judged to a level either way: a one-level zoom step would
+    # chase the segmentation's noise, so it is inside the dead-band.
+    def __init__(self, config: ClassicalConfig = ClassicalConfig(), bands: DeadBands = DeadBands(zoom=1)):
         self.config = config
         self.bands = bands
 
@@ -80,14 +82,12 @@ class ClassicalPolicy:
 
 
 def find_subject(frame_bgr: np.ndarray, config: ClassicalConfig = ClassicalConfig()) -> Subject | None:
-    small = _downscale(frame_bgr)
+    small = normalise_exposure(_downscale(frame_bgr))
     strength = excess_green(small)
     mask, source = vegetation_mask(small, config), "vegetation"
     if np.count_nonzero(mask) < config.min_green_share * mask.size:
         mask, source = spectral_residual_mask(small), "spectral-residual"
         strength = np.ones(mask.shape, np.float32)
-    merge = max(3, int(config.merge_fraction * small.shape[1]) | 1)
-    mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (merge, merge)))
     box = _best_region(mask, strength, config)
     if box is None:
         return None
@@ -146,19 +146,23 @@ def _best_region(mask: np.ndarray, strength: np.ndarray,
     weight = np.exp(-(offsets ** 2).sum(axis=1) / (2 * config.centre_sigma ** 2))
     x, y, w, h = (stats[1:, i] for i in range(4))
     cut = (x <= 0) | (y <= 0) | (x + w >= width) | (y + h >= height)
-    scores = mass * weight * np.where(cut, config.border_penalty, 1.0)
+    big_enough = stats[1:, cv2.CC_STAT_AREA] >= config.min_area * width * height
+    scores = mass * weight * np.where(cut, config.border_penalty, 1.0) * big_enough
     best = int(np.argmax(scores))
-    if stats[1 + best, cv2.CC_STAT_AREA] < 4:
+    if not big_enough[best]:
         return None
-    return _grow(stats[1:, :4], best, config.grow_fraction * width)
+    # Specks of noise never join a plant, nor do background surfaces cut by the
+    # frame edge join a plant that is not.
+    joinable = big_enough & (~cut | cut[best])
+    return _grow(stats[1:, :4], best, config.grow_fraction * width, joinable)
 
 
-def _grow(boxes: np.ndarray, seed: int, margin: float) -> tuple[int, int, int, int]:
-    """Union the seed's box with every box within ``margin`` of it, repeatedly:
-    the leaves of one plant, seen close up, lie apart but near each other."""
+def _grow(boxes: np.ndarray, seed: int, margin: float, joinable: np.ndarray) -> tuple[int, int, int, int]:
+    """Union the seed's box with every joinable box within ``margin`` of it,
+    repeatedly: the leaves of one plant, seen close up, lie apart but near each other."""
     x0, y0 = boxes[seed, 0], boxes[seed, 1]
     x1, y1 = x0 + boxes[seed, 2], y0 + boxes[seed, 3]
-    taken = np.zeros(len(boxes), bool)
+    taken = ~joinable
     taken[seed] = True
     while True:
         near = (~taken & (boxes[:, 0] - margin <= x1) & (boxes[:, 0] + boxes[:, 2] + margin >= x0)
@@ -169,6 +173,18 @@ def _grow(boxes: np.ndarray, seed: int, margin: float) -> tuple[int, int, int, i
         x0, y0 = min(x0, boxes[near, 0].min()), min(y0, boxes[near, 1].min())
         x1 = max(x1, (boxes[near, 0] + boxes[near, 2]).max())
         y1 = max(y1, (boxes[near, 1] + boxes[near, 3]).max())
+
+
+def normalise_exposure(image_bgr: np.ndarray) -> np.ndarray:
+    """Grey-world white balance, then a gain that puts the 98th percentile of
+    brightness at 230: colour thresholds then mean the same under dim, bright or
+    tinted light. The balance is held to ±25 % per channel, so a frame filled
+    by a green plant is not turned grey."""
+    pixels = image_bgr.astype(np.float32)
+    means = pixels.reshape(-1, 3).mean(axis=0) + 1e-3
+    pixels *= np.clip(means.mean() / means, 0.8, 1.25)
+    bright = np.percentile(pixels.max(axis=2), 98) + 1e-3
+    return np.clip(pixels * (230.0 / bright), 0, 255).astype(np.uint8)
 
 
 def _downscale(frame_bgr: np.ndarray) -> np.ndarray:

@@ -365,7 +365,9 @@ def _paint(image: np.ndarray | None, coverage: np.ndarray | None, placed: Placed
     y1 = int(min(math.ceil(uv[:, 1].max()), view.height))
     if x1 <= x0 or y1 <= y0:
         return
-    on_screen = max(np.ptp(uv[:, 0]), np.ptp(uv[:, 1])) / max(w_px, h_px)
+    # The shortest on-screen side picks the level: a foreshortened sprite is
+    # minified most across that side, and choosing by the longest one aliases.
+    on_screen = min(np.linalg.norm(uv[1] - uv[0]) / w_px, np.linalg.norm(uv[3] - uv[0]) / h_px)
     level = min(len(levels) - 1, max(0, int(math.floor(math.log2(1.0 / on_screen)))) if on_screen < 1 else 0)
     sprite = levels[level]
     scale = np.diag([w_px / sprite.shape[1], h_px / sprite.shape[0], 1.0])

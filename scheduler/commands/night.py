@@ -85,8 +85,8 @@ def _night_and_day(site, args) -> tuple[dt.date, int]:
 
 def _policy(site, requested: str | None):
     name = requested or site["policy"]["name"]
-    bands = DeadBands(x=float(site["policy"]["deadband_x"]), y=float(site["policy"]["deadband_y"]))
     if name == "classical":
+        bands = DeadBands(x=float(site["policy"]["deadband_x"]), y=float(site["policy"]["deadband_y"]), zoom=1)
         return ClassicalPolicy(bands=bands)
     try:
         return load_policy(None if name == "learned" else name)

@@ -1,0 +1,77 @@
+"""The classical policy on frames where the answer is known."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from rig.sim.world import View, World, WorldConfig
+from selfcam_jax import load_policy
+from selfcam_jax.action import NEGATIVE, NONE, POSITIVE
+from selfcam_jax.classical import find_subject
+
+
+def leafy_frame(centre: tuple[int, int], radius: int, size=(360, 640), background=(120, 130, 150)) -> np.ndarray:
+    """A grey-brown frame with a green rosette of ``radius`` px at ``centre`` (x, y)."""
+    frame = np.zeros(size + (3,), np.uint8)
+    frame[:] = background
+    for angle in np.linspace(0, 2 * np.pi, 8, endpoint=False):
+        tip = (int(centre[0] + radius * np.cos(angle)), int(centre[1] + radius * np.sin(angle)))
+        cv2.line(frame, centre, tip, (40, 160, 60), max(3, radius // 4))
+    return frame
+
+
+def test_a_plant_right_of_and_above_centre_gives_positive_offsets():
+    frame = leafy_frame((480, 120), 40)
+    subject = find_subject(frame)
+    assert subject.dx == pytest.approx((480 - 320) / 320, abs=0.03)
+    assert subject.dy == pytest.approx(-(120 - 180) / 180, abs=0.05)
+    action = load_policy("classical")(frame, zoom_level=0)
+    assert (action.pan_dir, action.tilt_dir) == (POSITIVE, POSITIVE)
+    assert action.dz == 0  # too far off centre to zoom yet (the thesis's gate)
+
+
+def test_a_centred_small_plant_asks_to_zoom_in_to_frame_it():
+    frame = leafy_frame((320, 180), 36)  # about 0.2 of the height
+    action = load_policy("classical")(frame, zoom_level=0)
+    assert (action.pan_dir, action.tilt_dir) == (NONE, NONE)
+    # framing: 0.2 of the height should fill 0.8 → keep 25 % → level 15
+    assert action.dz == pytest.approx(15, abs=1) and action.zoom_dir == POSITIVE
+
+
+def test_a_plant_cut_by_the_edge_asks_to_zoom_out():
+    frame = leafy_frame((320, 180), 260)
+    action = load_policy("classical")(frame, zoom_level=8)
+    assert action.dz < 0 and action.zoom_dir == NEGATIVE
+
+
+def test_a_framed_centred_plant_has_converged():
+    frame = leafy_frame((320, 180), 150)
+    action = load_policy("classical")(frame, zoom_level=0)
+    assert action.converged
+
+
+def test_no_subject_at_all():
+    frame = np.full((240, 320, 3), 128, np.uint8)
+    action = load_policy("classical")(frame)
+    assert not action.saliency_found and action.converged
+
+
+def test_a_green_surface_cut_by_the_edge_loses_to_the_plant():
+    frame = leafy_frame((300, 200), 40)
+    frame[:60, :] = (60, 170, 80)  # a green tray along the top edge
+    subject = find_subject(frame)
+    assert subject.dx == pytest.approx((300 - 320) / 320, abs=0.05)
+
+
+def test_it_finds_simulated_plants_against_the_truth():
+    world = World.for_roster([("P", 0.0, -35.0)], seed=5, config=WorldConfig(clutter=10))
+    errors = []
+    for day in (3, 10):
+        view = View(*world.centring_pose("P", day), zoom=4, width=640, height=360)
+        view = View(view.pan + 1.0, view.tilt - 0.5, view.zoom, view.width, view.height)
+        truth = world.truth(view, day, "P")
+        subject = find_subject(world.render(view, day, np.random.default_rng(day)))
+        errors.append(max(abs(subject.dx - truth.dx), abs(subject.dy - truth.dy)))
+    assert max(errors) < 0.05
