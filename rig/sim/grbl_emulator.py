@@ -50,6 +50,7 @@ import math
 import os
 import re
 import select
+import signal
 import struct
 import termios
 import threading
@@ -1069,6 +1070,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     emulator = GrblEmulator(args.link, speedup=args.speedup, reset_on_open=not args.no_dtr,
                             settings={100: 1 / 0.107, 101: 1 / 0.057, 110: 1800, 111: 1200, 120: 60, 121: 40})
+    signal.signal(signal.SIGTERM, _interrupt)  # `kill` stops it as cleanly as Ctrl-C: the link goes too
     with emulator:
         print(f"GRBL {VERSION} emulator on {emulator.port} (speed-up x{args.speedup:g}); Ctrl-C to stop",
               flush=True)
@@ -1078,6 +1080,10 @@ def main(argv: list[str] | None = None) -> int:
         except KeyboardInterrupt:
             pass
     return 0
+
+
+def _interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
 
 
 if __name__ == "__main__":
