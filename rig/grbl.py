@@ -38,6 +38,7 @@ import serial.tools.list_ports
 
 from rig.gimbal import Gimbal, GimbalError, GimbalLimits, StepSize
 from rig.problems import BadInput, Problem
+from rig.sketch_gimbal import BANNER_PREFIX as SKETCH_BANNER_PREFIX
 
 log = logging.getLogger(__name__)
 
@@ -445,11 +446,13 @@ class GrblGimbal(Gimbal):
         heard = " | ".join(self._link.received + [self._link.unread_text()]).strip(" |")
         self.close()
         wait = f"{2 * self.banner_timeout:.1f} s"
+        if SKETCH_BANNER_PREFIX in heard:
+            return _port_problem(self.port, f"answered {heard[:120]!r}: this board runs the project's own "
+                                 "gimbal sketch, not GRBL: set gimbal.backend = \"sketch\"")
         if heard:
             return _port_problem(self.port, f"answered {heard[:120]!r} instead of GRBL's banner "
                                  f"\"Grbl 1.1h ['$' for help]\": this is not GRBL 1.1 at {self.baud} baud. Check the "
-                                 "port, that the baud rate is 115200, and that the board runs GRBL 1.1 (the "
-                                 "project's own sketch has its own backend)")
+                                 "port, that the baud rate is 115200, and that the board runs GRBL 1.1")
         message = (f"no GRBL banner within {wait}, even after a soft reset: check that the board is powered "
                    "and runs GRBL 1.1, and that this is its port")
         if first:

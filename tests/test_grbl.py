@@ -306,6 +306,7 @@ class Chatter:
     (b"", "no GRBL banner"),
     (b"gimbal sketch v1 ready\r\n", "not GRBL 1.1 at 115200 baud"),
     (b"\r\nGrbl 0.9j ['$' for help]\r\n", "found Grbl 0.9j"),
+    (b"selfcam-gimbal 1.0\r\n", 'set gimbal.backend = "sketch"'),
 ])
 def test_a_port_that_is_not_grbl_1_1_is_bad_input(text, message):
     device = Chatter(text)
