@@ -27,7 +27,7 @@ import numpy as np
 from tqdm import tqdm
 
 from rig import rotation_pairs as rp
-from rig.offsets import OffsetSettings, estimate_from_matches, match_features
+from rig.offsets import OffsetSettings, detect_features, estimate_from_matches, match_features
 
 # (source, setup, scene, pairs): the target is the first two rows.
 ROWS = [
@@ -135,16 +135,16 @@ def measure_row(source: str, setup_name: str, scene: str, count: int, seed: int,
 
 
 def score_pair(pair: rp.Pair, settings: OffsetSettings, result: RowResult) -> None:
-    matches = match_features(pair.centred, pair.offset, settings)
-    sizes = (pair.centred.shape[1], pair.centred.shape[0]), (pair.offset.shape[1], pair.offset.shape[0])
+    matches = match_features(detect_features(pair.centred, settings), detect_features(pair.offset, settings),
+                             settings)
     true_x, true_y = pair.truth
-    estimate = estimate_from_matches(matches, *sizes, settings=settings)
+    estimate = estimate_from_matches(matches, settings=settings)
     if estimate.ok:
         result.errors.append(math.hypot(estimate.x_px - true_x, estimate.y_px - true_y))
     else:
         result.failures += 1
-    if sizes[0] == sizes[1]:
-        mean = estimate_from_matches(matches, *sizes, method="mean", settings=settings)
+    if matches.centred_size == matches.offset_size:
+        mean = estimate_from_matches(matches, method="mean", settings=settings)
         if mean.ok:
             result.mean_errors.append(math.hypot(mean.x_px - true_x, mean.y_px - true_y))
         else:
@@ -169,6 +169,8 @@ def markdown(summaries: list[dict]) -> str:
 def target_verdict(summaries: list[dict]) -> str:
     """The issue's target at 1280×720: median ≤ 0.5 px, worst ≤ 2 px, no failures on textured scenes."""
     rows = [s for s in summaries if s["setup"] == "rig 1280×720" and s["scene"] == "cluttered"]
+    if not rows:
+        return "target (1280×720 cluttered): not measured in this run"
     ok = all(s["pairs"] and s["failure_rate"] == 0 and s["median_px"] <= 0.5 and s["max_px"] <= 2.0
              for s in rows)
     return f"target (1280×720 cluttered: median <= 0.5 px, max <= 2 px, no failures): {'met' if ok else 'NOT met'}"

@@ -11,9 +11,10 @@ from __future__ import annotations
 import csv
 import io
 import math
+import os
 import re
 from collections.abc import Callable, Iterable
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -203,6 +204,18 @@ def resolve_image(csv_path: str | Path, image: str) -> Path:
     """Where a row's image is: relative paths are relative to the CSV's folder."""
     path = Path(image)
     return path if path.is_absolute() else Path(csv_path).parent / path
+
+
+def rebase(rows: Iterable[LabelRow], from_csv: str | Path, to_csv: str | Path) -> list[LabelRow]:
+    """The rows as a CSV in another folder must store them: relative image
+    paths rewritten so that they still name the same files."""
+    def moved(image: str) -> str:
+        if not image or Path(image).is_absolute():
+            return image
+        target = os.path.abspath(resolve_image(from_csv, image))
+        return Path(os.path.relpath(target, os.path.abspath(Path(to_csv).parent))).as_posix()
+
+    return [replace(row, image=moved(row.image), centred_image=moved(row.centred_image)) for row in rows]
 
 
 def read_labels(path: str | Path) -> list[LabelRow]:

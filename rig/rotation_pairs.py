@@ -297,9 +297,18 @@ def make_pair(setup: Setup, scene: str, rng: np.random.Generator, library: Photo
 def render_pair(centred: View, offset: View, scene: str, rng: np.random.Generator,
                 library: PhotoLibrary) -> Pair:
     """Two exposures of a fresh random scene, seen by ``centred`` and ``offset``."""
+    centred_image, offset_image = render_views([centred, offset], scene, rng, library)
+    return Pair(centred_image, offset_image, centred, offset, scene)
+
+
+def render_views(views: list[View], scene: str, rng: np.random.Generator,
+                 library: PhotoLibrary) -> list[np.ndarray]:
+    """One exposure per view of one fresh random scene; the subject sits at
+    the centre of the first view (the centred one)."""
     if scene not in SCENES:
         raise ValueError(f"unknown scene {scene!r}; allowed: {', '.join(SCENES)}")
-    canvas = canvas_for([centred, offset], replace(centred, roll=0.0))
+    centred = views[0]
+    canvas = canvas_for(views, replace(centred, roll=0.0))
     u, v, w = homography_between(centred, canvas) @ np.array([*centred.centre, 1.0])
     subject, size = (u / w, v / w), (canvas.width, canvas.height)
     if scene == "cluttered":
@@ -309,8 +318,7 @@ def render_pair(centred: View, offset: View, scene: str, rng: np.random.Generato
     else:
         subject_px = 0.35 * min(centred.width, centred.height) * canvas.focal_px / centred.focal_px
         canvas_image = plain_canvas(library, size, subject, subject_px, rng)
-    return Pair(expose(render(canvas_image, canvas, centred), rng),
-                expose(render(canvas_image, canvas, offset), rng), centred, offset, scene)
+    return [expose(render(canvas_image, canvas, view), rng) for view in views]
 
 
 def sim_world_pair(world, subject_id: str, day: int, pan: float, tilt: float, width: int, height: int,

@@ -15,6 +15,8 @@ COMMAND_MODULES = [
     "scheduler.commands.night",
     "scheduler.commands.roster",
     "scheduler.commands.calibrate",
+    "scheduler.commands.label",
+    "scheduler.commands.review",
 ]
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2

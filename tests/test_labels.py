@@ -1,14 +1,21 @@
-"""The labels CSV schema (SPEC §7): round trip, and every kind of bad row named."""
+"""The labels CSV schema (SPEC §7): round trip, and every kind of bad row named;
+and `selfcam label`, which makes such a CSV from folders of photos."""
 
 from __future__ import annotations
 
+import os
+from dataclasses import replace
 from pathlib import Path
 
+import cv2
+import numpy as np
 import pytest
 
-from rig.labels import (COLUMNS, LabelRow, append_labels, format_labels, read_labels,
+from rig import rotation_pairs as rp
+from rig.labels import (COLUMNS, LabelRow, append_labels, format_labels, read_labels, rebase,
                         resolve_image, write_labels)
 from rig.problems import BadInput
+from scheduler.cli import main
 
 
 def row(image: str = "offset/mug_1.jpg", **changes) -> LabelRow:
@@ -129,3 +136,101 @@ def test_missing_empty_and_non_utf8_files(tmp_path):
 def test_relative_images_resolve_against_the_csv_folder(tmp_path):
     assert resolve_image(tmp_path / "set" / "labels.csv", "offset/a.jpg") == tmp_path / "set" / "offset" / "a.jpg"
     assert resolve_image(tmp_path / "labels.csv", "/data/a.jpg") == Path("/data/a.jpg")
+
+
+def test_rebase_keeps_rows_pointing_at_the_same_files(tmp_path):
+    moved = rebase([row("offset/a.jpg", centred_image="centred/a.jpg"), row("/data/b.jpg", centred_image="")],
+                   tmp_path / "set" / "labels.csv", tmp_path / "out" / "deep" / "clean.csv")
+    assert [(r.image, r.centred_image) for r in moved] == [("../../set/offset/a.jpg", "../../set/centred/a.jpg"),
+                                                           ("/data/b.jpg", "")]
+
+
+# -- `selfcam label`: photos paired by file name (rig/autolabel.py) -------------------------
+
+PHONE = rp.phone_view(640, 480, 52.0)  # a 2× phone lens
+
+
+@pytest.fixture(scope="module")
+def shoot(tmp_path_factory) -> tuple[Path, dict[str, tuple[float, float]]]:
+    """Folders as a person brings them from a phone, good files and bad, and the
+    true label of each good offset image."""
+    root = tmp_path_factory.mktemp("shoot")
+    centred_dir, offset_dir = root / "desk" / "centred", root / "desk" / "offset"
+    centred_dir.mkdir(parents=True)
+    offset_dir.mkdir()
+    library, rng = rp.PhotoLibrary(), np.random.default_rng(3)
+    truth = {}
+    for name, scene, turns in (("mug01@kitchen", "cluttered", [(4, 2), (-5, -3)]),
+                               ("fern", "cluttered", [(2, -4)]), ("wall", "blank", [(3, 1)])):
+        centred = replace(PHONE, pan=10.0, tilt=-35.0)
+        offsets = [replace(PHONE, pan=10.0 + pan, tilt=-35.0 + tilt) for pan, tilt in turns]
+        images = rp.render_views([centred, *offsets], scene, rng, library)
+        cv2.imwrite(str(centred_dir / f"{name}.jpg"), images[0])
+        for index, (view, image) in enumerate(zip(offsets, images[1:])):
+            cv2.imwrite(str(offset_dir / f"{name}_{index}.jpg"), image)
+            truth[f"{name}_{index}"] = rp.true_offset(centred, view)
+    whole = (offset_dir / "mug01@kitchen_0.jpg").read_bytes()
+    (offset_dir / "mug01@kitchen_cut.jpg").write_bytes(whole[:len(whole) // 2])
+    (offset_dir / "mug01@kitchen_text.jpg").write_text("not a picture")
+    (offset_dir / "cup_1.jpg").write_bytes(whole)
+    (offset_dir / "lonely.jpg").write_bytes(whole)
+    (offset_dir / "fern_a.jpg").write_bytes(whole)
+    (offset_dir / "fern_a.png").write_bytes(whole)
+    (centred_dir / "box.jpg").write_bytes(whole)
+    (centred_dir / "box.png").write_bytes(whole)
+    (offset_dir / "box_1.jpg").write_bytes(whole)
+    (offset_dir / "notes.txt").write_text("shot on a phone")
+    return root, truth
+
+
+def label(root: Path, out: Path, *extra: str) -> int:
+    return main(["label", "--centred", str(root / "desk" / "centred"), "--offset", str(root / "desk" / "offset"),
+                 "--out", str(out), "--no-progress", *extra])
+
+
+def test_label_writes_the_good_pairs_and_names_every_other_file(shoot, tmp_path, capsys):
+    root, truth = shoot
+    out = tmp_path / "labels.csv"
+    assert label(root, out, "--zoom", "3") == 2  # bad files were reported
+    rows = {Path(r.image).stem: r for r in read_labels(out)}
+    assert set(rows) == {"mug01@kitchen", "mug01@kitchen_0", "mug01@kitchen_1", "fern", "fern_0", "wall"}
+    for name in ("mug01@kitchen_0", "mug01@kitchen_1", "fern_0"):
+        got = rows[name]
+        assert abs(got.x_px - truth[name][0]) < 0.5 and abs(got.y_px - truth[name][1]) < 0.5
+        assert got.inliers >= 12 and got.zoom == 3 and got.source == "phone"
+    assert (rows["mug01@kitchen_1"].object_id, rows["mug01@kitchen_1"].scene_id) == ("mug01", "kitchen")
+    assert rows["fern"].scene_id == "desk"  # the folder holding centred/
+    assert rows["fern_0"].centred_image == f"{Path(os.path.relpath(root, tmp_path)).as_posix()}/desk/centred/fern.jpg"
+    assert (rows["wall"].x_px, rows["wall"].centred_image) == (0.0, "")
+    errors = capsys.readouterr().err
+    expected = {"mug01@kitchen_cut.jpg": "truncated", "mug01@kitchen_text.jpg": "unreadable",
+                "cup_1.jpg": "no centred partner", "lonely.jpg": "no centred partner",
+                "fern_a.jpg": "duplicate name", "fern_a.png": "duplicate name", "box.jpg": "duplicate name",
+                "box_1.jpg": "ambiguous", "wall_0.jpg": "too few features"}
+    for name, reason in expected.items():
+        assert any(name + ":" in line and reason in line for line in errors.splitlines()), (name, errors)
+    assert "notes.txt" in errors  # a note, not a problem
+
+
+def test_label_refuses_to_overwrite_and_appends_only_new_images(shoot, tmp_path, capsys):
+    root, _ = shoot
+    out = tmp_path / "labels.csv"
+    out.write_text("keep me")
+    assert label(root, out) == 2
+    assert out.read_text() == "keep me" and "--append" in capsys.readouterr().err
+    out.unlink()
+    write_labels(out, [row("elsewhere/a.jpg")])
+    assert label(root, out, "--append") == 2
+    images = [r.image for r in read_labels(out)]
+    assert images[0] == "elsewhere/a.jpg" and len(images) == 7
+    before = out.read_bytes()
+    assert label(root, out, "--append") == 2  # the same images again
+    assert out.read_bytes() == before and "labelled twice" in capsys.readouterr().err
+
+
+def test_label_reports_bad_options_together(tmp_path, capsys):
+    code = main(["label", "--centred", str(tmp_path / "none"), "--offset", str(tmp_path / "nada"),
+                 "--out", str(tmp_path / "l.csv"), "--zoom", "30", "--scene", "my scene"])
+    assert code == 2
+    errors = capsys.readouterr().err
+    assert all(key in errors for key in ("--centred", "--offset", "--zoom", "--scene"))
