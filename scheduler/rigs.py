@@ -7,10 +7,14 @@ import datetime as dt
 from dataclasses import dataclass
 
 from rig.calibration import Calibration
-from rig.clock import SimClock
+from rig.camera import Camera
+from rig.clock import SimClock, WallClock
+from rig.gimbal import Gimbal
+from rig.problems import bad_input
 from rig.rig import Rig
 from rig.sim.devices import SimCamera, SimGimbal, SimZoom
 from rig.sim.world import World, WorldConfig
+from rig.zoom import DigitalZoom
 from scheduler.roster import Roster
 from scheduler.site import Site
 
@@ -18,14 +22,57 @@ from scheduler.site import Site
 @dataclass
 class BuiltRig:
     rig: Rig
-    calibration: Calibration
+    calibration: Calibration | None  # None only when asked for a rig without one (to calibrate it)
     simulated: bool
 
 
-def build_rig(site: Site, roster: Roster, day: int) -> BuiltRig:
+def build_rig(site: Site, roster: Roster, day: int, require_calibration: bool = True) -> BuiltRig:
+    """The site's rig, connected. A real rig needs its calibration (from
+    `selfcam calibrate --site`) unless ``require_calibration`` is False."""
     if site.is_simulated:
-        return _simulated(site, roster, day)
-    raise NotImplementedError(f"{site.path}: real rig backends are configured in [gimbal] and [camera]")
+        built = _simulated(site, roster, day)
+    else:
+        built = _real(site, require_calibration)
+    if built.calibration is not None:
+        built.calibration.check_resolution(*built.rig.camera.resolution)
+    return built
+
+
+def _real(site: Site, require_calibration: bool) -> BuiltRig:
+    path = site.calibration_path
+    if path is None and require_calibration:
+        raise bad_input(site.path, "a real rig needs its calibration: run `selfcam calibrate --site "
+                        f"{site.path}` and set calibration = \"<file>.json\"", item="site", key="calibration")
+    calibration = Calibration.load(path) if path else None
+    clock = WallClock()
+    gimbal = _real_gimbal(site)
+    try:
+        camera = _real_camera(site, clock)
+    except BaseException:
+        gimbal.close()
+        raise
+    return BuiltRig(Rig(camera, gimbal, DigitalZoom(), clock), calibration, simulated=False)
+
+
+def _real_gimbal(site: Site) -> Gimbal:
+    g = site["gimbal"]
+    if g["backend"] == "grbl":
+        from rig.grbl import GrblGimbal
+        return GrblGimbal(g["port"], baud=g["baud"], limits=site.limits, steps=site.steps,
+                          feed_rate=float(g["feed_deg_per_min"]), homing=bool(g["homing"]))
+    from rig.sketch_gimbal import SketchGimbal
+    return SketchGimbal(g["port"], site.limits, site.steps, baud=g["baud"])
+
+
+def _real_camera(site: Site, clock: WallClock) -> Camera:
+    c = site["camera"]
+    exposure = float(c["exposure"]) or None
+    if c["backend"] == "opencv":
+        from rig.opencv_camera import OpenCVCamera
+        return OpenCVCamera(c["source"], width=c["width"], height=c["height"], exposure=exposure, clock=clock)
+    from rig.spinnaker_camera import SpinnakerCamera
+    serial = str(c["source"]) if c["source"] not in (0, "", "0") else None
+    return SpinnakerCamera(serial, width=c["width"], height=c["height"], exposure_us=exposure, clock=clock)
 
 
 def sim_world(site: Site, roster: Roster) -> World:

@@ -95,7 +95,7 @@ def _calibrate_site(site: Site, pattern: cal.Pattern, args: argparse.Namespace, 
     if args.poses < 9:
         raise bad_input("command line", "needs at least 9 poses (a 3×3 grid)", key="--poses", value=args.poses)
     centre = _parse_centre(args.centre)
-    built = build_rig(site, load_roster(site.roster_path, site.limits), day=0)
+    built = build_rig(site, load_roster(site.roster_path, site.limits), day=0, require_calibration=False)
     try:
         if built.simulated:
             centre = centre or SIM_BOARD_POSE
