@@ -14,6 +14,7 @@ from rig.problems import BadInput
 COMMAND_MODULES = [
     "scheduler.commands.night",
     "scheduler.commands.roster",
+    "scheduler.commands.rig",
     "scheduler.commands.calibrate",
     "scheduler.commands.label",
     "scheduler.commands.review",
