@@ -24,6 +24,8 @@ def photo(name: str) -> np.ndarray:
     import skimage.data
 
     image = getattr(skimage.data, name)()
+    if image.dtype == bool:  # the horse silhouette is a binary image
+        image = image.astype(np.uint8) * 255
     if image.ndim == 2:
         image = np.stack([image] * 3, axis=-1)
     return np.ascontiguousarray(image[..., :3][..., ::-1])
