@@ -36,6 +36,7 @@ ROWS = [
     ("photos", "rig 1280×720", "blank", 20),
     ("sim", "rig 1280×720", "cluttered", 60),
     ("sim", "rig 1280×720", "plain", 60),
+    ("photos", "rig 1280×720, lens k1 = -0.2", "cluttered", 40),
     ("photos", "rig 1920×1080", "cluttered", 40),
     ("photos", "rig 1920×1080", "plain", 40),
     ("photos", "phone 2048×1536", "cluttered", 40),
@@ -44,6 +45,7 @@ ROWS = [
     ("photos", "phone 1000×750", "plain", 40),
     ("photos", "phone 2048×1536 → phone 1000×750", "cluttered", 30),
     ("photos", "phone 2048×1536 (2× tele) → rig 1920×1080", "cluttered", 30),
+    ("photos", "rig 1920×1080 → phone 1000×750 (2× tele)", "cluttered", 30),
 ]
 SIM_PAIRS_PER_SUBJECT = 4
 SIM_DAY = 20

@@ -52,6 +52,7 @@ class View:
     roll: float = 0.0  # degrees about the optical axis (a hand-held phone)
     cx: float | None = None  # principal point, edge-based; None = the image centre
     cy: float | None = None
+    k1: float = 0.0  # radial lens distortion, the first term of OpenCV's model
 
     def camera_matrix(self) -> np.ndarray:
         cx = self.width / 2.0 if self.cx is None else self.cx
@@ -68,6 +69,23 @@ class View:
     def centre(self) -> tuple[float, float]:
         return self.width / 2.0, self.height / 2.0
 
+    def distort(self, points: np.ndarray) -> np.ndarray:
+        """Pixels of an ideal pinhole (N×2) -> where this lens images them."""
+        K = self.camera_matrix()
+        ideal = (np.asarray(points, float) - K[:2, 2]) / self.focal_px
+        radial = 1.0 + self.k1 * np.sum(ideal ** 2, axis=1, keepdims=True)
+        return ideal * radial * self.focal_px + K[:2, 2]
+
+    def undistort(self, points: np.ndarray) -> np.ndarray:
+        """The inverse of ``distort``, by fixed-point iteration (converges for
+        the mild distortion of a long lens in a few rounds)."""
+        K = self.camera_matrix()
+        seen = (np.asarray(points, float) - K[:2, 2]) / self.focal_px
+        ideal = seen.copy()
+        for _ in range(20 if self.k1 else 0):
+            ideal = seen / (1.0 + self.k1 * np.sum(ideal ** 2, axis=1, keepdims=True))
+        return ideal * self.focal_px + K[:2, 2]
+
 
 def homography_between(source: View, target: View) -> np.ndarray:
     """Maps edge-based pixels of ``source`` to those of ``target``."""
@@ -82,9 +100,11 @@ def edge_to_opencv(homography: np.ndarray) -> np.ndarray:
 
 
 def true_landing(centred: View, offset: View) -> tuple[float, float]:
-    """Where the centred view's centre lands in the offset view (edge-based px)."""
-    u, v, w = homography_between(centred, offset) @ np.array([*centred.centre, 1.0])
-    return float(u / w), float(v / w)
+    """Where the centred view's centre lands in the offset view (edge-based px),
+    through both lenses."""
+    u, v, w = homography_between(centred, offset) @ np.array([*centred.undistort([centred.centre])[0], 1.0])
+    (u, v), = offset.distort([[u / w, v / w]])
+    return float(u), float(v)
 
 
 def true_offset(centred: View, offset: View) -> tuple[float, float]:
@@ -115,7 +135,7 @@ def canvas_for(views: list[View], reference: View) -> View:
     base = replace(reference, width=1, height=1, focal_px=focal, roll=0.0, cx=0.0, cy=0.0)
     corners = []
     for view in views:
-        box = np.array([[0, 0], [view.width, 0], [0, view.height], [view.width, view.height]], float)
+        box = view.undistort([[0, 0], [view.width, 0], [0, view.height], [view.width, view.height]])
         mapped = np.c_[box, np.ones(4)] @ homography_between(view, base).T
         corners.append(mapped[:, :2] / mapped[:, 2:3])
     corners = np.concatenate(corners)
@@ -126,10 +146,18 @@ def canvas_for(views: list[View], reference: View) -> View:
 
 
 def render(canvas_image: np.ndarray, canvas: View, view: View) -> np.ndarray:
-    """What ``view`` sees of the scene painted on ``canvas``."""
-    homography = edge_to_opencv(homography_between(canvas, view))
-    return cv2.warpPerspective(canvas_image, homography, (view.width, view.height),
-                               flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    """What ``view`` sees of the scene painted on ``canvas`` (a pinhole canvas)."""
+    if not view.k1:
+        homography = edge_to_opencv(homography_between(canvas, view))
+        return cv2.warpPerspective(canvas_image, homography, (view.width, view.height),
+                                   flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    # Through a lens: each pixel's centre, undistorted, then carried onto the canvas.
+    xs, ys = np.meshgrid(np.arange(view.width) + 0.5, np.arange(view.height) + 0.5)
+    ideal = view.undistort(np.c_[xs.ravel(), ys.ravel()])
+    mapped = np.c_[ideal, np.ones(len(ideal))] @ homography_between(view, canvas).T
+    source = (mapped[:, :2] / mapped[:, 2:3] - 0.5).astype(np.float32).reshape(view.height, view.width, 2)
+    return cv2.remap(canvas_image, source[..., 0], source[..., 1], cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REFLECT)
 
 
 def expose(image: np.ndarray, rng: np.random.Generator, jpeg_quality: int = 92) -> np.ndarray:
@@ -271,6 +299,8 @@ def phone_view(width: int, height: int, equivalent_mm: float = 26.0) -> View:
 SETUPS = {
     "rig 1280×720": Setup("rig 1280×720", rig_view(1280, 720), rig_view(1280, 720)),
     "rig 1920×1080": Setup("rig 1920×1080", rig_view(1920, 1080), rig_view(1920, 1080)),
+    "rig 1280×720, lens k1 = -0.2": Setup("rig 1280×720, lens k1 = -0.2", replace(rig_view(1280, 720), k1=-0.2),
+                                          replace(rig_view(1280, 720), k1=-0.2)),
     "phone 2048×1536": Setup("phone 2048×1536", phone_view(2048, 1536), phone_view(2048, 1536),
                              max_pan=15.0, max_tilt=10.0, max_roll=3.0, base_tilt=(-45.0, 0.0)),
     "phone 1000×750": Setup("phone 1000×750", phone_view(1000, 750), phone_view(1000, 750),
@@ -280,6 +310,9 @@ SETUPS = {
         max_pan=15.0, max_tilt=10.0, max_roll=3.0, base_tilt=(-45.0, 0.0)),
     "phone 2048×1536 (2× tele) → rig 1920×1080": Setup(
         "phone 2048×1536 (2× tele) → rig 1920×1080", phone_view(2048, 1536, 52.0), rig_view(1920, 1080),
+        max_roll=3.0),
+    "rig 1920×1080 → phone 1000×750 (2× tele)": Setup(
+        "rig 1920×1080 → phone 1000×750 (2× tele)", rig_view(1920, 1080), phone_view(1000, 750, 52.0),
         max_roll=3.0),
 }
 

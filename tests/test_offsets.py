@@ -60,12 +60,13 @@ def test_the_truth_of_a_pure_pan_is_f_tan_pan():
     assert y_px == pytest.approx(0.0, abs=1e-9)
 
 
-def test_a_rendered_dot_lands_where_the_truth_says():
-    centred = replace(RIG_720, pan=3.0, tilt=-25.0)
-    offset = replace(RIG_720, pan=9.5, tilt=-21.0)
+@pytest.mark.parametrize("k1", [0.0, -0.2])
+def test_a_rendered_dot_lands_where_the_truth_says(k1):
+    centred = replace(RIG_360, pan=3.0, tilt=-25.0, k1=k1)
+    offset = replace(RIG_360, pan=9.5, tilt=-21.0, k1=k1)
     canvas = rp.canvas_for([centred, offset], centred)
     image = np.zeros((canvas.height, canvas.width, 3), np.uint8)
-    u, v, w = rp.homography_between(centred, canvas) @ np.array([*centred.centre, 1.0])
+    u, v, w = rp.homography_between(centred, canvas) @ np.array([*centred.undistort([centred.centre])[0], 1.0])
     # cv2.circle takes centre-based pixels: the edge-based point less half a pixel.
     centre = (round((u / w - 0.5) * 16), round((v / w - 0.5) * 16))
     cv2.circle(image, centre, 6 * 16, (255, 255, 255), -1, cv2.LINE_AA, shift=4)
