@@ -18,6 +18,11 @@ COMMAND_MODULES = [
     "scheduler.commands.calibrate",
     "scheduler.commands.label",
     "scheduler.commands.review",
+    "scheduler.commands.train",
+    "scheduler.commands.eval",
+    "scheduler.commands.predict",
+    "scheduler.commands.collect",
+    "scheduler.commands.synth",
 ]
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
