@@ -21,6 +21,9 @@ COMMAND_MODULES = [
     "scheduler.commands.train",
     "scheduler.commands.eval",
     "scheduler.commands.predict",
+    "scheduler.commands.train",
+    "scheduler.commands.eval",
+    "scheduler.commands.predict",
     "scheduler.commands.collect",
     "scheduler.commands.synth",
 ]

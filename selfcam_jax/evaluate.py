@@ -1,0 +1,207 @@
+"""Evaluation (SPEC §4, thesis 4.3 and chapter 6): the Table 6.1 row of a
+model on a labelled set, the same split by "saliency map produced" (thesis
+6.2) and by subset (cluttered, uncluttered, plants), and a confusion matrix
+per direction head; Markdown and JSON reports.
+
+Metrics: **model accuracy** = share of frames with the pan or the tilt
+direction right (or both); **X / Y accuracy** = pan / tilt direction right;
+**X_mag, Y_mag, Zoom RMSE** in bins between the signed predicted bin
+(direction × bin) and the signed true bin (a "none" direction is bin 0);
+**inference time** = median seconds per frame of the policy (resize, saliency,
+network) called on one frame at a time, as the rig calls it.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from selfcam_jax.binning import (DIRECTION_HEADS, DIR_NONE, BinSpec, direction_sign, encode,
+                                 magnitude_bin, predictions)
+
+DIRECTION_NAMES = ("negative", "none", "positive")
+TABLE_HEADER = ("| model | saliency | transfer | images | model acc. | X acc. | Y acc. | "
+                "X_mag RMSE | Y_mag RMSE | Zoom RMSE | inference (s) |\n"
+                "|---|---|---|---|---|---|---|---|---|---|---|")
+
+
+@dataclass(frozen=True)
+class Predictions:
+    """Per-frame predicted and true head values: direction classes 0/1/2 and
+    magnitude bins (x, y) or zoom steps."""
+
+    predicted: dict[str, np.ndarray]
+    true: dict[str, np.ndarray]
+    produced: np.ndarray  # the saliency map survived the threshold
+
+    @classmethod
+    def from_outputs(cls, outputs: Mapping[str, np.ndarray], dx: np.ndarray, dy: np.ndarray,
+                     dz: np.ndarray, produced: np.ndarray, head_kind: str,
+                     bins: BinSpec = BinSpec()) -> "Predictions":
+        chosen = {k: np.asarray(v) for k, v in predictions(outputs, head_kind).items()}
+        if head_kind == "regression":  # scalar magnitudes -> the bins they fall in
+            chosen["pan_mag"] = magnitude_bin(chosen["pan_mag"], bins.x_bins)
+            chosen["tilt_mag"] = magnitude_bin(chosen["tilt_mag"], bins.y_bins)
+            chosen["zoom_mag"] = np.clip(np.round(chosen["zoom_mag"]), 0, bins.zoom_max).astype(np.int32)
+        true = {k: np.asarray(v) for k, v in encode(np.asarray(dx), np.asarray(dy),
+                                                     np.asarray(dz), bins).items()}
+        return cls(chosen, true, np.asarray(produced, bool))
+
+    def __len__(self) -> int:
+        return int(self.produced.shape[0])
+
+    def select(self, keep: np.ndarray) -> "Predictions":
+        keep = np.asarray(keep, bool)
+        return Predictions({k: v[keep] for k, v in self.predicted.items()},
+                           {k: v[keep] for k, v in self.true.items()}, self.produced[keep])
+
+    def signed_bins(self, head: str, which: str) -> np.ndarray:
+        """direction sign × magnitude bin of one axis (pan, tilt, zoom)."""
+        values = self.predicted if which == "predicted" else self.true
+        return direction_sign(values[f"{head}_dir"]) * values[f"{head}_mag"]
+
+
+def _rmse(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.sqrt(np.mean((a.astype(np.float64) - b) ** 2))) if a.size else float("nan")
+
+
+def direction_metrics(p: Predictions) -> dict[str, float]:
+    """The Table 6.1 numbers (without inference time) of a set of predictions."""
+    if len(p) == 0:
+        return {"images": 0}
+    right = {h: p.predicted[h] == p.true[h] for h in DIRECTION_HEADS}
+    return {
+        "images": len(p),
+        "model_accuracy": float(np.mean(right["pan_dir"] | right["tilt_dir"])),
+        "x_accuracy": float(np.mean(right["pan_dir"])),
+        "y_accuracy": float(np.mean(right["tilt_dir"])),
+        "zoom_accuracy": float(np.mean(right["zoom_dir"])),
+        "both_accuracy": float(np.mean(right["pan_dir"] & right["tilt_dir"])),
+        "x_mag_rmse": _rmse(p.signed_bins("pan", "predicted"), p.signed_bins("pan", "true")),
+        "y_mag_rmse": _rmse(p.signed_bins("tilt", "predicted"), p.signed_bins("tilt", "true")),
+        "zoom_rmse": _rmse(p.signed_bins("zoom", "predicted"), p.signed_bins("zoom", "true")),
+        "saliency_produced": float(np.mean(p.produced)),
+    }
+
+
+def confusion(p: Predictions, head: str) -> list[list[int]]:
+    """3×3 counts, rows = true direction, columns = predicted (negative, none, positive)."""
+    matrix = np.zeros((3, 3), int)
+    np.add.at(matrix, (p.true[head], p.predicted[head]), 1)
+    return matrix.tolist()
+
+
+def report(p: Predictions, kinds: Mapping[str, np.ndarray], inference_s: float,
+           model: Mapping[str, object]) -> dict:
+    """Everything ``selfcam eval`` writes: overall row, saliency split, subset
+    rows (``kinds``: name -> which frames) and confusion matrices."""
+    rows = {"all": direction_metrics(p)}
+    rows["all"]["inference_s"] = inference_s
+    split = {"saliency map produced": direction_metrics(p.select(p.produced)),
+             "no saliency map": direction_metrics(p.select(~p.produced))}
+    subsets = {name: direction_metrics(p.select(keep)) for name, keep in kinds.items() if np.any(keep)}
+    return {"model": dict(model), "all": rows["all"], "by_saliency": split, "by_subset": subsets,
+            "confusion": {h: confusion(p, h) for h in DIRECTION_HEADS}}
+
+
+def table_row(label: str, metrics: Mapping[str, float], saliency: str = "", transfer: str = "") -> str:
+    if not metrics.get("images"):
+        return f"| {label} | {saliency} | {transfer} | 0 | – | – | – | – | – | – | – |"
+    inference = metrics.get("inference_s")
+    return (f"| {label} | {saliency} | {transfer} | {metrics['images']} | "
+            f"{metrics['model_accuracy']:.1%} | {metrics['x_accuracy']:.1%} | "
+            f"{metrics['y_accuracy']:.1%} | {metrics['x_mag_rmse']:.2f} | {metrics['y_mag_rmse']:.2f} | "
+            f"{metrics['zoom_rmse']:.2f} | {'–' if inference is None else f'{inference:.4f}'} |")
+
+
+def markdown(result: Mapping) -> str:
+    model = result["model"]
+    saliency = "yes" if model.get("saliency") else "no"
+    transfer = "yes" if model.get("transfer") else "no"
+    lines = [f"# Evaluation of {model.get('name', 'model')} ({model.get('model_id', '')})", "",
+             f"Labels: `{model.get('labels', '')}`, subset `{model.get('subset', '')}`.", "",
+             TABLE_HEADER, table_row(str(model.get("arch", "")), result["all"], saliency, transfer), "",
+             "## Saliency map produced or not (thesis 6.2)", "", TABLE_HEADER]
+    lines += [table_row(name, m, saliency, transfer) for name, m in result["by_saliency"].items()]
+    lines += ["", "## By subset", "", TABLE_HEADER]
+    lines += [table_row(name, m, saliency, transfer) for name, m in result["by_subset"].items()]
+    lines += ["", "## Confusion matrices (rows: true, columns: predicted)", ""]
+    for head, matrix in result["confusion"].items():
+        lines += [f"**{head}**", "", "| true \\ predicted | " + " | ".join(DIRECTION_NAMES) + " |",
+                  "|---|---|---|---|"]
+        lines += [f"| {DIRECTION_NAMES[i]} | " + " | ".join(str(c) for c in row) + " |"
+                  for i, row in enumerate(matrix)]
+        lines.append("")
+    return "\n".join(lines)
+
+
+def time_policy(policy, frames: list[np.ndarray], repeats: int = 1) -> float:
+    """Median seconds per single-frame call (after one warm-up call)."""
+    policy(frames[0])
+    times = []
+    for _ in range(repeats):
+        for frame in frames:
+            started = time.perf_counter()
+            policy(frame)
+            times.append(time.perf_counter() - started)
+    return float(np.median(times))
+
+
+def write_report(result: Mapping, out_prefix: Path) -> tuple[Path, Path]:
+    from rig.files import atomic_write_text
+    json_path, md_path = out_prefix.with_suffix(".json"), out_prefix.with_suffix(".md")
+    atomic_write_text(json_path, json.dumps(result, indent=1) + "\n")
+    atomic_write_text(md_path, markdown(result) + "\n")
+    return json_path, md_path
+
+
+def subset_kinds(examples, dataset_dir: Path) -> dict[str, np.ndarray]:
+    """Which frames are plants, and (where the data set's recipe.json says
+    which scenes are cluttered) which are cluttered / uncluttered."""
+    from selfcam_jax.data import scene_kinds
+    kinds = scene_kinds(dataset_dir)
+    found = {"plants": np.array([e.is_plant for e in examples]),
+             "objects": np.array([not e.is_plant for e in examples])}
+    for kind in ("cluttered", "uncluttered"):
+        found[kind] = np.array([kinds.get(e.scene_id) == kind for e in examples])
+    return found
+
+
+def evaluate_policy(policy, labels: str | Path, subset_name: str = "test", batch_size: int = 32,
+                    timing_frames: int = 20, quiet: bool = False) -> dict:
+    """The full report of a LearnedPolicy on one subset of a labels CSV. The
+    frames go through the evaluation pipeline (no random augmentation; the
+    zoom crop seeded per image, as for validation)."""
+    from tqdm import tqdm
+
+    from rig.problems import bad_input
+    from selfcam_jax.data import AugmentConfig, Batches, PipelineConfig, load_examples, read_image, subset
+
+    examples = subset(load_examples(labels), subset_name)
+    if not examples:
+        raise bad_input(labels, f"no rows with subset = {subset_name!r}", key="subset", value=subset_name)
+    augment = AugmentConfig(**policy.description.get("augment", {}))
+    pipeline = PipelineConfig(image_size=policy.image_size, batch_size=batch_size, workers=2,
+                              augment=augment, bins=policy.bins)
+    outputs, produced, truth = [], [], []
+    for batch in tqdm(Batches(examples, pipeline, train=False), desc=f"eval {subset_name}",
+                      unit="batch", disable=quiet):
+        out, found, _ = policy.predict_batch(batch["frames"])
+        outputs.append(out)
+        produced.append(found)
+        truth.append(batch)
+    joined = {k: np.concatenate([o[k] for o in outputs]) for k in outputs[0]}
+    p = Predictions.from_outputs(joined, *(np.concatenate([b[k] for b in truth]) for k in ("dx", "dy", "dz")),
+                                 np.concatenate(produced), policy.head_kind, policy.bins)
+    frames = [read_image(e.image) for e in examples[:max(1, timing_frames)]]
+    model = {**{k: policy.description.get(k) for k in ("name", "model_id", "arch", "width", "head_kind",
+                                                       "image_size")},
+             "saliency": bool(policy.description.get("saliency")),
+             "transfer": bool(policy.description.get("pretrained")),
+             "labels": str(labels), "subset": subset_name}
+    return report(p, subset_kinds(examples, Path(labels).parent), time_policy(policy, frames), model)

@@ -1,0 +1,113 @@
+"""The learned policy (SPEC §10): a trained checkpoint folder -> a callable
+``policy(frame_bgr, zoom_level=None) -> Action``.
+
+The frame, of any size, is resized to the network's square input exactly as
+the training pipeline resizes it (``cv2.INTER_AREA``), run through the
+frozen saliency net and the frame-to-action net, and the six heads are
+decoded into an Action (directions as the network chose them, magnitudes at
+their bin centres). The offsets are normalised image offsets: the night loop
+turns them into gimbal targets through the rig's calibration
+(``Calibration.offset_to_target``), so one model serves any camera and head.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from rig.problems import bad_input
+from selfcam_jax.action import Action
+from selfcam_jax.binning import BinSpec, actions_from_outputs
+from selfcam_jax.nets import SaliencyAugmentedNet, build_frame_to_action, build_saliency
+
+MODEL_JSON = "model.json"
+VARIABLES = "model"
+
+
+@dataclass(frozen=True)
+class Analysis:
+    action: Action
+    saliency: np.ndarray | None  # the thresholded map, S×S float in [0, 1]; None without saliency
+    produced: bool
+
+
+def resize_frame(frame_bgr: np.ndarray, size: int) -> np.ndarray:
+    """Any H×W×3 uint8 BGR frame -> size×size, as the training pipeline does."""
+    if frame_bgr.ndim != 3 or frame_bgr.shape[2] != 3 or frame_bgr.dtype != np.uint8:
+        raise ValueError(f"expected an H×W×3 uint8 BGR frame, got {frame_bgr.dtype} "
+                         f"{frame_bgr.shape}")
+    return cv2.resize(frame_bgr, (size, size), interpolation=cv2.INTER_AREA)
+
+
+class LearnedPolicy:
+    """A trained saliency + frame-to-action model, ready for the night loop."""
+
+    name = "learned"
+
+    def __init__(self, description: dict[str, Any], model: SaliencyAugmentedNet, variables: dict,
+                 folder: Path):
+        self.description = description
+        self.model = model
+        self.variables = variables
+        self.folder = folder
+        self.model_id = str(description["model_id"])
+        self.image_size = int(description["image_size"])
+        self.head_kind = str(description["head_kind"])
+        self.bins = BinSpec(**description.get("bins", {}))
+        self._forward = jax.jit(self._outputs)
+
+    @classmethod
+    def from_checkpoint(cls, folder: str | Path) -> "LearnedPolicy":
+        folder = Path(folder)
+        described = folder / MODEL_JSON
+        if not described.is_file():
+            raise FileNotFoundError(f"{folder} is not a trained model: no {MODEL_JSON} "
+                                    f"(train one with `selfcam train`)")
+        try:
+            description = json.loads(described.read_text())
+        except json.JSONDecodeError as error:
+            raise bad_input(described, f"not valid JSON: {error}") from None
+        model = model_from_description(description)
+        from selfcam_jax.train import load_variables  # orbax restore, shared with training
+        variables = load_variables(folder / VARIABLES)
+        return cls(description, model, variables, folder)
+
+    def _outputs(self, variables: dict, frames: jax.Array):
+        x, produced = self.model.inputs(variables, frames)
+        outputs = self.model.network.apply(variables["network"], x, train=False)
+        saliency = x[..., 3] if self.model.saliency is not None else jnp.zeros(x.shape[:3])
+        return outputs, produced, saliency
+
+    def predict_batch(self, frames: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+        """Head outputs, "saliency produced" and the maps for N×S×S×3 frames."""
+        outputs, produced, saliency = self._forward(self.variables, jnp.asarray(frames))
+        return jax.tree.map(np.asarray, outputs), np.asarray(produced), np.asarray(saliency)
+
+    def analyse(self, frame_bgr: np.ndarray) -> Analysis:
+        outputs, produced, saliency = self.predict_batch(resize_frame(frame_bgr, self.image_size)[None])
+        action = actions_from_outputs(outputs, self.bins, self.head_kind, produced)[0]
+        return Analysis(action, saliency[0] if self.model.saliency is not None else None,
+                        bool(produced[0]))
+
+    def __call__(self, frame_bgr: np.ndarray, zoom_level: int | None = None) -> Action:
+        # The network infers the zoom step from the frame alone (thesis 3.1.1),
+        # so the rig's current level is not an input.
+        return self.analyse(frame_bgr).action
+
+
+def model_from_description(description: dict[str, Any]) -> SaliencyAugmentedNet:
+    bins = BinSpec(**description.get("bins", {}))
+    saliency_cfg = description.get("saliency")
+    saliency = None
+    if saliency_cfg:
+        saliency = build_saliency(saliency_cfg["backbone"], float(saliency_cfg["width"]))
+    network = build_frame_to_action(description["arch"], int(description["in_channels"]),
+                                    description["head_kind"], float(description["width"]), bins)
+    return SaliencyAugmentedNet(network, saliency)
