@@ -40,7 +40,8 @@ class ClassicalConfig:
     min_area: float = 0.0005  # smaller regions (share of the frame) are specks of noise
     grow_fraction: float = 0.02  # leaves this close (share of the width) to the plant belong to it
     zoom_gate: tuple[float, float] = (0.25, 0.5)  # zoom only when |dx|, |dy| are below these
-    fill: float = 0.8
+    overflow_extent: float = 0.5  # a region cut by the edge overflows the frame if at least this large
+    fill: float = 0.72  # a little under the framing rule's 0.8: the mask misses faint leaf edges
 
 
 @dataclass(frozen=True)
@@ -95,7 +96,15 @@ def find_subject(frame_bgr: np.ndarray, config: ClassicalConfig = ClassicalConfi
     height, width = mask.shape
     return Subject(dx=((x + w / 2) - width / 2) / (width / 2), dy=-((y + h / 2) - height / 2) / (height / 2),
                    extent_w=w / width, extent_h=h / height,
-                   cut_off=x <= 0 or y <= 0 or x + w >= width or y + h >= height, source=source)
+                   cut_off=_overflows(x, w, width, config.overflow_extent) or
+                   _overflows(y, h, height, config.overflow_extent), source=source)
+
+
+def _overflows(start: int, size: int, frame: int, least: float) -> bool:
+    """A region runs out of the frame along an axis when it touches an edge
+    and is large along it; a small region at the edge is a neighbour's leaf or
+    a speck, not a plant too big for the frame."""
+    return (start <= 0 or start + size >= frame) and size >= least * frame
 
 
 def excess_green(image_bgr: np.ndarray) -> np.ndarray:

@@ -36,8 +36,8 @@ def test_a_centred_small_plant_asks_to_zoom_in_to_frame_it():
     frame = leafy_frame((320, 180), 36)  # about 0.2 of the height
     action = load_policy("classical")(frame, zoom_level=0)
     assert (action.pan_dir, action.tilt_dir) == (NONE, NONE)
-    # framing: 0.2 of the height should fill 0.8 → keep 25 % → level 15
-    assert action.dz == pytest.approx(15, abs=1) and action.zoom_dir == POSITIVE
+    # framing: 0.2 of the height should fill 0.72 of the frame → keep 27.8 % → level 14
+    assert action.dz == pytest.approx(14, abs=1) and action.zoom_dir == POSITIVE
 
 
 def test_a_plant_cut_by_the_edge_asks_to_zoom_out():
