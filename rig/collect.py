@@ -77,7 +77,7 @@ class Witness(Protocol):
     """What a simulator knows about the rig's current view of the subject."""
 
     def offset(self) -> tuple[float, float]:
-        """The subject's true (dx, dy) (SPEC §2)."""
+        """Where the subject's centre truly is in the current view, as (dx, dy) (SPEC §2)."""
 
     def mask(self) -> np.ndarray:
         """The subject's uint8 0/255 saliency mask."""

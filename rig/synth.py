@@ -36,6 +36,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from rig import geometry
 from rig.clock import SimClock
 from rig.collect import (Centring, CollectSettings, Layout, ObjectInfo, ObjectUnusable, OffsetBounds,
                          check_dataset, collect_object)
@@ -245,14 +246,36 @@ class SimOperator:
 
 
 class SimWitness:
-    """The simulated camera's truth about one subject in its current view."""
+    """The simulated camera's truth about one subject in its current view.
+
+    The true offset is where the subject's centre appears: the point at the
+    image centre when the rig is centred on the subject exactly (the world's
+    centring pose, not the one the gimbal's steps allow), projected into the
+    current view. It is the same quantity the SIFT label measures against the
+    operator's centred image, so the two differ by the labeller's error plus
+    what the operator left uncentred; moving by it centres the subject exactly.
+    """
 
     def __init__(self, camera: SimCamera, subject_id: str):
         self.camera, self.subject_id = camera, subject_id
+        self._centre_ray: tuple[float, np.ndarray] | None = None  # (subject angle, world direction)
 
     def offset(self) -> tuple[float, float]:
-        truth = self.camera.truth(self.subject_id)
-        return truth.dx, truth.dy
+        view = self.camera.view()
+        K = self.camera.world.camera_matrix(view)
+        point = self.camera.world.centre + self._subject_direction()
+        u, v = geometry.project(K, view.pan, view.tilt, self.camera.world.centre, point[None])[0]
+        if np.isnan(u):
+            return math.inf, math.inf  # behind the camera
+        return float((u - view.width / 2) / (view.width / 2)), float(-(v - view.height / 2) / (view.height / 2))
+
+    def _subject_direction(self) -> np.ndarray:
+        """The optical axis of the exact centring pose; found again once the object is turned."""
+        world, angle = self.camera.world, self.camera.world.subject(self.subject_id).angle
+        if self._centre_ray is None or self._centre_ray[0] != angle:
+            pan, tilt = world.centring_pose(self.subject_id, self.camera.day)
+            self._centre_ray = (angle, geometry.camera_to_world(pan, tilt)[:, 2])
+        return self._centre_ray[1]
 
     def mask(self) -> np.ndarray:
         return self.camera.world.saliency_mask(self.camera.view(), self.camera.day, [self.subject_id])
