@@ -1,0 +1,86 @@
+"""The networks (SPEC §5): the PFA saliency net, the multi-head ResNet-18…152
+and MobileNetV2 frame-to-action nets, and the saliency-augmented forward pass.
+
+Training and evaluation code builds them only through the factories here::
+
+    net = build_frame_to_action("resnet101", in_channels=4)
+    saliency = build_saliency("resnet50")
+    model = SaliencyAugmentedNet(net, saliency)
+    variables = {"saliency": init_variables(saliency, key, 3),
+                 "network": init_variables(net, key, 4)}
+    outputs, produced = model.apply(variables, frames_bgr)   # (N, 224, 224, 3) BGR
+    dx, dy, dz = decode_outputs(outputs)
+"""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from selfcam_jax.binning import BinSpec, actions_from_outputs, decode_outputs
+from selfcam_jax.nets.heads import head_sizes
+from selfcam_jax.nets.layers import Dtype
+from selfcam_jax.nets.mobilenet import MobileNetV2
+from selfcam_jax.nets.pfa import PFA
+from selfcam_jax.nets.pipeline import SaliencyAugmentedNet, saliency_maps, threshold_saliency
+from selfcam_jax.nets.resnet import RESNETS, MultiHeadResNet
+
+ARCHITECTURES = (*RESNETS, "mobilenet_v2")
+SALIENCY_BACKBONES = ("vgg16", *RESNETS)
+HEAD_KINDS = ("classification", "regression")
+INPUT_SIZE = 224  # thesis 4.1
+
+
+def build_frame_to_action(arch: str, in_channels: int = 4, head_kind: str = "classification",
+                          width: float = 1.0, bins: BinSpec = BinSpec(),
+                          dtype: Dtype = jnp.float32) -> nn.Module:
+    """A frame-to-action net: ``arch`` in ARCHITECTURES, 3 (RGB) or 4 (RGB +
+    saliency) input channels, classification or regression magnitude heads,
+    channels scaled by ``width``, computing in ``dtype`` (parameters float32)."""
+    if in_channels not in (3, 4):
+        raise ValueError(f"in_channels must be 3 (RGB) or 4 (RGB + saliency), got {in_channels}")
+    if head_kind not in HEAD_KINDS:
+        raise ValueError(f"head_kind must be one of {HEAD_KINDS}, got {head_kind!r}")
+    if width <= 0:
+        raise ValueError(f"width must be positive, got {width}")
+    sizes = head_sizes(head_kind, bins)
+    regression = head_kind == "regression"
+    if arch == "mobilenet_v2":
+        return MobileNetV2(sizes, in_channels, regression, width, dtype=dtype)
+    if arch in RESNETS:
+        stages, block = RESNETS[arch]
+        return MultiHeadResNet(stages, block, sizes, in_channels, regression, width, dtype)
+    raise ValueError(f"unknown architecture {arch!r}; choose one of {', '.join(ARCHITECTURES)}")
+
+
+def build_saliency(backbone: str = "resnet50", width: float = 1.0,
+                   dtype: Dtype = jnp.float32) -> PFA:
+    """The PFA saliency net on ``backbone`` ("vgg16" or a ResNet name)."""
+    if backbone not in SALIENCY_BACKBONES:
+        raise ValueError(f"unknown saliency backbone {backbone!r}; "
+                         f"choose one of {', '.join(SALIENCY_BACKBONES)}")
+    if width <= 0:
+        raise ValueError(f"width must be positive, got {width}")
+    return PFA(backbone, width, dtype)
+
+
+# The initialiser runs once, so it is compiled without LLVM's optimisations:
+# its random-number code otherwise takes ~8× longer to compile (20 s for a
+# ResNet-18 on 2 cores) than it will ever take to run.
+ONE_OFF_COMPILER_OPTIONS = {"xla_backend_optimization_level": 0,
+                            "xla_llvm_disable_expensive_passes": True}
+
+
+def init_variables(model: nn.Module, key: jax.Array, in_channels: int,
+                   image_size: int = INPUT_SIZE) -> dict:
+    """Fresh variables ({"params", "batch_stats"}) for ``model``."""
+    dummy = jnp.zeros((1, image_size, image_size, in_channels), jnp.float32)
+    init = jax.jit(lambda k: model.init(k, dummy, train=False))
+    return init.lower(key).compile(ONE_OFF_COMPILER_OPTIONS)(key)
+
+
+__all__ = ["ARCHITECTURES", "SALIENCY_BACKBONES", "HEAD_KINDS", "INPUT_SIZE", "BinSpec",
+           "MobileNetV2", "MultiHeadResNet", "PFA", "SaliencyAugmentedNet",
+           "actions_from_outputs", "build_frame_to_action", "build_saliency", "decode_outputs",
+           "init_variables", "saliency_maps", "threshold_saliency"]
