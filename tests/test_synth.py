@@ -1,0 +1,129 @@
+"""Synthetic data sets (rig/synth.py, `selfcam synth`): the plan and its split,
+the lens that sets the zoom level, and a tiny set made end to end — its layout,
+masks and labels, resuming, and an exact rebuild from its recipe in parallel."""
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+from dataclasses import replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from rig.collect import check_dataset
+from rig.labels import read_labels
+from rig.problems import BadInput
+from rig.sim.world import View, World
+from rig.synth import SynthRecipe, build_world, choose_lens, plan_scenes, synthesise
+from scheduler.cli import main
+
+# Two one-subject scenes, rendered and labelled at 640×360 and stored at 160×90.
+TINY = SynthRecipe(images=12, seed=4, width=160, height=90, offsets=2, max_subjects=1, test_share=0.5)
+
+
+def test_the_plan_covers_the_images_and_splits_by_object_and_scene():
+    recipe = SynthRecipe(images=20000, seed=9)
+    plans = plan_scenes(recipe)
+    planned = recipe.per_object * sum(len(p.zoom_targets) for p in plans)
+    assert 20000 <= planned < 20000 + recipe.per_object * recipe.max_subjects
+    test_scenes = [p for p in plans if "test" in p.subsets]
+    assert all(set(p.subsets) == {"test"} for p in test_scenes)  # test scenes are held out whole
+    assert len(test_scenes) == round(0.1 * len(plans))
+    others = Counter(s for p in plans if p not in test_scenes for s in p.subsets)
+    assert others["val"] == round(0.25 * (others["val"] + others["train"]))
+    assert 0.25 < sum(not p.cluttered for p in plans) / len(plans) < 0.35
+    targets = Counter(z for p in plans for z in p.zoom_targets)
+    assert set(targets) == set(range(17)) and min(targets.values()) > 0.4 * max(targets.values())
+    assert {p.day for p in plans} == set(range(21))
+    assert len({p.scene_id for p in plans}) == len(plans)
+
+
+def test_plans_are_deterministic_and_a_larger_set_extends_a_smaller_one():
+    small, large = plan_scenes(SynthRecipe(images=300)), plan_scenes(SynthRecipe(images=3000))
+    assert plan_scenes(SynthRecipe(images=300)) == small
+    assert [replace(p, subsets=()) for p in small] == [replace(p, subsets=()) for p in large[:len(small)]]
+    other_seed = plan_scenes(SynthRecipe(images=300, seed=1))
+    assert not {p.scene_id for p in small} & {p.scene_id for p in other_seed}
+    assert {s for p in plan_scenes(SynthRecipe(images=300, test_share=1.0)) for s in p.subsets} == {"test"}
+
+
+def test_bad_recipes_are_named_setting_by_setting():
+    with pytest.raises(BadInput) as caught:
+        SynthRecipe(images=0, reach=1.5, width=640, height=480).check()
+    text = str(caught.value)
+    assert "--images = 0" in text and "--reach = 1.5" in text and "aspect ratio" in text
+    with pytest.raises(BadInput, match="unknown setting"):
+        SynthRecipe.from_json({"imags": 5}, "r.json")
+    with pytest.raises(BadInput, match="offsets = 'x': must be a int"):
+        SynthRecipe.from_json({"offsets": "x"}, "r.json")
+
+
+def test_the_lens_is_chosen_so_the_subject_needs_the_planned_zoom():
+    plan = plan_scenes(TINY)[0]  # a cluttered scene (the plain one takes longer to build)
+    world: World = build_world(plan, TINY)
+    subject = world.subjects()[0].id
+    for target in (0, 8, 16):
+        choose_lens(world, subject, plan.day, target, (640, 360))
+        pan, tilt = world.centring_pose(subject, plan.day)
+        truth = world.truth(View(pan, tilt, 0, 640, 360), plan.day, subject)
+        assert abs(truth.optimal_zoom - target) <= 1, (target, truth)
+
+
+@pytest.fixture(scope="module")
+def tiny_set(tmp_path_factory) -> tuple[Path, object]:
+    root = tmp_path_factory.mktemp("synth") / "set"
+    return root, synthesise(TINY, root, workers=1)
+
+
+def test_a_tiny_set_has_the_layout_and_labels_training_reads(tiny_set):
+    root, report = tiny_set
+    rows = read_labels(root / "labels.csv")
+    assert report.images == len(rows) == 12 and not report.failed and report.problems == []
+    assert check_dataset(root) == []
+    assert {r.subset for r in rows} == {"train", "test"} and {r.source for r in rows} == {"sim"}
+    for row in rows:
+        assert row.image.startswith(f"images/{row.scene_id}/{row.object_id}_")
+        image = cv2.imread(str(root / row.image))
+        mask = cv2.imread(str(root / row.image.replace("images/", "masks/", 1)), cv2.IMREAD_UNCHANGED)
+        assert image.shape == (90, 160, 3) and mask.shape == (90, 160) and set(np.unique(mask)) <= {0, 255}
+        assert abs(row.dx - row.true_dx) < 0.02 and abs(row.dy - row.true_dy) < 0.02
+    data = json.loads((root / "report.json").read_text())
+    assert data["complete"] and data["images"] == 12 and data["this_run"]["images"] == 12
+    assert data["label_error_px"]["median"] < 1.0
+    assert SynthRecipe.from_json(json.loads((root / "recipe.json").read_text()), "recipe.json") == TINY
+
+
+def test_running_again_resumes_and_other_settings_are_refused(tiny_set, tmp_path):
+    root, _ = tiny_set
+    before = (root / "labels.csv").read_text()
+    again = synthesise(TINY, root, workers=1)
+    assert again.made_now == 0 and (root / "labels.csv").read_text() == before
+    with pytest.raises(BadInput, match="other settings \\(offsets\\)"):
+        synthesise(replace(TINY, offsets=3), root)
+    (tmp_path / "notes.txt").write_text("mine")
+    with pytest.raises(BadInput, match="not a synth data set"):
+        synthesise(TINY, tmp_path)
+
+
+@pytest.mark.slow
+def test_the_recipe_rebuilds_the_set_exactly_with_two_workers(tiny_set, tmp_path, capsys):
+    root, _ = tiny_set
+    copy = tmp_path / "copy"
+    assert main(["synth", "--out", str(copy), "--recipe", str(root / "recipe.json"), "--workers", "2",
+                 "--no-progress"]) == 0
+    assert "12 images of 2 objects in 2 scenes" in capsys.readouterr().out
+    assert (copy / "labels.csv").read_text() == (root / "labels.csv").read_text()
+    for path in sorted((root / "images").rglob("*.png"))[:4]:
+        assert (copy / path.relative_to(root)).read_bytes() == path.read_bytes()
+    assert main(["synth", "--out", str(copy), "--verify"]) == 0
+
+
+def test_synth_command_reports_bad_input(tmp_path, capsys):
+    assert main(["synth", "--out", str(tmp_path / "x"), "--images", "0", "--width", "100"]) == 2
+    err = capsys.readouterr().err
+    assert "--images = 0" in err and "aspect ratio" in err
+    assert main(["synth", "--out", str(tmp_path), "--verify"]) == 2
+    assert "holds no labels.csv" in capsys.readouterr().err
