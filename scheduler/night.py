@@ -2,12 +2,32 @@
 pan/tilt/zoom, then loop frame → policy → move until the policy says the plant
 is centred and framed or the step limit is reached, and save the image.
 
-A plant that fails is recorded with its reason and the night goes on.
+What can go wrong, and what a night does about it:
+
+- The camera or the gimbal drops out (CameraError, GimbalError): the plant is
+  tried again from its stored position after a back-off on the rig's clock, a
+  bounded number of times (the backends reconnect on the next call); then it
+  is recorded as failed with the reason and the night goes on with the next
+  plant. Several plants failing in a row means the device is gone: the night
+  stops, and a rerun completes the rest.
+- The policy misbehaves: it raises or returns NaN, oscillates (the offset on an
+  axis flips sign without shrinking, three frames running), would take the
+  camera away from the plant (further than ``max_wander_deg`` from the stored
+  position), or does not converge within the step limit. With a fallback
+  policy configured the plant is then framed again by the classical policy; a
+  view from a policy that behaved but did not converge is kept as a last
+  resort before the stored position itself, where the image is taken when no
+  policy behaved. The manifest's ``fallback`` column says which was used and
+  its ``error`` column why.
+- The disk fills up: free space is checked before each plant against
+  ``min_free_bytes``, and a write that fails for want of space stops the night
+  cleanly; nothing half-written is left (every file is written atomically).
 """
 
 from __future__ import annotations
 
 import datetime as dt
+import errno
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -16,33 +36,59 @@ import numpy as np
 
 from rig.calibration import Calibration
 from rig.camera import CameraError
-from rig.gimbal import GimbalError
+from rig.gimbal import GimbalError, LimitError
 from rig.rig import Pose, Rig
 from rig.zoom import clamp_level
-from scheduler.captures import CaptureStore
+from scheduler.captures import CaptureStore, row_from_sidecar
 from scheduler.roster import Plant
 from selfcam_jax.action import Action
 from selfcam_jax.policy import Policy
+
+DEVICE_ERRORS = (CameraError, GimbalError)
+NO_SPACE_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
+STORED_POSITION = "stored_position"
 
 
 @dataclass(frozen=True)
 class LoopSettings:
     max_steps: int = 8
     conversion: str = "ray"
+    max_wander_deg: float = 6.0  # farther than this from the stored position is another plant
+    oscillation_min: float = 0.05  # offsets smaller than this flipping sign are hovering, not oscillating
+
+
+@dataclass(frozen=True)
+class RetrySettings:
+    attempts: int = 1  # tries per plant when the camera or gimbal fails
+    backoff_s: float = 2.0  # wait before the second try; doubled before each next one
+    max_backoff_s: float = 60.0
+    stop_after_failed_plants: int = 0  # this many plants failing in a row stop the night; 0 = never
+
+    def wait_before(self, attempt: int) -> float:
+        """Seconds to wait before try number ``attempt`` (2, 3, ...)."""
+        return min(self.backoff_s * 2 ** (attempt - 2), self.max_backoff_s)
+
+
+class DiskFull(Exception):
+    """Too little free space to save another capture; the night stops cleanly."""
 
 
 @dataclass
 class PlantResult:
     plant: Plant
-    status: str  # "converged", "not_converged" (image saved at the step limit), "failed" (no image)
+    status: str  # "converged", "not_converged" (an image saved anyway), "failed" (no image)
     steps: int = 0
     pose: Pose | None = None
     action: Action | None = None
     rig_seconds: float = 0.0
     image: str = ""
     error: str = ""
+    fallback: str = ""  # "", the fallback policy's name, or "stored_position"
+    attempts: int = 1
+    device_failure: bool = False  # failed because the camera or gimbal did
     truth: dict | None = None  # the simulator's truth for the final view
     trace: list[dict] = field(default_factory=list)
+    policy_runs: list[dict] = field(default_factory=list)  # each policy tried: name, outcome, steps
 
     @property
     def converged(self) -> bool:
@@ -62,31 +108,157 @@ class NightContext:
     settings: LoopSettings = LoopSettings()
     rig_id: str = ""
     extra_sidecar: dict = field(default_factory=dict)
+    fallback_policy: Policy | None = None  # None: no fallbacks, a misbehaving policy fails the plant
+    retry: RetrySettings = RetrySettings()
+    min_free_bytes: int = 0
+    free_bytes: Callable[[], int] | None = None  # default: the captures folder's file system
+    on_event: Callable[..., None] = lambda event, **fields: None  # retries and results, for the journal
+
+
+@dataclass
+class PolicyRun:
+    """One policy's loop on one plant."""
+
+    policy: Policy
+    outcome: str  # "converged", "not_converged" (behaved, hit the step limit) or "misbehaved"
+    reason: str = ""
+    frame: np.ndarray | None = None
+    pose: Pose | None = None
+    action: Action | None = None
+    steps: int = 0
+    trace: list[dict] = field(default_factory=list)
 
 
 def centre_plant(ctx: NightContext, plant: Plant, on_step: Callable[[int, Action], None] | None = None
                  ) -> tuple[np.ndarray, PlantResult]:
     """Drive the rig onto one plant; return the final frame and what happened."""
-    rig, started = ctx.rig, ctx.rig.clock.now()
+    started = ctx.rig.clock.now()
+    if ctx.fallback_policy is None:
+        run = drive(ctx, plant, ctx.policy, on_step, checked=False)
+        frame, result = run.frame, _result(plant, run, fallback="")
+    else:
+        frame, result = _centre_with_fallbacks(ctx, plant, on_step)
+    result.rig_seconds = ctx.rig.clock.now() - started
+    return frame, result
+
+
+def _centre_with_fallbacks(ctx: NightContext, plant: Plant, on_step) -> tuple[np.ndarray, PlantResult]:
+    """The configured policy, then the fallback policy, then the stored position."""
+    policies = [ctx.policy] + ([ctx.fallback_policy] if ctx.fallback_policy.name != ctx.policy.name else [])
+    runs: list[PolicyRun] = []
+    for policy in policies:
+        runs.append(drive(ctx, plant, policy, on_step, checked=True))
+        if runs[-1].outcome == "converged":
+            break
+    chosen = runs[-1] if runs[-1].outcome == "converged" else _last_that_behaved(runs)
+    reasons = "; ".join(f"{r.policy.name}: {r.reason}" for r in runs if r.outcome != "converged")
+    if chosen is None:
+        pose = ctx.rig.move_to(plant.pan, plant.tilt, plant.zoom)
+        result = PlantResult(plant, status="not_converged", pose=pose, fallback=STORED_POSITION, error=reasons)
+        frame = ctx.rig.frame()
+    else:
+        fallback = "" if chosen.policy is ctx.policy else chosen.policy.name
+        result = _result(plant, chosen, fallback=fallback, error=reasons)
+        frame = chosen.frame
+        if chosen is not runs[-1]:  # a later policy moved the head away: go back for a fresh frame
+            ctx.rig.move_to(chosen.pose.pan, chosen.pose.tilt, chosen.pose.zoom)
+            frame = ctx.rig.frame()
+    result.trace = [step for run in runs for step in run.trace]
+    result.policy_runs = [{"policy": r.policy.name, "model_id": r.policy.model_id, "outcome": r.outcome,
+                           "reason": r.reason, "steps": r.steps} for r in runs]
+    return frame, result
+
+
+def _last_that_behaved(runs: list[PolicyRun]) -> PolicyRun | None:
+    behaved = [r for r in runs if r.outcome == "not_converged"]
+    return behaved[-1] if behaved else None
+
+
+def _result(plant: Plant, run: PolicyRun, fallback: str, error: str = "") -> PlantResult:
+    return PlantResult(plant, status="converged" if run.outcome == "converged" else "not_converged",
+                       steps=run.steps, pose=run.pose, action=run.action, fallback=fallback, error=error,
+                       trace=list(run.trace))
+
+
+def drive(ctx: NightContext, plant: Plant, policy: Policy, on_step: Callable[[int, Action], None] | None,
+          checked: bool) -> PolicyRun:
+    """One policy's loop from the stored position. ``checked``: a misbehaving
+    policy ends its run as "misbehaved" (else its ValueError fails the plant,
+    and it may wander and oscillate until the step limit)."""
+    rig = ctx.rig
     pose = rig.move_to(plant.pan, plant.tilt, plant.zoom)
-    result = PlantResult(plant, status="not_converged")
+    run = PolicyRun(policy, outcome="not_converged", pose=pose)
     for step in range(ctx.settings.max_steps + 1):
-        frame = rig.frame()
-        action = ctx.policy(frame, zoom_level=pose.zoom)
-        _check_action(action)
-        result.trace.append({"step": step, "pan": pose.pan, "tilt": pose.tilt, "zoom": pose.zoom, **action.as_dict()})
-        result.action, result.steps = action, step
+        run.frame = rig.frame()
+        action, problem = _ask(policy, run.frame, pose.zoom, checked)
+        if problem:
+            return _misbehaved(run, f"at move {step}: {problem}")
+        run.trace.append({"step": step, "policy": policy.name, "pan": pose.pan, "tilt": pose.tilt,
+                          "zoom": pose.zoom, **action.as_dict()})
+        run.action, run.steps = action, step
         if on_step:
             on_step(step, action)
         if action.converged:
-            result.status = "converged"
-            break
+            run.outcome = "converged"
+            return run
+        problem = oscillation(run.trace, ctx.settings.oscillation_min) if checked else None
+        if problem:
+            return _misbehaved(run, problem)
         if step == ctx.settings.max_steps:
-            break
-        pose = rig.move_to(*next_pose(ctx, frame, pose, action))
-    result.pose = pose
-    result.rig_seconds = rig.clock.now() - started
-    return frame, result
+            run.reason = f"not converged in {ctx.settings.max_steps} moves"
+            return run
+        target = next_pose(ctx, run.frame, pose, action)
+        problem = wander(plant, target, ctx.settings.max_wander_deg) if checked else None
+        if problem:
+            return _misbehaved(run, f"at move {step}: {problem}")
+        pose = run.pose = rig.move_to(*target)
+    return run
+
+
+def _misbehaved(run: PolicyRun, reason: str) -> PolicyRun:
+    run.outcome, run.reason = "misbehaved", reason
+    return run
+
+
+def _ask(policy: Policy, frame: np.ndarray, zoom: int, checked: bool) -> tuple[Action | None, str]:
+    """The policy's action, or (None, what went wrong) when it misbehaves."""
+    if not checked:
+        action = policy(frame, zoom_level=zoom)
+        _check_action(action)
+        return action, ""
+    try:
+        action = policy(frame, zoom_level=zoom)
+        _check_action(action)
+    except DEVICE_ERRORS:
+        raise
+    except Exception as error:  # any failure of a model is the model's, not the night's
+        return None, f"{type(error).__name__}: {error}"
+    return action, ""
+
+
+def oscillation(trace: list[dict], smallest: float) -> str:
+    """Why the loop is oscillating, or "": on some axis the last three offsets
+    alternate in sign, none is below ``smallest`` (hovering within a few
+    pixels of the centre is not oscillating) and none is smaller than 0.8 of
+    the one before (a loop that converges shrinks them)."""
+    for key, floor in (("dx", smallest), ("dy", smallest), ("dz", 2)):
+        values = [step[key] for step in trace[-3:]]
+        if len(values) < 3 or min(abs(v) for v in values) < floor:
+            continue
+        alternating = all(a * b < 0 for a, b in zip(values, values[1:]))
+        not_shrinking = all(abs(b) >= 0.8 * abs(a) for a, b in zip(values, values[1:]))
+        if alternating and not_shrinking:
+            return f"oscillating: {key} went " + ", ".join(f"{v:+.3g}" for v in values)
+    return ""
+
+
+def wander(plant: Plant, target: tuple[float, float, int], limit: float) -> str:
+    pan, tilt, _ = target
+    away = max(abs(pan - plant.pan), abs(tilt - plant.tilt))
+    if away <= limit:
+        return ""
+    return (f"would move to pan {pan:.2f}°, tilt {tilt:.2f}°, {away:.1f}° from the stored position "
+            f"(more than max_wander_deg = {limit:g}°: another plant's place)")
 
 
 def next_pose(ctx: NightContext, frame: np.ndarray, pose: Pose, action: Action) -> tuple[float, float, int]:
@@ -101,53 +273,146 @@ def next_pose(ctx: NightContext, frame: np.ndarray, pose: Pose, action: Action) 
 
 
 def _check_action(action: Action) -> None:
-    if not all(math.isfinite(v) for v in (action.dx, action.dy)):
-        raise ValueError(f"policy returned a non-finite offset dx={action.dx}, dy={action.dy}")
+    if not all(math.isfinite(v) for v in (action.dx, action.dy, action.dz)):
+        raise ValueError(f"policy returned a non-finite offset dx={action.dx}, dy={action.dy}, dz={action.dz}")
 
 
 def image_plant(ctx: NightContext, plant: Plant, truth: Callable[[str], dict] | None = None,
                 on_step: Callable[[int, Action], None] | None = None) -> PlantResult:
-    """Centre one plant, save its image, sidecar and manifest row; a rig or
-    policy failure is recorded as a failed row and does not stop the night."""
-    try:
-        frame, result = centre_plant(ctx, plant, on_step)
-    except (GimbalError, CameraError, ValueError) as error:
-        result = PlantResult(plant, status="failed", error=f"{type(error).__name__}: {error}")
-        _record(ctx, result, taken=ctx.clock_to_time(ctx.rig.clock.now()))
-        return result
+    """Centre one plant, save its image, sidecar and manifest row. A camera or
+    gimbal failure is retried (``ctx.retry``), then recorded as a failed row;
+    it does not stop the night. Raises DiskFull when the image cannot be saved
+    for want of space."""
+    failures: list[str] = []
+    for attempt in range(1, ctx.retry.attempts + 1):
+        if attempt > 1:
+            wait = ctx.retry.wait_before(attempt)
+            ctx.on_event("retry", plant=plant.id, attempt=attempt, after_s=wait, error=failures[-1])
+            ctx.rig.clock.sleep(wait)
+        try:
+            frame, result = centre_plant(ctx, plant, on_step)
+            break
+        except LimitError as error:  # a bug or a bad config: trying again would do the same
+            return _failed(ctx, plant, f"{type(error).__name__}: {error}", attempt)
+        except DEVICE_ERRORS as error:
+            failures.append(f"{type(error).__name__}: {error}")
+        except ValueError as error:  # a policy's bad output, with fallbacks off
+            return _failed(ctx, plant, f"{type(error).__name__}: {error}", attempt)
+    else:
+        tries = f" ({ctx.retry.attempts} tries)" if ctx.retry.attempts > 1 else ""
+        return _failed(ctx, plant, failures[-1] + tries, ctx.retry.attempts, device=True)
+    result.attempts = attempt
     if truth is not None:
         result.truth = truth(plant.id)
-    taken = ctx.clock_to_time(ctx.rig.clock.now())
-    paths = ctx.store.paths(ctx.night, plant.id, taken)
-    ctx.store.save(paths, frame, _sidecar(ctx, result, taken, paths.image.name))
-    result.image = ctx.store.relative(paths.image)
-    _record(ctx, result, taken, sidecar=ctx.store.relative(paths.sidecar))
+    _save(ctx, frame, result)
     return result
+
+
+def _failed(ctx: NightContext, plant: Plant, error: str, attempts: int, device: bool = False) -> PlantResult:
+    result = PlantResult(plant, status="failed", error=error, attempts=attempts, device_failure=device)
+    taken = ctx.clock_to_time(ctx.rig.clock.now())
+    ctx.store.append(_record(ctx, result, taken))
+    ctx.on_event("plant", plant=plant.id, status=result.status, image="", error=error, fallback="",
+                 attempts=attempts)
+    return result
+
+
+def _save(ctx: NightContext, frame: np.ndarray, result: PlantResult) -> None:
+    taken = ctx.clock_to_time(ctx.rig.clock.now())
+    paths = ctx.store.paths(ctx.night, result.plant.id, taken)
+    sidecar = _sidecar(ctx, result, taken, paths.image.name)
+    try:
+        ctx.store.save(paths, frame, sidecar)
+    except OSError as error:
+        if not paths.image.exists():  # the capture never committed: leave no sidecar without its image
+            paths.sidecar.unlink(missing_ok=True)
+        if error.errno in NO_SPACE_ERRNOS:
+            raise DiskFull(f"could not save {paths.image.name}: {error.strerror} ({ctx.store.root})") from error
+        raise
+    result.image = ctx.store.relative(paths.image)
+    ctx.store.append(row_from_sidecar(sidecar, result.image, ctx.store.relative(paths.sidecar)))
+    ctx.on_event("plant", plant=result.plant.id, status=result.status, image=result.image, error=result.error,
+                 fallback=result.fallback, attempts=result.attempts)
+
+
+class NightWatcher:
+    """What a caller sees of a night as it goes (progress bars, logs); the
+    defaults ignore it."""
+
+    def step(self, plant: Plant, step: int, action: Action) -> None:
+        pass
+
+    def plant_done(self, result: PlantResult) -> None:
+        pass
+
+
+@dataclass
+class NightProgress:
+    results: list[PlantResult] = field(default_factory=list)
+    stopped: str = ""  # why the night stopped before its last plant: "disk", "devices", "signal"
+    message: str = ""
+
+
+def image_night(ctx: NightContext, plants: list[Plant], truth: Callable[[str], dict] | None = None,
+                should_stop: Callable[[], bool] = lambda: False, watcher: NightWatcher = NightWatcher()
+                ) -> NightProgress:
+    """Image the plants in order until done, or until a stop request, too
+    little disk, or a device that keeps failing stops the night cleanly."""
+    progress = NightProgress()
+    failed_in_a_row = 0
+    for plant in plants:
+        if should_stop():
+            return _stop(progress, "signal", f"asked to stop before {plant.id}")
+        try:
+            check_free_space(ctx)
+            result = image_plant(ctx, plant, truth, lambda step, action: watcher.step(plant, step, action))
+        except DiskFull as error:
+            return _stop(progress, "disk", f"{error}; free some space and run the night again to finish it")
+        progress.results.append(result)
+        watcher.plant_done(result)
+        failed_in_a_row = failed_in_a_row + 1 if result.device_failure else 0
+        if 0 < ctx.retry.stop_after_failed_plants <= failed_in_a_row:
+            return _stop(progress, "devices", f"{failed_in_a_row} plants in a row failed on the camera or gimbal "
+                                              f"(last: {result.error}); check them and run the night again")
+    return progress
+
+
+def _stop(progress: NightProgress, reason: str, message: str) -> NightProgress:
+    progress.stopped, progress.message = reason, message
+    return progress
+
+
+def check_free_space(ctx: NightContext) -> None:
+    """Raise DiskFull when the captures folder has less than ``min_free_bytes`` free."""
+    if ctx.min_free_bytes <= 0:
+        return
+    free = ctx.free_bytes() if ctx.free_bytes else ctx.store.free_bytes()
+    if free < ctx.min_free_bytes:
+        raise DiskFull(f"only {free / 1e6:.0f} MB free in {ctx.store.root}, below the site's "
+                       f"min_free_mb = {ctx.min_free_bytes / 1e6:.0f}")
+
+
+def _record(ctx: NightContext, result: PlantResult, taken: dt.datetime) -> dict:
+    """What the sidecar and the manifest row share."""
+    pose, truth = result.pose, result.truth or {}
+    return {
+        "night": ctx.night.isoformat(), "plant_id": result.plant.id, "status": result.status,
+        "time": taken.isoformat(), "pan": pose.pan if pose else None, "tilt": pose.tilt if pose else None,
+        "zoom": pose.zoom if pose else None, "steps": result.steps, "converged": result.converged,
+        "policy": ctx.policy.name, "model_id": ctx.policy.model_id, "calibration_id": ctx.calibration.id,
+        "rig_seconds": result.rig_seconds, "fallback": result.fallback, "error": result.error,
+        "truth_dx": truth.get("dx"), "truth_dy": truth.get("dy"), "truth_zoom": truth.get("optimal_zoom"),
+    }
 
 
 def _sidecar(ctx: NightContext, result: PlantResult, taken: dt.datetime, image_name: str) -> dict:
     plant, pose = result.plant, result.pose
+    record = {key: value for key, value in _record(ctx, result, taken).items() if not key.startswith("truth_")}
     return {
-        "image": image_name, "plant_id": plant.id, "name": plant.name, "species": plant.species,
-        "treatment": plant.treatment, "night": ctx.night.isoformat(), "time": taken.isoformat(),
-        "timezone": str(taken.tzinfo), "pan": pose.pan, "tilt": pose.tilt, "zoom": pose.zoom,
+        "image": image_name, **record, "name": plant.name, "species": plant.species,
+        "treatment": plant.treatment, "timezone": str(taken.tzinfo),
         "stored_position": {"pan": plant.pan, "tilt": plant.tilt, "zoom": plant.zoom},
-        "steps": result.steps, "converged": result.converged, "status": result.status,
-        "policy": ctx.policy.name, "model_id": ctx.policy.model_id, "calibration_id": ctx.calibration.id,
-        "conversion": ctx.settings.conversion, "rig_id": ctx.rig_id, "rig_seconds": result.rig_seconds,
+        "conversion": ctx.settings.conversion, "rig_id": ctx.rig_id, "attempts": result.attempts,
         "final_action": result.action.as_dict() if result.action else None,
-        "truth": result.truth, "trace": result.trace, **ctx.extra_sidecar,
+        "policy_runs": result.policy_runs, "truth": result.truth, "trace": result.trace, **ctx.extra_sidecar,
     }
-
-
-def _record(ctx: NightContext, result: PlantResult, taken: dt.datetime, sidecar: str = "") -> None:
-    pose, truth = result.pose, result.truth or {}
-    ctx.store.append({
-        "night": ctx.night.isoformat(), "plant_id": result.plant.id, "status": result.status,
-        "image": result.image, "sidecar": sidecar, "time": taken.isoformat(),
-        "pan": pose.pan if pose else None, "tilt": pose.tilt if pose else None,
-        "zoom": pose.zoom if pose else None, "steps": result.steps, "converged": result.converged,
-        "policy": ctx.policy.name, "model_id": ctx.policy.model_id, "calibration_id": ctx.calibration.id,
-        "rig_seconds": result.rig_seconds, "error": result.error,
-        "truth_dx": truth.get("dx"), "truth_dy": truth.get("dy"), "truth_zoom": truth.get("optimal_zoom"),
-    })

@@ -8,9 +8,12 @@ from __future__ import annotations
 import datetime as dt
 import os
 import zoneinfo
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+from apscheduler.triggers.cron import CronTrigger
 
 from rig.gimbal import GimbalLimits, StepSize
 from rig.problems import ProblemList
@@ -20,28 +23,31 @@ DEFAULT_SITE = Path("configs/site.toml")
 EXAMPLE_SITE = Path("configs/site.example.toml")
 
 
-def _timezone_problem(value: str) -> str | None:
-    try:
-        zoneinfo.ZoneInfo(value)
-    except (zoneinfo.ZoneInfoNotFoundError, ValueError):
-        return "must be an IANA timezone name such as 'Europe/London' or 'UTC'"
-    return None
+def _parses(parse: Callable[[str], object], allowed: str) -> Callable[[str], str | None]:
+    """A check that a string value parses; ``allowed`` says what it must be."""
+    def check(value: str) -> str | None:
+        try:
+            parse(value)
+        except (ValueError, KeyError):  # zoneinfo's "not found" is a KeyError
+            return f"must be {allowed}"
+        return None
+    return check
 
 
-def _date_problem(value: str) -> str | None:
-    try:
-        dt.date.fromisoformat(value)
-    except ValueError:
-        return "must be a date written YYYY-MM-DD"
-    return None
+_timezone_problem = _parses(zoneinfo.ZoneInfo, "an IANA timezone name such as 'Europe/London' or 'UTC'")
+_date_problem = _parses(dt.date.fromisoformat, "a date written YYYY-MM-DD")
+_time_problem = _parses(dt.time.fromisoformat, "a time of day written HH:MM")
 
 
-def _time_problem(value: str) -> str | None:
-    try:
-        dt.time.fromisoformat(value)
-    except ValueError:
-        return "must be a time of day written HH:MM"
-    return None
+def _cron_problem(field: str) -> Callable[[object], str | None]:
+    """A check that a value is a valid APScheduler cron expression for ``field``."""
+    def check(value: object) -> str | None:
+        try:
+            CronTrigger(**{field: value}, timezone="UTC")
+        except ValueError as error:
+            return f"must be a cron expression for {field} ({error})"
+        return None
+    return check
 
 
 def _positive(value: float) -> str | None:
@@ -57,6 +63,12 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "output": Field((str,), default="captures"),
         "calibration": Field((str,), default="", allowed="a path to a calibration JSON, or \"\""),
         "min_free_mb": Field((int,), default=500, check=in_range(1, 10**7)),
+        "state": Field((str,), default="", allowed="a folder for the service's job store, locks and log, "
+                                                   "or \"\" for <output>/.selfcam"),
+        "device_retries": Field((int,), default=3, check=in_range(0, 20)),
+        "retry_backoff_s": Field((int, float), default=2.0, check=in_range(0.0, 600.0)),
+        "stop_after_failed_plants": Field((int,), default=3, check=in_range(0, 10**6)),
+        "max_wander_deg": Field((int, float), default=6.0, check=_positive),
     },
     "gimbal": {
         "backend": Field((str,), default="sim", check=one_of("sim", "grbl", "sketch")),
@@ -92,10 +104,13 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "deadband_y": Field((int, float), default=1 / 30, check=in_range(0.0, 0.5)),
     },
     "schedule": {
-        "hour": Field((int, str), default=22, allowed="an hour 0..23 or a cron expression"),
-        "minute": Field((int, str), default=0, allowed="a minute 0..59 or a cron expression"),
-        "day_of_week": Field((str,), default="*"),
+        "hour": Field((int, str), default=22, allowed="an hour 0..23 or a cron expression",
+                      check=_cron_problem("hour")),
+        "minute": Field((int, str), default=0, allowed="a minute 0..59 or a cron expression",
+                        check=_cron_problem("minute")),
+        "day_of_week": Field((str,), default="*", check=_cron_problem("day_of_week")),
         "misfire_grace_hours": Field((int, float), default=6.0, check=in_range(0.0, 24.0)),
+        "lock_wait_minutes": Field((int, float), default=30.0, check=in_range(0.0, 24 * 60.0)),
     },
 }
 

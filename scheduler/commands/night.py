@@ -144,8 +144,10 @@ def summary_table(results: list[PlantResult]) -> str:
         if r.truth:
             row += f" {_signed(r.truth['dx']):>8} {_signed(r.truth['dy']):>8} {r.truth['optimal_zoom']:>7}"
         lines.append(row)
+        if r.fallback:
+            lines.append(f"{'':<12} framed by the fallback: {r.fallback}")
         if r.error:
-            lines.append(f"{'':<12} error: {r.error}")
+            lines.append(f"{'':<12} {'why' if r.image else 'error'}: {r.error}")
     converged = [r for r in results if r.converged]
     lines.append(f"converged {len(converged)}/{len(results)}; median steps "
                  f"{statistics.median(r.steps for r in results) if results else 0}; "

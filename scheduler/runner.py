@@ -1,0 +1,207 @@
+"""A whole night for a site, as ``selfcam night`` and the service run it:
+take the rig lock, open the night's run in the journal (or take up the one a
+crash, a stop or a restart left unfinished), put right what a crash left,
+build the rig and the policies, image the plants that remain, close the run.
+
+A rerun after a crash therefore completes the remaining plants: a plant whose
+image is on disk in this run is never imaged again, and one that failed is
+tried again.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from rig.problems import bad_input
+from scheduler.captures import CaptureStore
+from scheduler.journal import Journal, Recovery, Run, recover
+from scheduler.locks import RIG_LOCK, exclusive
+from scheduler.night import (LoopSettings, NightContext, NightProgress, NightWatcher, PlantResult, RetrySettings,
+                             image_night)
+from scheduler.rigs import BuiltRig, build_rig, sim_start_time
+from scheduler.roster import Plant, Roster
+from scheduler.site import Site
+from scheduler.tomlcheck import resolve
+from selfcam_jax.action import DeadBands
+from selfcam_jax.classical import ClassicalPolicy
+from selfcam_jax.policy import Policy, load_policy
+
+log = logging.getLogger("selfcam.night")
+
+STATE_FOLDER = ".selfcam"
+
+
+@dataclass(frozen=True)
+class NightRequest:
+    site: Site
+    roster: Roster
+    night: dt.date
+    day: int  # days since planting (the simulated rig's growth stage)
+    out: Path | None = None  # captures folder; None = the site's
+    policy: str | None = None  # None = the site's
+    max_steps: int | None = None
+    origin: str = "manual"  # or "schedule"
+    scheduled_for: str | None = None  # the schedule's fire time (ISO) this night is run for
+    fresh: bool = False  # a new run even when an unfinished one could be taken up
+    lock_wait_s: float = 0.0
+
+
+@dataclass
+class NightOutcome:
+    night: dt.date
+    run: Run | None
+    recovery: Recovery = field(default_factory=Recovery)
+    resumed: bool = False
+    already_done: list[str] = field(default_factory=list)  # plants this run imaged before this process
+    progress: NightProgress = field(default_factory=NightProgress)
+    skipped: str = ""  # why nothing was done
+
+    @property
+    def results(self) -> list[PlantResult]:
+        return self.progress.results
+
+    @property
+    def complete(self) -> bool:
+        """Every plant has its image for this run."""
+        return not self.progress.stopped and not any(r.status == "failed" for r in self.results)
+
+
+@dataclass(frozen=True)
+class NightHooks:
+    """Where fault injection (scheduler.soak) swaps parts; the defaults are the real ones."""
+
+    build_rig: Callable[[Site, Roster, int], BuiltRig] = build_rig
+    wrap_policy: Callable[[Policy], Policy] = lambda policy: policy
+    wrap_fallback: Callable[[Policy], Policy] = lambda policy: policy
+    free_bytes: Callable[[], int] | None = None
+
+
+def state_dir(site: Site) -> Path:
+    """The site's state folder: job store, locks, the service's log."""
+    value = site["site"]["state"]
+    return resolve(site.path, value) if value else site.output / STATE_FOLDER
+
+
+def sim_day(site: Site, night: dt.date) -> int:
+    return max(0, (night - dt.date.fromisoformat(site["sim"]["planted"])).days)
+
+
+def make_policy(site: Site, requested: str | None = None) -> Policy:
+    name = requested or site["policy"]["name"]
+    if name == "classical":
+        return classical_policy(site)
+    try:
+        return load_policy(None if name == "learned" else name)
+    except (FileNotFoundError, ModuleNotFoundError) as error:
+        raise bad_input("policy", f"cannot load {name!r}: {error}; use --policy classical") from None
+
+
+def classical_policy(site: Site) -> ClassicalPolicy:
+    bands = DeadBands(x=float(site["policy"]["deadband_x"]), y=float(site["policy"]["deadband_y"]), zoom=1)
+    return ClassicalPolicy(bands=bands)
+
+
+def run_night(request: NightRequest, should_stop: Callable[[], bool] = lambda: False,
+              watcher: NightWatcher = NightWatcher(), hooks: NightHooks = NightHooks(),
+              on_start: Callable[[NightOutcome, list[Plant]], None] = lambda outcome, plants: None) -> NightOutcome:
+    """Run (or finish) one night. Raises locks.Busy when another process drives the rig."""
+    site = request.site
+    policy = hooks.wrap_policy(make_policy(site, request.policy))
+    with exclusive(state_dir(site) / RIG_LOCK, f"night {request.night} ({request.origin})",
+                   wait_s=request.lock_wait_s, give_up=should_stop):
+        store = CaptureStore(request.out or site.output)
+        journal = Journal(store.root, request.night)
+        outcome = _open_run(journal, request, policy)
+        if outcome.run is None:
+            log.info("night %s: %s", request.night, outcome.skipped)
+            return outcome
+        outcome.recovery = recover(store, journal, outcome.run)
+        if outcome.recovery:
+            log.warning("night %s: after a crash, %s", request.night, outcome.recovery.describe())
+        outcome.already_done = sorted(outcome.run.done)
+        remaining = [p for p in request.roster.enabled if p.id not in outcome.run.done]
+        on_start(outcome, remaining)
+        if remaining:
+            outcome.progress = _image(request, policy, store, journal, outcome.run, remaining, should_stop,
+                                      watcher, hooks)
+        _close(journal, outcome)
+    return outcome
+
+
+def _open_run(journal: Journal, request: NightRequest, policy: Policy) -> NightOutcome:
+    if request.scheduled_for:
+        served = journal.serving(request.scheduled_for)
+        if served is not None and served.finished:
+            return NightOutcome(request.night, None, skipped=f"already imaged for {request.scheduled_for} "
+                                                             f"(run {served.id})")
+    unfinished = None if request.fresh else journal.unfinished()
+    if unfinished is not None:
+        log.info("night %s: taking up run %s (%s)", request.night, unfinished.id, unfinished.state)
+        return NightOutcome(request.night, journal.resume(unfinished, request.scheduled_for), resumed=True)
+    run = journal.start_run(request.origin, [p.id for p in request.roster.enabled], policy.name,
+                            request.scheduled_for)
+    log.info("night %s: run %s started (%s)", request.night, run.id, request.origin)
+    return NightOutcome(request.night, run)
+
+
+def _image(request: NightRequest, policy: Policy, store: CaptureStore, journal: Journal, run: Run,
+           plants: list[Plant], should_stop, watcher: NightWatcher, hooks: NightHooks) -> NightProgress:
+    site = request.site
+    built = hooks.build_rig(site, request.roster, request.day)
+    try:
+        ctx = _context(request, built, policy, store, journal, run, hooks)
+        return image_night(ctx, plants, _truth(built) if built.simulated else None, should_stop, watcher)
+    finally:
+        built.rig.close()
+
+
+def _context(request: NightRequest, built: BuiltRig, policy: Policy, store: CaptureStore, journal: Journal,
+             run: Run, hooks: NightHooks) -> NightContext:
+    site, rig = request.site, built.rig
+    start = sim_start_time(site, request.night) if built.simulated else dt.datetime.now(site.timezone)
+    zero = rig.clock.now()
+    settings = LoopSettings(max_steps=request.max_steps or site["policy"]["max_steps"],
+                            conversion=site["policy"]["conversion"],
+                            max_wander_deg=float(site["site"]["max_wander_deg"]))
+    retry = RetrySettings(attempts=site["site"]["device_retries"] + 1, backoff_s=float(site["site"]["retry_backoff_s"]),
+                          stop_after_failed_plants=site["site"]["stop_after_failed_plants"])
+
+    def on_event(event: str, **fields) -> None:
+        journal.append(event, run.id, **fields)
+        if event == "retry":
+            log.warning("%s: %s; trying again in %.0f s (try %d)", fields["plant"], fields["error"],
+                        fields["after_s"], fields["attempt"])
+
+    extra = {"run": run.id, **({"day": request.day} if built.simulated else {})}
+    return NightContext(rig, built.calibration, policy, store, request.night,
+                        clock_to_time=lambda t: start + dt.timedelta(seconds=t - zero), settings=settings,
+                        rig_id=site.rig_id, extra_sidecar=extra,
+                        fallback_policy=hooks.wrap_fallback(classical_policy(site)),
+                        retry=retry, min_free_bytes=int(site["site"]["min_free_mb"]) * 1_000_000,
+                        free_bytes=hooks.free_bytes, on_event=on_event)
+
+
+def _truth(built: BuiltRig) -> Callable[[str], dict]:
+    camera, zoom = built.rig.camera, built.rig.zoom
+
+    def truth(plant_id: str) -> dict:
+        t = camera.truth(plant_id)
+        return {"dx": t.dx, "dy": t.dy, "optimal_zoom": t.optimal_zoom, "zoom": zoom.level, "in_view": t.in_view}
+    return truth
+
+
+def _close(journal: Journal, outcome: NightOutcome) -> None:
+    progress, run = outcome.progress, outcome.run
+    if progress.stopped:
+        journal.append("stopped", run.id, reason=progress.stopped, message=progress.message)
+        log.warning("night %s: stopped (%s): %s", outcome.night, progress.stopped, progress.message)
+        return
+    failed = [r.plant.id for r in outcome.results if r.status == "failed"]
+    journal.append("finished", run.id, images=len(outcome.results) - len(failed) + len(outcome.already_done),
+                   failed=failed)
+    log.info("night %s: run %s finished, %d plant(s) imaged now, %d earlier, %d failed", outcome.night, run.id,
+             len(outcome.results) - len(failed), len(outcome.already_done), len(failed))
