@@ -300,7 +300,8 @@ class SceneSummary:
     images: int = 0
     wanted: int = 0
     failed_attempts: int = 0
-    seconds: float = 0.0
+    seconds: float = 0.0  # wall time (includes waiting for a core on a busy machine)
+    cpu_seconds: float = 0.0  # this process's CPU time for the scene
     problems: list[str] = field(default_factory=list)
     error: str = ""  # a crash making the scene (a bug): its traceback
 
@@ -313,7 +314,7 @@ def part_paths(root: Path, scene_id: str) -> tuple[Path, Path]:
 def make_scene(plan: ScenePlan, recipe: SynthRecipe, root: Path,
                on_image: Callable[[], None] = lambda: None) -> SceneSummary:
     """Capture every subject of one scene and write its part files."""
-    started = time.perf_counter()
+    started, cpu_started = time.perf_counter(), time.process_time()
     world = build_world(plan, recipe)
     size = (recipe.capture_width, recipe.capture_height)
     clock = SimClock()
@@ -337,6 +338,7 @@ def make_scene(plan: ScenePlan, recipe: SynthRecipe, root: Path,
         summary.failed_attempts += result.failed_attempts
         summary.problems += [str(p) for p in result.problems]
     summary.images, summary.seconds = len(rows), time.perf_counter() - started
+    summary.cpu_seconds = time.process_time() - cpu_started
     _write_part(root, summary, rows)
     return summary
 
@@ -387,6 +389,7 @@ class SynthReport:
     scenes: list[SceneSummary]
     seconds: float  # wall time of this run
     made_now: int  # images made by this run (not by an earlier, resumed one)
+    cpu_seconds: float = 0.0  # the CPU time the scenes of this run took, in all workers
     problems: list[Problem] = field(default_factory=list)  # of the finished set (should be none)
 
     @property
@@ -401,6 +404,12 @@ class SynthReport:
     def images_per_second(self) -> float:
         return self.made_now / self.seconds if self.seconds > 0 else 0.0
 
+    @property
+    def cpu_seconds_per_image(self) -> float:
+        """CPU time per image this run made: what an image costs on a free core,
+        whatever else the machine was doing."""
+        return self.cpu_seconds / self.made_now if self.made_now else 0.0
+
 
 def synthesise(recipe: SynthRecipe, root: Path, workers: int = 2,
                progress: Callable[[int, int], None] = lambda done, total: None) -> SynthReport:
@@ -414,13 +423,15 @@ def synthesise(recipe: SynthRecipe, root: Path, workers: int = 2,
     todo = [p for p in plans if p.scene_id not in done]
     finished = sum(planned[scene_id] for scene_id in done)
     progress(finished, sum(planned.values()))
-    started, made_now = time.perf_counter(), 0
+    started, made_now, cpu_seconds = time.perf_counter(), 0, 0.0
     for summary in _run_scenes(todo, recipe, root, workers):
         done[summary.scene_id] = summary
         made_now += summary.images
+        cpu_seconds += summary.cpu_seconds
         finished += planned[summary.scene_id]
         progress(finished, sum(planned.values()))
-    report = SynthReport(recipe, [done[p.scene_id] for p in plans], time.perf_counter() - started, made_now)
+    report = SynthReport(recipe, [done[p.scene_id] for p in plans], time.perf_counter() - started, made_now,
+                         cpu_seconds)
     _assemble(root, report)
     return report
 
@@ -487,7 +498,8 @@ def report_json(report: SynthReport, rows: list[LabelRow]) -> dict:
         # Without ../shared/data the "photo" plants are drawn as rosettes: the same recipe gives other images.
         "arabidopsis_photos": len(textures.arabidopsis_series()),
         "this_run": {"seconds": round(report.seconds, 1), "images": report.made_now,
-                     "images_per_second": round(report.images_per_second, 3)},
+                     "images_per_second": round(report.images_per_second, 3),
+                     "cpu_seconds_per_image": round(report.cpu_seconds_per_image, 4)},
         "set_problems": [str(p) for p in report.problems],
         "capture_problems": [p for s in report.scenes for p in s.problems],
     }

@@ -117,12 +117,14 @@ def summary(report: SynthReport, out: Path, workers: int) -> str:
     lines = [f"{out}: {data['images']} images of {data['objects']} objects in {data['scenes']} scenes "
              f"({data['plants']} of plants); images per subset {data['subsets']}, objects {data['objects_per_subset']}",
              f"zoom levels {data['zoom_levels']}",
-             f"offsets that could not be labelled and were replaced: {data['failed_attempts']}"]
+             f"offsets tried whose label could not be measured (each reported, none kept): {data['failed_attempts']}"]
     error = data["label_error_px"]
     if error["median"] is not None:
         lines.append(f"SIFT label against truth: median {error['median']:.2f} px, 95th percentile "
                      f"{error['p95']:.2f} px (at {report.recipe.width}×{report.recipe.height})")
     if report.made_now:
+        free = 10000 * report.cpu_seconds_per_image / workers / 60
         lines.append(f"this run: {report.made_now} images in {report.seconds:.0f} s with {workers} worker(s), "
-                     f"{rate:.2f} images/s (10 000 images ≈ {10000 / rate / 60:.0f} min)")
+                     f"{rate:.2f} images/s (10 000 images ≈ {10000 / rate / 60:.0f} min at this rate); "
+                     f"{report.cpu_seconds_per_image:.2f} CPU s per image (≈ {free:.0f} min on {workers} free core(s))")
     return "\n".join(lines)
