@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import io
 import math
+import os
+import termios
 from dataclasses import replace
 from pathlib import Path
 
@@ -14,7 +16,7 @@ import numpy as np
 import pytest
 
 from rig.collect import (CollectionAborted, CollectSettings, Layout, LineKeys, ObjectInfo, OffsetBounds,
-                         SiftLabeller, TerminalOperator, check_dataset, collect_object)
+                         SiftLabeller, TerminalKeys, TerminalOperator, check_dataset, collect_object, keys_from)
 from rig.labels import read_labels, write_labels
 from rig.synth import SimOperator, SimWitness
 from scheduler.cli import main
@@ -184,3 +186,16 @@ def test_check_dataset_names_orphans_missing_files_and_split_leaks(built, tmp_pa
     assert any(":2: centred_image" in p and "no centred partner" in p for p in problems)
     assert any(":4: image = 'images/bench/gone.png': the image file is missing" in p for p in problems)
     assert any("object_id = 'A1': object is in several subsets (train, val)" in p for p in problems)
+
+
+def test_terminal_keys_read_single_presses_and_arrows_from_a_real_terminal():
+    master, slave = os.openpty()
+    with os.fdopen(slave, "r") as terminal:
+        before = termios.tcgetattr(slave)
+        with keys_from(terminal) as keys:
+            assert isinstance(keys, TerminalKeys)
+            assert not termios.tcgetattr(slave)[3] & termios.ICANON  # no line buffering: keys come at once
+            os.write(master, b"\x1b[Cz\x1b[A+\r")
+            assert [keys.next_key() for _ in range(5)] == ["right", "z", "up", "+", "enter"]
+        assert termios.tcgetattr(slave) == before  # the terminal is given back as it was
+    os.close(master)
