@@ -122,10 +122,6 @@ class SubjectTruth:
     optimal_zoom: int  # the absolute zoom level that frames it (the framing rule)
     in_view: bool
 
-    @property
-    def dz(self) -> int:
-        raise AttributeError("dz depends on the current level: use optimal_zoom - view.zoom")
-
 
 class World:
     def __init__(self, config: WorldConfig, seed: int, things: list[Placed], lighting: Lighting):
@@ -408,6 +404,3 @@ def _radius_squared(width: int, height: int) -> np.ndarray:
     xx = (np.arange(width, dtype=np.float32)[None, :] - width / 2) / (width / 2)
     return (xx ** 2 + yy ** 2) / 2
 
-
-def with_config(world_config: WorldConfig, **changes) -> WorldConfig:
-    return replace(world_config, **changes)
