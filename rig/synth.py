@@ -118,7 +118,8 @@ class SynthRecipe:
                                 ("test_share", 0, 1), ("val_share", 0, 1)):
             if not low <= getattr(self, name) <= high:
                 problems.add(f"must be in [{low:g}, {high:g}]", key=key(name), value=getattr(self, name))
-        if abs(self.width / self.height - self.capture_width / self.capture_height) > 0.01:
+        if min(self.width, self.height, self.capture_width, self.capture_height) > 0 and \
+                abs(self.width / self.height - self.capture_width / self.capture_height) > 0.01:
             problems.add(f"the stored size must keep the capture's aspect ratio "
                          f"({self.capture_width}×{self.capture_height}); images are resized, not cropped",
                          key=key("width"), value=f"{self.width}×{self.height}")
