@@ -199,3 +199,35 @@ def test_terminal_keys_read_single_presses_and_arrows_from_a_real_terminal():
             assert [keys.next_key() for _ in range(5)] == ["right", "z", "up", "+", "enter"]
         assert termios.tcgetattr(slave) == before  # the terminal is given back as it was
     os.close(master)
+
+
+@pytest.mark.timeout(90)
+def test_collect_command_on_a_real_rig_grbl_and_a_camera(tmp_path, monkeypatch, capsys):
+    """The real-rig path: GRBL gimbal (the emulator on a real pty) and an OpenCV
+    camera reading a video of a textured scene that drifts; keys from a script."""
+    from skimage.data import astronaut
+
+    from rig.calibration import Calibration
+    from rig.sim.grbl_emulator import GrblEmulator
+    from test_real_rig import ROSTER, SITE
+
+    scene = cv2.cvtColor(astronaut(), cv2.COLOR_RGB2BGR)
+    writer = cv2.VideoWriter(str(tmp_path / "desk.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 10, (320, 180))
+    for i in range(40):
+        writer.write(cv2.resize(scene[100 + i:400 + i, 50 + 2 * i:450 + 2 * i], (320, 180)))
+    writer.release()
+    Calibration.ideal(320, 180, 800.0, rig_id="uno-grbl-1").save(tmp_path / "cal.json")
+    with GrblEmulator(tmp_path / "ttyGRBL", speedup=50, boot_delay=0.2,
+                      settings={110: 1800, 111: 1200, 120: 60, 121: 40}) as emulator:
+        site = tmp_path / "site.toml"
+        site.write_text(SITE.format(port=emulator.port, video=tmp_path / "desk.avi", calibration="cal.json"))
+        (tmp_path / "roster.toml").write_text(ROSTER)
+        monkeypatch.setattr("sys.stdin", io.StringIO("right\nz\n\n\n\n"))
+        code = main(["collect", "--site", str(site), "--object", "mug01", "--scene", "desk", "--out",
+                     str(tmp_path / "set"), "--offsets", "2", "--pan-bound", "3", "--tilt-bound", "2"])
+    assert code == 0, capsys.readouterr().err
+    rows = read_labels(tmp_path / "set" / "labels.csv")
+    assert len(rows) == 6 and {r.source for r in rows} == {"rig"} and {r.zoom for r in rows} == {1}
+    assert all(r.true_dx is None and r.matches >= 12 for r in rows if r.centred_image)
+    assert not (tmp_path / "set" / "masks").exists()  # no simulator, no masks
+    assert check_dataset(tmp_path / "set") == []
