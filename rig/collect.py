@@ -39,7 +39,7 @@ import numpy as np
 from PIL import Image
 
 from rig.files import atomic_write_image
-from rig.gimbal import LimitError
+from rig.gimbal import GimbalLimits, LimitError
 from rig.labels import LabelRow, read_labels, resolve_image
 from rig.offsets import (Features, OffsetEstimate, OffsetSettings, detect_features, estimate_from_matches,
                          match_features)
@@ -277,7 +277,8 @@ def _collect_offset(session: _Session, name: str, centred: np.ndarray, centred_n
     return False
 
 
-def _random_offset(rng: np.random.Generator, pose: Pose, bounds: tuple[float, float], limits) -> tuple[float, float]:
+def _random_offset(rng: np.random.Generator, pose: Pose, bounds: tuple[float, float],
+                   limits: GimbalLimits) -> tuple[float, float]:
     """Uniform in the bounds around the centred pose, clipped to the gimbal's limits."""
     pan_lo, pan_hi = max(pose.pan - bounds[0], limits.pan_min), min(pose.pan + bounds[0], limits.pan_max)
     tilt_lo, tilt_hi = max(pose.tilt - bounds[1], limits.tilt_min), min(pose.tilt + bounds[1], limits.tilt_max)
