@@ -4,7 +4,7 @@ problem names the file, line, ``[section] key = value`` and what is allowed.
 
     [data]      labels, val_fraction, image_size, batch_size, oversample_plants, workers, seed
     [augment]   flip, brightness, contrast, saturation, hue, zoom_crop, zoom_gate_x, zoom_gate_y
-    [saliency]  enabled, backbone, width, epochs, lr, momentum, batch_size, pretrained
+    [saliency]  enabled, backbone, width, epochs, lr, momentum, batch_size, pretrained, from_run
     [network]   arch, width, head_kind, pretrained
     [train]     epochs, lr, momentum, decay_at, decay, seed, dtype
 
@@ -46,6 +46,7 @@ class SaliencySection:
     momentum: float = 0.9
     batch_size: int = 16
     pretrained: str = ""  # torchvision weights for the backbone (transfer learning)
+    from_run: str = ""  # a run folder whose trained saliency net to reuse (no saliency stage)
 
 
 @dataclass(frozen=True)
@@ -97,7 +98,8 @@ FRACTIONS = {("data", "val_fraction"), ("train", "decay_at"), ("train", "decay")
              ("saliency", "momentum"), ("train", "momentum"), ("augment", "zoom_gate_x"),
              ("augment", "zoom_gate_y"), ("augment", "brightness"), ("augment", "contrast"),
              ("augment", "saturation"), ("augment", "hue")}
-PATHS = {("data", "labels"), ("saliency", "pretrained"), ("network", "pretrained")}
+PATHS = {("data", "labels"), ("saliency", "pretrained"), ("saliency", "from_run"),
+         ("network", "pretrained")}
 
 
 def _key_line(text: str, section: str, key: str | None) -> int | None:

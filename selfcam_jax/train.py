@@ -52,7 +52,7 @@ from rig.files import atomic_write_bytes, atomic_write_text
 from rig.problems import bad_input
 from selfcam_jax import losses
 from selfcam_jax.binning import BinSpec, encode, regression_targets
-from selfcam_jax.config import TrainConfig, config_to_toml
+from selfcam_jax.config import TrainConfig, config_from_toml_text, config_to_toml
 from selfcam_jax.data import Batches, Example, PipelineConfig, load_examples, object_split
 from selfcam_jax.evaluate import Predictions, direction_metrics
 from selfcam_jax.nets import (SaliencyAugmentedNet, build_frame_to_action, build_saliency,
@@ -437,7 +437,7 @@ def prepare_run_folder(run: Path, config: TrainConfig) -> None:
     run.mkdir(parents=True, exist_ok=True)
     written = run / "config.toml"
     text = config_to_toml(config)
-    if written.is_file() and written.read_text() != text:
+    if written.is_file() and config_from_toml_text(written.read_text(), written) != config:
         raise bad_input(written, "this run folder holds a run of another config; "
                                  "use a new --out folder or the same config to resume")
     if jax.process_index() == 0:
@@ -474,7 +474,10 @@ def train(config: TrainConfig, run: Path, options: RunOptions = RunOptions(),
     saliency_key, network_key, dropout_key = jax.random.split(key, 3)
     history: list[dict] = []
     saliency_vars = None
-    if saliency is not None:
+    if saliency is not None and config.saliency.from_run:
+        saliency_vars = reuse_saliency(Path(config.saliency.from_run), saliency, saliency_key,
+                                       config.data.image_size, placement)
+    elif saliency is not None:
         saliency_vars, history = train_saliency(config, saliency, saliency_key, train_examples,
                                                 val_examples, run, placement, options, bins)
         if saliency_vars is None:  # stopped early
@@ -518,6 +521,21 @@ def train_saliency(config, saliency, key, train_examples, val_examples, run, pla
     if sum(r["stage"] == "saliency" for r in history) < cfg.epochs:
         return None, history
     return placement.put_state(load_variables(best_folder, state_variables(state))), history
+
+
+def reuse_saliency(run: Path, saliency: nn.Module, key: jax.Array, size: int,
+                   placement: Placement) -> Any:
+    """Another run's kept saliency net (it must have the same architecture)."""
+    folder = run / "saliency_best"
+    if not folder.is_dir():
+        raise bad_input(run, "no trained saliency net (saliency_best/) in this run folder",
+                        key="[saliency] from_run")
+    like = init_variables(saliency, key, 3, size)
+    try:
+        return placement.put_state(load_variables(folder, like))
+    except ValueError as error:
+        raise bad_input(folder, f"does not fit the preset's saliency net: {error}",
+                        key="[saliency] from_run") from None
 
 
 def train_action(config, model, saliency_vars, key, dropout_key, train_examples, val_examples, run,

@@ -1,0 +1,79 @@
+"""The shipped learned policy (SPEC §10): loads with no arguments, takes any
+frame size, drives `selfcam predict` and a simulated night."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from scheduler.cli import main
+from selfcam_jax import Action, load_policy
+from selfcam_jax.learned import LearnedPolicy
+from selfcam_jax.policy import SHIPPED_MODEL_DIR
+from tiny_dataset import draw_frame
+
+pytestmark = pytest.mark.skipif(not (SHIPPED_MODEL_DIR / "model.json").is_file(),
+                                reason="no model shipped in selfcam_jax/shipped/ yet")
+
+
+@pytest.fixture(scope="module")
+def policy() -> LearnedPolicy:
+    return load_policy()
+
+
+def test_the_shipped_model_loads_with_no_arguments(policy):
+    assert isinstance(policy, LearnedPolicy)
+    assert policy.name == "learned" and policy.model_id
+    description = json.loads((SHIPPED_MODEL_DIR / "model.json").read_text())
+    assert policy.model_id == description["model_id"]
+
+
+@pytest.mark.parametrize("shape", [(1080, 1920), (180, 320), (333, 500), (480, 480)])
+def test_any_frame_size_gives_an_action(policy, shape):
+    frame, _ = draw_frame(np.random.default_rng(0), shape[1], shape[0], 0.4, -0.2, shape[0] // 8, True)
+    action = policy(frame, zoom_level=3)
+    assert isinstance(action, Action)
+    assert action.pan_dir in (-1, 0, 1) and action.tilt_dir in (-1, 0, 1) and action.zoom_dir in (-1, 0, 1)
+    assert -1.0 <= action.dx <= 1.0 and -1.0 <= action.dy <= 1.0 and -16 <= action.dz <= 16
+    assert action.converged == (action.pan_dir == action.tilt_dir == action.zoom_dir == 0)
+
+
+def test_bad_frames_are_refused(policy):
+    with pytest.raises(ValueError, match="uint8 BGR"):
+        policy(np.zeros((10, 10), np.uint8))
+
+
+def test_a_folder_without_a_model_is_not_found(tmp_path):
+    with pytest.raises(FileNotFoundError, match="not a trained model"):
+        load_policy(tmp_path)
+
+
+def test_predict_prints_the_action_and_draws_it(tmp_path, capsys):
+    image = tmp_path / "photo.jpg"
+    frame, _ = draw_frame(np.random.default_rng(1), 400, 300, -0.5, 0.3, 30, True)
+    cv2.imwrite(str(image), frame)
+    out = tmp_path / "drawn.png"
+    assert main(["predict", str(image), "--out", str(out), "--json"]) == 0
+    printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert printed["policy"] == "learned" and set(printed) >= {"dx", "dy", "dz", "converged"}
+    drawn = cv2.imread(str(out))
+    assert drawn.shape == frame.shape and not np.array_equal(drawn, frame)
+
+
+def test_predict_on_a_missing_image_is_bad_input(tmp_path, capsys):
+    assert main(["predict", str(tmp_path / "none.png")]) == 2
+    assert "image not found" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_a_night_with_the_learned_policy(sim_site, tmp_path):
+    out = tmp_path / "captures"
+    assert main(["night", "--site", str(sim_site), "--out", str(out), "--day", "7", "--quiet",
+                 "--policy", "learned", "--max-steps", "4"]) == 0
+    sidecars = [json.loads(p.read_text()) for p in out.glob("*/*.json")]
+    assert len(sidecars) == 3
+    assert {s["policy"] for s in sidecars} == {"learned"}
+    assert {s["model_id"] for s in sidecars} == {load_policy().model_id}

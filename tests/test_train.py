@@ -1,0 +1,159 @@
+"""Training: presets are checked, the lr schedule, a tiny two-stage run that
+writes everything a run folder holds, kill-and-resume, and 2-device data
+parallel training matching 1 device on the same global batch."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from rig.problems import BadInput
+from selfcam_jax.config import config_to_toml, config_from_toml_text, load_config
+from selfcam_jax.train import RunOptions, lr_schedule, train
+from tiny_dataset import make_dataset
+
+REPO = Path(__file__).resolve().parents[1]
+PRESETS = sorted((REPO / "configs" / "train").glob("*.toml"))
+
+TINY = """
+[data]
+labels = "{labels}"
+image_size = 32
+batch_size = 4
+workers = 1
+
+[saliency]
+enabled = {saliency}
+backbone = "resnet18"
+width = 0.0625
+epochs = 1
+batch_size = 4
+
+[network]
+arch = "resnet18"
+width = 0.0625
+
+[train]
+epochs = {epochs}
+lr = 0.02
+"""
+
+
+@pytest.fixture(scope="module")
+def labels(tmp_path_factory) -> Path:
+    return make_dataset(tmp_path_factory.mktemp("tiny"), objects=6, views=4, test_objects=1)
+
+
+def tiny_config(folder: Path, labels: Path, saliency: bool = False, epochs: int = 2):
+    path = folder / "tiny.toml"
+    path.write_text(TINY.format(labels=labels, saliency="true" if saliency else "false", epochs=epochs))
+    return load_config(path)
+
+
+def test_every_preset_loads():
+    assert len(PRESETS) >= 9
+    for preset in PRESETS:
+        config = load_config(preset)
+        assert config_from_toml_text(config_to_toml(config), preset) == config
+
+
+def test_bad_presets_name_every_problem(tmp_path):
+    path = tmp_path / "bad.toml"
+    path.write_text('[data]\nimage_size = -3\nbatchsize = 4\n\n[network]\narch = "resnet9"\n\n[extra]\n')
+    with pytest.raises(BadInput) as raised:
+        load_config(path)
+    text = "\n".join(str(p) for p in raised.value.problems)
+    assert f"{path}:2: [data] image_size = -3: must be greater than 0" in text
+    assert "[data] batchsize = 4: unknown key" in text
+    assert f"{path}:6: [network] arch = 'resnet9': must be one of" in text
+    assert "unknown section [extra]" in text
+
+
+def test_lr_drops_tenfold_at_half_the_epochs():
+    schedule = lr_schedule(1e-3, epochs=20, steps_per_epoch=10, decay_at=0.5, decay=0.1)
+    assert float(schedule(99)) == pytest.approx(1e-3)
+    assert float(schedule(100)) == pytest.approx(1e-4)
+
+
+def leaves(folder: Path):
+    from selfcam_jax.train import load_variables
+    return jax.tree.leaves(load_variables(folder))
+
+
+@pytest.mark.slow
+def test_two_stage_run_writes_the_run_folder_and_loads_as_a_policy(tmp_path, labels):
+    from selfcam_jax.learned import LearnedPolicy
+    run = tmp_path / "run"
+    description = train(tiny_config(tmp_path, labels, saliency=True, epochs=1), run, RunOptions(quiet=True))
+    for name in ("config.toml", "model.json", "metrics.csv", "metrics.json", "curves.png"):
+        assert (run / name).is_file(), name
+    history = json.loads((run / "metrics.json").read_text())
+    assert [r["stage"] for r in history] == ["saliency", "action"]
+    assert description["in_channels"] == 4 and description["best_epoch"] == 1
+    policy = LearnedPolicy.from_checkpoint(run)
+    action = policy(np.zeros((50, 70, 3), np.uint8))
+    assert action.pan_dir in (-1, 0, 1) and isinstance(action.dz, int)
+    assert policy.analyse(np.zeros((9, 13, 3), np.uint8)).saliency.shape == (32, 32)
+
+
+@pytest.mark.slow
+def test_killed_and_restarted_run_ends_where_an_uninterrupted_one_does(tmp_path, labels):
+    config = tiny_config(tmp_path, labels, epochs=3)
+    train(config, tmp_path / "whole", RunOptions(quiet=True))
+    assert train(config, tmp_path / "killed", RunOptions(quiet=True, stop_after_epochs=1)) == {}
+    train(config, tmp_path / "killed", RunOptions(quiet=True))  # resumes after epoch 1
+    whole = json.loads((tmp_path / "whole" / "metrics.json").read_text())
+    resumed = json.loads((tmp_path / "killed" / "metrics.json").read_text())
+    assert [r["epoch"] for r in resumed] == [1, 2, 3]
+    for a, b in zip(whole, resumed):
+        assert a["train_loss"] == pytest.approx(b["train_loss"], rel=1e-4)
+        assert a["val_model_accuracy"] == pytest.approx(b["val_model_accuracy"])
+    for a, b in zip(leaves(tmp_path / "whole" / "model"), leaves(tmp_path / "killed" / "model")):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+
+
+def test_a_run_folder_refuses_another_config(tmp_path, labels):
+    from selfcam_jax.train import prepare_run_folder
+    prepare_run_folder(tmp_path / "run", tiny_config(tmp_path, labels, epochs=2))
+    with pytest.raises(BadInput, match="another config"):
+        prepare_run_folder(tmp_path / "run", tiny_config(tmp_path, labels, epochs=3))
+
+
+DEVICE_RUN = textwrap.dedent("""
+    import sys, json, jax, numpy as np
+    sys.path.insert(0, {tests!r})
+    from selfcam_jax.config import load_config
+    from selfcam_jax.train import train, RunOptions, load_variables
+    assert len(jax.devices()) == {devices}, jax.devices()
+    train(load_config({config!r}), {run!r}, RunOptions(quiet=True))
+    print(json.dumps(json.load(open({run!r} + "/metrics.json"))))
+""")
+
+
+@pytest.mark.slow
+def test_two_devices_train_like_one_on_the_same_global_batch(tmp_path, labels):
+    config = tiny_config(tmp_path, labels, epochs=1)
+    config_path = tmp_path / "tiny.toml"
+    runs = {}
+    for devices in (1, 2):
+        run = str(tmp_path / f"run{devices}")
+        env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}",
+               "JAX_PLATFORMS": "cpu"}
+        script = DEVICE_RUN.format(tests=str(REPO / "tests"), devices=devices, config=str(config_path), run=run)
+        done = subprocess.run([sys.executable, "-c", script], env=env, cwd=REPO, capture_output=True,
+                              text=True, timeout=300)
+        assert done.returncode == 0, done.stderr[-3000:]
+        runs[devices] = (json.loads(done.stdout.strip().splitlines()[-1]), Path(run))
+    (one, one_run), (two, two_run) = runs[1], runs[2]
+    assert one[0]["train_loss"] == pytest.approx(two[0]["train_loss"], rel=1e-4)
+    for a, b in zip(leaves(one_run / "model"), leaves(two_run / "model")):
+        np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-5)
+    assert config.data.batch_size % 2 == 0
