@@ -26,6 +26,7 @@ COMMAND_MODULES = [
     "scheduler.commands.predict",
     "scheduler.commands.collect",
     "scheduler.commands.synth",
+    "scheduler.commands.bench",
 ]
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2

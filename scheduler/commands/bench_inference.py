@@ -1,0 +1,81 @@
+"""`selfcam bench inference`: per-frame CPU latency of the JAX networks
+against the same networks and weights in PyTorch (selfcam_jax.bench_inference)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from rig.problems import ProblemList
+
+NAME = "inference"
+HELP = """JAX vs PyTorch per-frame CPU latency of the networks (batch 1, warm).
+
+The JAX networks against the same architecture with the same (random) weights
+in PyTorch, timed in one run.
+Rows: saliency (PFA-ResNet-50) + ResNet-101, ResNet-101, ResNet-50, MobileNetV2
+at 224×224. ratio = JAX ms / PyTorch ms (below 1: JAX is faster). Needs torch
+(pip install 'selfcam[dev]').
+
+examples:
+  selfcam bench inference
+  selfcam bench inference --json > inference.json
+  selfcam bench inference --models mobilenet_v2 --size 160 --rounds 5"""
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from selfcam_jax.bench_inference import MODELS, BenchSettings
+
+    defaults = BenchSettings()
+    parser.add_argument("--json", action="store_true",
+                        help="print a JSON list, one object per model (model, jax_ms, torch_ms, "
+                             "ratio, params, gflops, ...)")
+    parser.add_argument("--models", default=",".join(MODELS),
+                        help=f"comma-separated rows to run (default: all of {', '.join(MODELS)})")
+    parser.add_argument("--size", type=int, default=defaults.size, help="input height and width")
+    parser.add_argument("--width", type=float, default=defaults.width,
+                        help="width multiplier of every network (1 = the real networks)")
+    parser.add_argument("--frames", type=int, default=defaults.frames,
+                        help="timed frames per framework per round")
+    parser.add_argument("--rounds", type=int, default=defaults.rounds,
+                        help="alternating JAX / PyTorch rounds")
+
+
+def _settings(args: argparse.Namespace):
+    from selfcam_jax.bench_inference import MODELS, BenchSettings
+
+    problems = ProblemList("command line")
+    names = [name.strip() for name in args.models.split(",") if name.strip()]
+    for name in names:
+        if name not in MODELS:
+            problems.add(f"unknown model; choose from {', '.join(MODELS)}", key="--models", value=name)
+    if not names:
+        problems.add("name at least one model", key="--models", value=args.models)
+    if args.size < 32:
+        problems.add("must be at least 32 (the networks downsample 32×)", key="--size", value=args.size)
+    if args.width <= 0:
+        problems.add("must be positive", key="--width", value=args.width)
+    for key in ("frames", "rounds"):
+        if getattr(args, key) < 1:
+            problems.add("must be at least 1", key=f"--{key}", value=getattr(args, key))
+    problems.raise_if_any()
+    return names, BenchSettings(size=args.size, width=args.width, frames=args.frames,
+                                rounds=args.rounds)
+
+
+def run(args: argparse.Namespace) -> int:
+    names, settings = _settings(args)
+    try:
+        import torch  # noqa: F401  (the reference side of every row)
+    except ImportError:
+        print("error: the PyTorch reference needs torch: pip install 'selfcam[dev]'", file=sys.stderr)
+        return 1
+    from tqdm import tqdm
+
+    from selfcam_jax.bench_inference import MODELS, benchmark_model, format_table
+
+    rows = [benchmark_model(MODELS[name], settings)
+            for name in tqdm(names, desc="bench inference", unit="model", file=sys.stderr)]
+    print(json.dumps(rows, indent=2) if args.json else format_table(rows))
+    return 0

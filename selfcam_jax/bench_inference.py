@@ -1,0 +1,167 @@
+"""Inference benchmark (SPEC §10, ``selfcam bench inference``): per-frame
+latency, batch 1, warm, of the JAX networks against the same architecture and
+the same weights in PyTorch on the CPU, measured in one run.
+
+Each row times the whole step a policy runs on a BGR frame: preprocessing,
+(saliency net, sigmoid, 1 % threshold, concatenation), frame-to-action net and
+its six heads. JAX and PyTorch are timed in alternating blocks with a pause
+between (so neither framework's spinning worker threads steal the other's
+cores), and the medians over all timed frames are compared. Before timing, the
+two outputs are compared, so the row is known to time the same computation.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from selfcam_jax.nets import (SaliencyAugmentedNet, build_frame_to_action, build_saliency,
+                              init_variables)
+from selfcam_jax.pretrained import export_state_dict
+
+
+@dataclass(frozen=True)
+class BenchModel:
+    name: str  # the row's label
+    arch: str  # frame-to-action architecture
+    saliency: str | None = None  # saliency backbone, None for an RGB-only net
+
+
+MODELS = {model.name: model for model in (
+    BenchModel("saliency+resnet101", "resnet101", "resnet50"),
+    BenchModel("resnet101", "resnet101"),
+    BenchModel("resnet50", "resnet50"),
+    BenchModel("mobilenet_v2", "mobilenet_v2"),
+)}
+
+
+@dataclass(frozen=True)
+class BenchSettings:
+    size: int = 224  # input height and width (thesis 4.1)
+    width: float = 1.0  # width multiplier of every network (1 = the real thing)
+    frames: int = 10  # timed frames per framework per round
+    rounds: int = 3  # alternating JAX / PyTorch rounds
+    warmup: int = 3  # untimed frames per framework before timing
+    pause_s: float = 0.2  # idle time between blocks
+
+
+@dataclass(frozen=True)
+class Contenders:
+    """One row's two implementations, each a no-argument call that runs one
+    frame to completion and returns the head outputs as NumPy arrays."""
+
+    jax_step: Callable[[], dict[str, np.ndarray]]
+    torch_step: Callable[[], dict[str, np.ndarray]]
+    params: int
+    flops: float
+
+
+def _random_frame(size: int) -> np.ndarray:
+    """A BGR frame (1, size, size, 3), pixels 0..255, as float32."""
+    return np.random.default_rng(0).integers(0, 256, (1, size, size, 3)).astype(np.float32)
+
+
+def build_contenders(model: BenchModel, settings: BenchSettings) -> Contenders:
+    """The Flax nets with random weights, and the PyTorch twins given the very
+    same weights."""
+    import torch
+
+    from selfcam_jax.nets import torch_reference as reference
+
+    in_channels = 3 if model.saliency is None else 4
+    net = build_frame_to_action(model.arch, in_channels, width=settings.width)
+    variables = {"network": init_variables(net, jax.random.key(0), in_channels, settings.size)}
+    sizes = dict(net.head_sizes)
+    if model.arch == "mobilenet_v2":
+        twin_net = reference.MobileNetV2(in_channels, sizes, width=settings.width)
+    else:
+        twin_net = reference.ResNet(model.arch, in_channels, sizes, width=settings.width)
+    reference.load_exported(twin_net, export_state_dict(net, variables["network"]))
+    saliency = twin_saliency = None
+    if model.saliency is not None:
+        saliency = build_saliency(model.saliency, settings.width)
+        variables["saliency"] = init_variables(saliency, jax.random.key(1), 3, settings.size)
+        twin_saliency = reference.load_exported(reference.PFA(model.saliency, settings.width),
+                                                export_state_dict(saliency, variables["saliency"]))
+    augmented = SaliencyAugmentedNet(net, saliency)
+    twin = reference.SaliencyAugmented(twin_net, twin_saliency).eval()
+    twin = twin.to(memory_format=torch.channels_last)
+
+    frame = _random_frame(settings.size)
+    jax_frame = jnp.asarray(frame)
+    compiled = jax.jit(augmented.apply).lower(variables, jax_frame)
+    flops = float(compiled.cost_analysis().get("flops", float("nan")))
+    jax_apply = compiled.compile()
+    torch_frame = torch.from_numpy(frame.transpose(0, 3, 1, 2).copy()).contiguous(
+        memory_format=torch.channels_last)
+
+    def jax_step() -> dict[str, np.ndarray]:
+        outputs, _ = jax_apply(variables, jax_frame)
+        return {name: np.asarray(value) for name, value in jax.block_until_ready(outputs).items()}
+
+    def torch_step() -> dict[str, np.ndarray]:
+        with torch.inference_mode():
+            outputs, _ = twin(torch_frame)
+        return {name: value.numpy() for name, value in outputs.items()}
+
+    params = sum(int(np.prod(leaf.shape)) for leaf in jax.tree.leaves(
+        {name: v["params"] for name, v in variables.items()}))
+    return Contenders(jax_step, torch_step, params, flops)
+
+
+def _time_block(step: Callable[[], Any], frames: int) -> list[float]:
+    times = []
+    for _ in range(frames):
+        start = time.perf_counter()
+        step()
+        times.append(time.perf_counter() - start)
+    return times
+
+
+def time_contenders(contenders: Contenders, settings: BenchSettings) -> tuple[float, float]:
+    """Median per-frame milliseconds (JAX, PyTorch) over alternating blocks."""
+    steps = (contenders.jax_step, contenders.torch_step)
+    for step in steps:
+        _time_block(step, settings.warmup)
+    times: tuple[list[float], list[float]] = ([], [])
+    for _ in range(settings.rounds):
+        for step, collected in zip(steps, times):
+            time.sleep(settings.pause_s)
+            collected.extend(_time_block(step, settings.frames))
+    return float(np.median(times[0]) * 1e3), float(np.median(times[1]) * 1e3)
+
+
+def max_output_difference(contenders: Contenders) -> float:
+    jax_out, torch_out = contenders.jax_step(), contenders.torch_step()
+    return max(float(np.abs(jax_out[name] - torch_out[name]).max()) for name in jax_out)
+
+
+def benchmark_model(model: BenchModel, settings: BenchSettings) -> dict[str, Any]:
+    contenders = build_contenders(model, settings)
+    difference = max_output_difference(contenders)
+    jax_ms, torch_ms = time_contenders(contenders, settings)
+    return {"model": model.name, "jax_ms": round(jax_ms, 2), "torch_ms": round(torch_ms, 2),
+            "ratio": round(jax_ms / torch_ms, 3), "params": contenders.params,
+            "gflops": round(contenders.flops / 1e9, 3), "max_abs_diff": difference,
+            "size": settings.size, "width": settings.width, "threads": _torch_threads(),
+            "load_avg_1min": round(os.getloadavg()[0], 2)}
+
+
+def _torch_threads() -> int:
+    import torch
+    return torch.get_num_threads()
+
+
+def format_table(rows: list[dict[str, Any]]) -> str:
+    header = f"{'model':<20} {'JAX ms':>8} {'PyTorch ms':>10} {'ratio':>6} {'params':>11} {'GFLOPs':>7}"
+    lines = [header, "-" * len(header)]
+    for row in rows:
+        lines.append(f"{row['model']:<20} {row['jax_ms']:>8.1f} {row['torch_ms']:>10.1f} "
+                     f"{row['ratio']:>6.2f} {row['params']:>11,} {row['gflops']:>7.2f}")
+    return "\n".join(lines)

@@ -1,0 +1,53 @@
+"""`selfcam bench inference`: the structure of its output on a tiny model
+(timings are never checked: speed is measured by the benchmark itself)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from scheduler.cli import main
+from selfcam_jax import bench_inference
+from selfcam_jax.bench_inference import MODELS, BenchModel
+
+TINY = ["--width", "0.0625", "--size", "32", "--frames", "1", "--rounds", "1"]
+
+
+def test_default_rows_are_the_issue_s_four_models():
+    assert list(MODELS) == ["saliency+resnet101", "resnet101", "resnet50", "mobilenet_v2"]
+    assert MODELS["saliency+resnet101"].saliency is not None
+    assert all(MODELS[name].saliency is None for name in ("resnet101", "resnet50", "mobilenet_v2"))
+
+
+def test_json_rows_on_a_tiny_saliency_model(monkeypatch, capsys):
+    monkeypatch.setitem(MODELS, "tiny", BenchModel("tiny", "resnet18", saliency="resnet18"))
+    monkeypatch.setattr(bench_inference.BenchSettings, "warmup", 1)
+    assert main(["bench", "inference", "--json", "--models", "tiny", *TINY]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert isinstance(rows, list) and len(rows) == 1
+    row = rows[0]
+    assert {"model", "jax_ms", "torch_ms", "ratio", "params", "gflops"} <= set(row)
+    assert row["model"] == "tiny" and row["size"] == 32
+    assert row["jax_ms"] > 0 and row["torch_ms"] > 0
+    assert row["ratio"] == pytest.approx(row["jax_ms"] / row["torch_ms"], rel=0.02)
+    assert row["params"] > 0 and row["gflops"] > 0
+    # Both sides ran the same weights: the outputs agree.
+    assert row["max_abs_diff"] < 1e-3
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--models", "resnet9000"], "--models = 'resnet9000': unknown model"),
+    (["--size", "16"], "--size = 16"),
+    (["--frames", "0"], "--frames = 0"),
+])
+def test_bad_options_exit_2(argv, message, capsys):
+    assert main(["bench", "inference", *argv]) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_help_answers(capsys):
+    with pytest.raises(SystemExit) as done:
+        main(["bench", "inference", "--help"])
+    assert done.value.code == 0
+    assert "ratio" in capsys.readouterr().out
