@@ -41,10 +41,14 @@ StateDict = dict[str, np.ndarray]
 LayerPath = tuple[str, ...]
 
 
+# Parts a state dict may leave out; they keep their fresh initialisation.
+OPTIONAL_PARTS = ("heads", "decoder")  # the six action heads; the PFA decoder
+
+
 @dataclass(frozen=True)
 class ImportReport:
     loaded: int  # torch tensors copied into Flax variables
-    heads_loaded: bool  # False: the heads kept their fresh initialisation
+    fresh: tuple[str, ...]  # optional parts the state dict did not hold (still fresh)
     ignored: tuple[str, ...]  # torch keys not used (ImageNet classifier, counters)
     stem_expanded: bool  # the RGB stem was widened to 4 channels
 
@@ -211,11 +215,13 @@ def import_state_dict(model: nn.Module, variables: Mapping[str, Any], state: Sta
     collected and raised together as BadInput naming ``source`` and the key."""
     target = jax.tree.map(np.asarray, unfreeze(variables))
     params, stats = target["params"], target.get("batch_stats", {})
+    state = _as_model_keys(model, state)
     problems, used = ProblemList(source), set()
-    heads_present = any(key.startswith("heads.") for key in state)
+    fresh = tuple(part for part in OPTIONAL_PARTS
+                  if part in params and not any(key.startswith(part + ".") for key in state))
     stem_expanded = False
     for path, layer in _layers(params):
-        if path[0] == "heads" and not heads_present:
+        if path[0] in fresh:
             continue
         prefix = torch_name(model, path, params)
         layer_stats = _get(stats, path) if "scale" in layer else None
@@ -239,7 +245,16 @@ def import_state_dict(model: nn.Module, variables: Mapping[str, Any], state: Sta
         if not (key.startswith(IGNORED_PREFIXES) or key.endswith("num_batches_tracked")):
             problems.add("not a tensor of this model (wrong architecture or width?)", key=key)
     problems.raise_if_any()
-    return target, ImportReport(len(used), heads_present, ignored, stem_expanded)
+    return target, ImportReport(len(used), fresh, ignored, stem_expanded)
+
+
+def _as_model_keys(model: nn.Module, state: StateDict) -> StateDict:
+    """A plain torchvision ResNet state dict given for a PFA net is its
+    backbone: its keys move under ``encoder.`` (the decoder stays fresh)."""
+    if not isinstance(model, PFA) or any(key.startswith(("encoder.", "decoder.")) for key in state):
+        return state
+    return {(key if key.startswith(IGNORED_PREFIXES) else "encoder." + key): value
+            for key, value in state.items()}
 
 
 def _put(layer: dict, stats: dict | None, suffix: str, value: np.ndarray) -> None:

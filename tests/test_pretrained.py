@@ -76,7 +76,7 @@ def check_parity(arch: str, in_channels: int = 4, width: float = 1.0) -> None:
     twin = torch_twin(arch, in_channels, width)
     net = build_frame_to_action(arch, in_channels, width=width)
     variables, report = import_state_dict(net, template(net, in_channels), state_of(twin))
-    assert report.heads_loaded and not report.stem_expanded
+    assert report.fresh == () and not report.stem_expanded
     x = images(in_channels)
     outputs = jax.jit(net.apply)(variables, x)
     assert max_difference(outputs, torch_outputs(twin, x)) < TOLERANCE
@@ -110,7 +110,7 @@ def test_rgb_weights_in_a_four_channel_net_ignore_the_saliency_channel():
     net = build_frame_to_action("resnet18", 4, width=0.25)
     fresh = init_variables(net, jax.random.key(1), 4, SIZE)
     variables, report = import_state_dict(net, fresh, torchvision_style(state_of(rgb_twin), 128))
-    assert report.stem_expanded and not report.heads_loaded
+    assert report.stem_expanded and report.fresh == ("heads",)
     assert "fc.weight" in report.ignored
     np.testing.assert_array_equal(variables["params"]["heads"]["pan_dir"]["kernel"],
                                   fresh["params"]["heads"]["pan_dir"]["kernel"])
@@ -131,7 +131,7 @@ def test_mobilenet_stem_is_expanded_too():
     plain |= {"classifier.1.weight": np.zeros((1000, 1280), np.float32),
               "classifier.1.bias": np.zeros(1000, np.float32)}
     variables, report = import_state_dict(net, template(net, 4), plain)
-    assert report.stem_expanded and not report.heads_loaded
+    assert report.stem_expanded and report.fresh == ("heads",)
     kernel = variables["params"]["features_0"]["conv"]["kernel"]  # (3, 3, 4, out)
     np.testing.assert_array_equal(kernel[:, :, :3], rgb["features.0.0.weight"].transpose(2, 3, 1, 0))
     assert not kernel[:, :, 3].any()
@@ -204,6 +204,19 @@ def test_bad_files(tmp_path):
     (tmp_path / "broken.pth").write_bytes(b"not a zip file")
     with pytest.raises(BadInput, match="not a readable PyTorch state dict"):
         load_state_dict_file(tmp_path / "broken.pth")
+
+
+def test_torchvision_resnet_initialises_the_saliency_backbone():
+    resnet = torch_twin("resnet18", 3, width=0.25)
+    plain = torchvision_style(state_of(resnet), 128)
+    saliency = build_saliency("resnet18", 0.25)
+    fresh = template(saliency, 3)
+    variables, report = import_state_dict(saliency, fresh, plain)
+    assert report.fresh == ("decoder",) and "fc.weight" in report.ignored
+    np.testing.assert_array_equal(variables["params"]["encoder"]["layer2_0"]["conv1"]["kernel"],
+                                  plain["layer2.0.conv1.weight"].transpose(2, 3, 1, 0))
+    np.testing.assert_array_equal(variables["batch_stats"]["encoder"]["bn1"]["var"],
+                                  plain["bn1.running_var"])
 
 
 def test_saliency_pipeline_parity():
