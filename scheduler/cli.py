@@ -13,6 +13,8 @@ from rig.problems import BadInput
 # One module per subcommand, in the order `selfcam --help` lists them.
 COMMAND_MODULES = [
     "scheduler.commands.night",
+    "scheduler.commands.schedule",
+    "scheduler.commands.report",
     "scheduler.commands.roster",
     "scheduler.commands.rig",
     "scheduler.commands.calibrate",

@@ -14,11 +14,12 @@ What can go wrong, and what a night does about it:
   axis flips sign without shrinking, three frames running), would take the
   camera away from the plant (further than ``max_wander_deg`` from the stored
   position), or does not converge within the step limit. With a fallback
-  policy configured the plant is then framed again by the classical policy; a
-  view from a policy that behaved but did not converge is kept as a last
-  resort before the stored position itself, where the image is taken when no
-  policy behaved. The manifest's ``fallback`` column says which was used and
-  its ``error`` column why.
+  policy configured the plant is then framed again from its stored position
+  by the classical policy, whose view is kept even unconverged (it hovers
+  within a few pixels); if the classical policy misbehaves as well, the image
+  is taken at the stored position. The manifest's ``fallback`` column says
+  which framed the image ("classical", "stored_position") and its ``error``
+  column why.
 - The disk fills up: free space is checked before each plant against
   ``min_free_bytes``, and a write that fails for want of space stops the night
   cleanly; nothing half-written is left (every file is written atomically).
@@ -143,35 +144,24 @@ def centre_plant(ctx: NightContext, plant: Plant, on_step: Callable[[int, Action
 
 
 def _centre_with_fallbacks(ctx: NightContext, plant: Plant, on_step) -> tuple[np.ndarray, PlantResult]:
-    """The configured policy, then the fallback policy, then the stored position."""
-    policies = [ctx.policy] + ([ctx.fallback_policy] if ctx.fallback_policy.name != ctx.policy.name else [])
-    runs: list[PolicyRun] = []
-    for policy in policies:
-        runs.append(drive(ctx, plant, policy, on_step, checked=True))
-        if runs[-1].outcome == "converged":
-            break
-    chosen = runs[-1] if runs[-1].outcome == "converged" else _last_that_behaved(runs)
+    """The configured policy; unless it converged, the fallback policy, whose
+    view is kept unless it misbehaved too; then the stored position."""
+    runs = [drive(ctx, plant, ctx.policy, on_step, checked=True)]
+    if runs[-1].outcome != "converged" and ctx.fallback_policy.name != ctx.policy.name:
+        runs.append(drive(ctx, plant, ctx.fallback_policy, on_step, checked=True))
+    last = runs[-1]
     reasons = "; ".join(f"{r.policy.name}: {r.reason}" for r in runs if r.outcome != "converged")
-    if chosen is None:
+    if last.outcome == "misbehaved":
         pose = ctx.rig.move_to(plant.pan, plant.tilt, plant.zoom)
         result = PlantResult(plant, status="not_converged", pose=pose, fallback=STORED_POSITION, error=reasons)
         frame = ctx.rig.frame()
     else:
-        fallback = "" if chosen.policy is ctx.policy else chosen.policy.name
-        result = _result(plant, chosen, fallback=fallback, error=reasons)
-        frame = chosen.frame
-        if chosen is not runs[-1]:  # a later policy moved the head away: go back for a fresh frame
-            ctx.rig.move_to(chosen.pose.pan, chosen.pose.tilt, chosen.pose.zoom)
-            frame = ctx.rig.frame()
+        result = _result(plant, last, fallback="" if last.policy is ctx.policy else last.policy.name, error=reasons)
+        frame = last.frame
     result.trace = [step for run in runs for step in run.trace]
     result.policy_runs = [{"policy": r.policy.name, "model_id": r.policy.model_id, "outcome": r.outcome,
                            "reason": r.reason, "steps": r.steps} for r in runs]
     return frame, result
-
-
-def _last_that_behaved(runs: list[PolicyRun]) -> PolicyRun | None:
-    behaved = [r for r in runs if r.outcome == "not_converged"]
-    return behaved[-1] if behaved else None
 
 
 def _result(plant: Plant, run: PolicyRun, fallback: str, error: str = "") -> PlantResult:
@@ -237,13 +227,15 @@ def _ask(policy: Policy, frame: np.ndarray, zoom: int, checked: bool) -> tuple[A
 
 
 def oscillation(trace: list[dict], smallest: float) -> str:
-    """Why the loop is oscillating, or "": on some axis the last three offsets
-    alternate in sign, none is below ``smallest`` (hovering within a few
-    pixels of the centre is not oscillating) and none is smaller than 0.8 of
-    the one before (a loop that converges shrinks them)."""
-    for key, floor in (("dx", smallest), ("dy", smallest), ("dz", 2)):
+    """Why the loop is oscillating, or "": on pan or tilt the last three
+    offsets alternate in sign, none is below ``smallest`` (hovering within a
+    few pixels of the centre is not oscillating) and none is smaller than 0.8
+    of the one before (a loop that converges shrinks them). Zoom is left out:
+    going in and out by a level or two around a plant cut by the frame keeps
+    it centred, so the step limit ends that loop with a usable view."""
+    for key in ("dx", "dy"):
         values = [step[key] for step in trace[-3:]]
-        if len(values) < 3 or min(abs(v) for v in values) < floor:
+        if len(values) < 3 or min(abs(v) for v in values) < smallest:
             continue
         alternating = all(a * b < 0 for a, b in zip(values, values[1:]))
         not_shrinking = all(abs(b) >= 0.8 * abs(a) for a, b in zip(values, values[1:]))
