@@ -78,12 +78,24 @@ class OffsetEstimate:
 
 
 @dataclass(frozen=True)
+class Features:
+    """SIFT keypoints of one image, in edge-based full-size pixels."""
+
+    points: np.ndarray  # N×2
+    descriptors: np.ndarray | None  # N×128 float32
+    size: tuple[int, int]  # (width, height) of the full-size image
+    scale: float  # full-size pixels per pixel of the (possibly reduced) image SIFT saw
+
+
+@dataclass(frozen=True)
 class Matches:
     """Ratio-test matches between two images, in edge-based full-size pixels."""
 
     centred: np.ndarray  # N×2
     offset: np.ndarray  # N×2
-    keypoints: tuple[int, int]
+    keypoints: tuple[int, int]  # found in the centred and the offset image
+    centred_size: tuple[int, int]
+    offset_size: tuple[int, int]
     offset_scale: float = 1.0  # full-size pixels per matched pixel of the offset image
 
 
@@ -94,27 +106,20 @@ def estimate_offset(centred_bgr: np.ndarray, offset_bgr: np.ndarray, *,
     The two images may differ in resolution and aspect ratio (phone and rig)."""
     if method not in METHODS:
         raise ValueError(f"unknown offset method {method!r}; allowed: {', '.join(METHODS)}")
-    check_image(centred_bgr, "centred image")
-    check_image(offset_bgr, "offset image")
-    matches = match_features(centred_bgr, offset_bgr, settings)
-    return estimate_from_matches(matches, _size(centred_bgr), _size(offset_bgr), method=method,
-                                 settings=settings)
+    centred = detect_features(centred_bgr, settings, "centred image")
+    offset = detect_features(offset_bgr, settings, "offset image")
+    return estimate_from_matches(match_features(centred, offset, settings), method=method, settings=settings)
 
 
-def estimate_from_matches(matches: Matches, centred_size: tuple[int, int], offset_size: tuple[int, int],
-                          *, method: str = "homography",
+def estimate_from_matches(matches: Matches, *, method: str = "homography",
                           settings: OffsetSettings = OffsetSettings()) -> OffsetEstimate:
-    """The label from matches already found; sizes are (width, height)."""
-    centre = (centred_size[0] / 2.0, centred_size[1] / 2.0)
+    """The label from matches already found (e.g. one centred image's features
+    matched against many offset images)."""
     if method == "mean":
-        return _mean_estimate(matches, centre, offset_size, centred_size, settings)
+        return _mean_estimate(matches, settings)
     if method == "homography":
-        return _homography_estimate(matches, centre, offset_size, settings)
+        return _homography_estimate(matches, settings)
     raise ValueError(f"unknown offset method {method!r}; allowed: {', '.join(METHODS)}")
-
-
-def _size(image: np.ndarray) -> tuple[int, int]:
-    return image.shape[1], image.shape[0]
 
 
 def check_image(image: np.ndarray, name: str) -> None:
@@ -124,60 +129,60 @@ def check_image(image: np.ndarray, name: str) -> None:
         raise ValueError(f"{name}: expected a uint8 BGR or grey image of at least 16×16 pixels, got {shape}")
 
 
-def match_features(centred_bgr: np.ndarray, offset_bgr: np.ndarray,
-                   settings: OffsetSettings = OffsetSettings()) -> Matches:
-    """SIFT keypoints in both images and the matches passing Lowe's ratio test."""
-    points_c, descriptors_c, _ = _sift(centred_bgr, settings.max_side)
-    points_o, descriptors_o, offset_scale = _sift(offset_bgr, settings.max_side)
-    keypoints = (len(points_c), len(points_o))
-    if len(points_c) < 2 or len(points_o) < 2:
-        empty = np.zeros((0, 2))
-        return Matches(empty, empty, keypoints, offset_scale)
-    # A k-d forest finds the two nearest descriptors about 5× faster than brute
-    # force at these sizes and keeps almost every match that passes the ratio test.
-    matcher = cv2.FlannBasedMatcher({"algorithm": 1, "trees": 4}, {"checks": 64})
-    pairs = matcher.knnMatch(descriptors_c, descriptors_o, k=2)
-    good = [pair[0] for pair in pairs if len(pair) == 2 and pair[0].distance < settings.ratio * pair[1].distance]
-    index_c = np.array([m.queryIdx for m in good], dtype=int)
-    index_o = np.array([m.trainIdx for m in good], dtype=int)
-    return Matches(points_c[index_c].reshape(-1, 2), points_o[index_o].reshape(-1, 2), keypoints,
-                   offset_scale)
-
-
-def _sift(image: np.ndarray, max_side: int) -> tuple[np.ndarray, np.ndarray | None, float]:
-    """Keypoint positions (edge-based, full-size pixels), descriptors, and the
-    full-size pixels per pixel of the image SIFT saw."""
+def detect_features(image: np.ndarray, settings: OffsetSettings = OffsetSettings(),
+                    name: str = "image") -> Features:
+    """SIFT keypoints and descriptors; images longer than ``settings.max_side``
+    are reduced first (SIFT doubles its input, so this bounds the time)."""
+    check_image(image, name)
     grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
-    scale = min(1.0, max_side / max(grey.shape[:2]))
-    if scale < 1.0:
-        size = (round(grey.shape[1] * scale), round(grey.shape[0] * scale))
+    grey = grey.reshape(grey.shape[:2])
+    reduction = min(1.0, settings.max_side / max(grey.shape))
+    if reduction < 1.0:
+        size = (round(grey.shape[1] * reduction), round(grey.shape[0] * reduction))
         grey = cv2.resize(grey, size, interpolation=cv2.INTER_AREA)
-    scale_x, scale_y = grey.shape[1] / image.shape[1], grey.shape[0] / image.shape[0]
+    scale_x, scale_y = image.shape[1] / grey.shape[1], image.shape[0] / grey.shape[0]
     # Precise upscaling: without it OpenCV places keypoints a quarter pixel off,
     # which cancels between two images of one size but not across resolutions.
     sift = cv2.SIFT_create(enable_precise_upscale=True)
     keypoints, descriptors = sift.detectAndCompute(grey, None)
     points = np.array([kp.pt for kp in keypoints], dtype=np.float64).reshape(-1, 2) + 0.5
-    return points / (scale_x, scale_y), descriptors, 1.0 / scale_x
+    return Features(points * (scale_x, scale_y), descriptors, (image.shape[1], image.shape[0]), scale_x)
 
 
-def _failed(reason: str, matches: Matches, size: tuple[int, int], method: str,
-            inliers: int = 0) -> OffsetEstimate:
+def match_features(centred: Features, offset: Features,
+                   settings: OffsetSettings = OffsetSettings()) -> Matches:
+    """The matches passing Lowe's ratio test."""
+    def matched(index_c: list[int], index_o: list[int]) -> Matches:
+        return Matches(centred.points[index_c].reshape(-1, 2), offset.points[index_o].reshape(-1, 2),
+                       (len(centred.points), len(offset.points)), centred.size, offset.size, offset.scale)
+
+    if len(centred.points) < 2 or len(offset.points) < 2:
+        return matched([], [])
+    # A k-d forest finds the two nearest descriptors about 5× faster than brute
+    # force at these sizes and keeps almost every match that passes the ratio test.
+    matcher = cv2.FlannBasedMatcher({"algorithm": 1, "trees": 4}, {"checks": 64})
+    pairs = matcher.knnMatch(centred.descriptors, offset.descriptors, k=2)
+    good = [pair[0] for pair in pairs if len(pair) == 2 and pair[0].distance < settings.ratio * pair[1].distance]
+    return matched([m.queryIdx for m in good], [m.trainIdx for m in good])
+
+
+def _failed(reason: str, matches: Matches, method: str, inliers: int = 0) -> OffsetEstimate:
     nan = math.nan
+    width, height = matches.offset_size
     return OffsetEstimate(nan, nan, nan, nan, len(matches.centred), inliers, False, reason,
-                          size[0], size[1], matches.keypoints, None, method)
+                          width, height, matches.keypoints, None, method)
 
 
-def _labelled(point: np.ndarray, matches: Matches, inliers: int, size: tuple[int, int],
-              homography: np.ndarray | None, method: str) -> OffsetEstimate:
+def _labelled(point: np.ndarray, matches: Matches, inliers: int, homography: np.ndarray | None,
+              method: str) -> OffsetEstimate:
     """The estimate for a landing point, or a failure if it is off the image."""
-    width, height = size
+    width, height = matches.offset_size
     x_px, y_px = float(point[0] - width / 2.0), float(height / 2.0 - point[1])
     dx, dy = x_px / (0.5 * width), y_px / (0.5 * height)
     if abs(dx) > 1.0 or abs(dy) > 1.0:
         return _failed(f"the centred image's centre lands outside the offset image "
                        f"(dx = {dx:+.2f}, dy = {dy:+.2f}; labels lie in [-1, 1])",
-                       matches, size, method, inliers)
+                       matches, method, inliers)
     return OffsetEstimate(x_px, y_px, dx, dy, len(matches.centred), inliers, True, "",
                           width, height, matches.keypoints, homography, method)
 
@@ -194,17 +199,21 @@ def _too_few(matches: Matches, settings: OffsetSettings) -> str:
     return ""
 
 
-def _homography_estimate(matches: Matches, centre: tuple[float, float], size: tuple[int, int],
-                         settings: OffsetSettings) -> OffsetEstimate:
+def _centre(size: tuple[int, int]) -> tuple[float, float]:
+    return size[0] / 2.0, size[1] / 2.0
+
+
+def _homography_estimate(matches: Matches, settings: OffsetSettings) -> OffsetEstimate:
     reason = _too_few(matches, settings)
     if reason:
-        return _failed(reason, matches, size, "homography")
+        return _failed(reason, matches, "homography")
     homography, inlier_mask = _fit_homography(matches, settings)
     inliers = 0 if inlier_mask is None else int(inlier_mask.sum())
+    centre = _centre(matches.centred_size)
     reason = _fit_problem(homography, inliers, len(matches.centred), centre, settings)
     if reason:
-        return _failed(reason, matches, size, "homography", inliers)
-    return _labelled(apply_homography(homography, np.array([centre]))[0], matches, inliers, size,
+        return _failed(reason, matches, "homography", inliers)
+    return _labelled(apply_homography(homography, np.array([centre]))[0], matches, inliers,
                      homography, "homography")
 
 
@@ -270,15 +279,15 @@ def apply_homography(homography: np.ndarray, points: np.ndarray) -> np.ndarray:
     return mapped[:, :2] / mapped[:, 2:3]
 
 
-def _mean_estimate(matches: Matches, centre: tuple[float, float], size: tuple[int, int],
-                   centred_size: tuple[int, int], settings: OffsetSettings) -> OffsetEstimate:
+def _mean_estimate(matches: Matches, settings: OffsetSettings) -> OffsetEstimate:
     """The thesis's label: the centre moved by the mean match displacement.
     It assumes both images have the same resolution, as the thesis's did."""
-    if centred_size != size:
-        raise ValueError(f"the thesis's mean method needs equal resolutions, got "
-                         f"{centred_size[0]}×{centred_size[1]} and {size[0]}×{size[1]}")
+    (wc, hc), (wo, ho) = matches.centred_size, matches.offset_size
+    if (wc, hc) != (wo, ho):
+        raise ValueError(f"the thesis's mean method needs equal resolutions, got {wc}×{hc} and {wo}×{ho}")
     reason = _too_few(matches, settings)
     if reason:
-        return _failed(reason, matches, size, "mean")
+        return _failed(reason, matches, "mean")
     shift = np.mean(matches.offset - matches.centred, axis=0)
-    return _labelled(np.asarray(centre) + shift, matches, len(matches.centred), size, None, "mean")
+    return _labelled(np.asarray(_centre(matches.centred_size)) + shift, matches, len(matches.centred),
+                     None, "mean")
