@@ -39,11 +39,24 @@ def build_parser() -> argparse.ArgumentParser:
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for module_name in COMMAND_MODULES:
         module = importlib.import_module(module_name)
-        sub = subparsers.add_parser(module.NAME, help=module.HELP, description=module.HELP,
+        sub = subparsers.add_parser(module.NAME, help=_first_sentence(module.HELP), description=module.HELP,
                                     formatter_class=argparse.RawDescriptionHelpFormatter)
         module.add_arguments(sub)
         sub.set_defaults(run=module.run)
     return parser
+
+
+def _first_sentence(text: str) -> str:
+    """The command list shows each command's first clause: up to the first
+    '.' or ':' outside brackets (escaped: argparse %-formats help strings)."""
+    paragraph = " ".join(text.split("\n\n")[0].split())
+    depth = 0
+    for index, char in enumerate(paragraph):
+        depth += {"(": 1, ")": -1}.get(char, 0)
+        if depth == 0 and char in ".:" and paragraph[index + 1:index + 2] in (" ", ""):
+            paragraph = paragraph[:index]
+            break
+    return paragraph.replace("%", "%%")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
