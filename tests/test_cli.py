@@ -1,0 +1,30 @@
+"""Every command answers --help, as SPEC §10 promises."""
+
+from __future__ import annotations
+
+import pytest
+
+from scheduler.cli import COMMAND_MODULES, main
+
+SPEC_COMMANDS = {"night", "roster", "schedule", "rig", "calibrate", "collect", "label", "review", "synth",
+                 "train", "eval", "predict", "bench", "report"}
+
+
+def test_every_spec_command_is_registered_once():
+    names = [module.rsplit(".", 1)[1] for module in COMMAND_MODULES]
+    assert len(names) == len(set(names))
+    assert SPEC_COMMANDS <= set(names)
+
+
+@pytest.mark.parametrize("argv", [[]] + [[name] for name in sorted(SPEC_COMMANDS)])
+def test_help_answers(argv, capsys):
+    with pytest.raises(SystemExit) as done:
+        main(argv + ["--help"])
+    assert done.value.code == 0
+    assert "usage: selfcam" in capsys.readouterr().out
+
+
+def test_usage_errors_exit_2(capsys):
+    with pytest.raises(SystemExit) as done:
+        main(["night", "--day", "seven"])
+    assert done.value.code == 2
