@@ -30,6 +30,7 @@ from scheduler.runner import NightHooks, NightOutcome, NightRequest, run_night
 from scheduler.site import load_site
 from scheduler.soak import DiskGauge, MisbehavingPolicy, faulty_rigs, soak
 from tests.conftest import REPO
+from tests.night_sites import SIX_PLANTS, shrink
 
 SUMMARY: Counter = Counter()
 NIGHT = "2026-12-08"  # the sim site's day 7
@@ -50,10 +51,8 @@ def fault_summary(request):
 
 @pytest.fixture
 def small_site(sim_site: Path) -> Path:
-    """The test site at 320×180: a quarter of the rendering, the same bench."""
-    text = sim_site.read_text().replace("width = 640", "width = 320").replace("height = 360", "height = 180")
-    sim_site.write_text(text.replace("focal_px = 1600.0", "focal_px = 800.0"))
-    return sim_site
+    """The test site at 320×180."""
+    return shrink(sim_site)
 
 
 def edit_site(site_path: Path, **keys) -> Path:
@@ -226,8 +225,6 @@ def test_a_write_that_fails_for_space_leaves_nothing_half_written(small_site):
 
 # -- killed processes -----------------------------------------------------------------------------
 
-SIX_PLANTS = "".join(f'\n[[plant]]\nid = "P{i}"\nname = "pot {i}"\npan = {-15 + 8 * i}.0\ntilt = -33.0\nzoom = 4\n'
-                     for i in range(6))
 
 
 def _night_command(site: Path) -> list[str]:

@@ -30,14 +30,14 @@ from scheduler.service import (JOB_ID, JOBS_DB, job_store, last_fire_time, misse
                                night_trigger, register_night_job, stored_job)
 from scheduler.site import load_site
 from tests.conftest import REPO
+from tests.night_sites import SIX_PLANTS, small_frames
 
 LONDON = zoneinfo.ZoneInfo("Europe/London")  # the test site's timezone
 
 
 def scheduled_site(sim_site: Path, fire: dt.datetime | None = None, grace_hours: float = 6.0, **schedule) -> Path:
     """The test site at 320×180 with a [schedule] firing daily at ``fire``'s time of day."""
-    text = sim_site.read_text().replace("width = 640", "width = 320").replace("height = 360", "height = 180")
-    text = text.replace("focal_px = 1600.0", "focal_px = 800.0")
+    text = small_frames(sim_site.read_text())
     if fire is not None:
         schedule = {"hour": fire.hour, "minute": fire.minute, **schedule}
     lines = "".join(f"{key} = {json.dumps(value)}\n" for key, value in schedule.items())
@@ -201,10 +201,6 @@ def test_a_night_refuses_to_drive_a_rig_someone_else_drives(sim_site, capsys):
 
 
 # -- the real service ------------------------------------------------------------------------------
-
-SIX_PLANTS = "".join(f'\n[[plant]]\nid = "P{i}"\nname = "pot {i}"\npan = {-15 + 8 * i}.0\ntilt = -33.0\nzoom = 4\n'
-                     for i in range(6))
-
 
 def _start_service(site: Path, log: Path) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "scheduler.cli", "schedule", "--site", str(site)], cwd=REPO,

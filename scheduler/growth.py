@@ -1,0 +1,236 @@
+"""Growth series from the captures folder, for ``notebooks/growth_series.ipynb``:
+each plant's images by night, and its projected area measured by
+vegetation-index segmentation.
+
+Segmentation, after an exposure normalisation (grey-world balance and a gain
+that puts the 98th percentile of brightness at 230, both measured on the lit
+pixels only, so that the black padding of a cropped photo does not blow the
+plant out; dim nights and tinted lamps then segment alike): pixels
+whose excess-green index (2g − r − b on chromatic coordinates) is above
+Otsu's threshold, and never below ``min_exg`` = 0.1 (pale leaves sit just
+above it), that also have a green hue and some saturation (grey surfaces have
+a little excess green, teal and cyan ones a lot); opened to drop specks. The plant is then the
+component that is largest for its closeness to the image centre (the rig
+centred it), with the components near it (leaves that appear apart). A
+ring around the centre (the rim of a green pot, a tray's edge) is not a plant
+and is left out; a green rim that the leaves have grown over joins the plant,
+so image plants in pots that are not green (or use a PlantCV workflow with a
+region of interest) when the area must be exact. Area is given in pixels of the image and in
+pixels at zoom level 0 (``area_px0``): a level-n image shows (1 − n/20) of the
+width and height, so its pixels cover (1 − n/20)² of the area a level-0 pixel
+does. Nights imaged at different zoom levels can then be compared.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import html
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from rig.zoom import window_fraction
+from scheduler.captures import read_manifest
+from selfcam_jax.classical import ClassicalConfig, excess_green, vegetation_mask
+
+MIN_EXG = 0.10
+LIT = 20  # pixels whose brightest channel is below this are padding or shadow, not scene
+CENTRE_SIGMA = 0.35  # in half-widths: the plant is near the centre of a centred image
+JOIN_MARGIN = 0.03  # share of the width: leaves this close to the plant are part of it
+
+
+@dataclass(frozen=True)
+class Capture:
+    plant_id: str
+    night: dt.date
+    time: dt.datetime
+    zoom: int
+    image: Path
+
+
+@dataclass(frozen=True)
+class Area:
+    plant_id: str
+    night: dt.date
+    zoom: int
+    area_px: int
+    area_px0: float  # the same area in pixels at zoom level 0
+
+
+def load_series(captures: str | Path) -> list[Capture]:
+    """Every plant's images from the manifest, one per night (a night imaged
+    twice keeps its last image), ordered by plant and night."""
+    captures = Path(captures)
+    latest: dict[tuple[str, str], Capture] = {}
+    for row in read_manifest(captures / "manifest.csv"):
+        if not row.get("image") or row.get("status") == "failed":
+            continue
+        latest[(row["plant_id"], row["night"])] = Capture(
+            row["plant_id"], dt.date.fromisoformat(row["night"]), dt.datetime.fromisoformat(row["time"]),
+            int(row["zoom"]) if row.get("zoom") else 0, captures / row["image"])
+    return sorted(latest.values(), key=lambda c: (c.plant_id, c.night))
+
+
+def plant_mask(image_bgr: np.ndarray, min_exg: float = MIN_EXG) -> np.ndarray:
+    """uint8 0/255 mask of the plant in a centred image."""
+    image = normalise(image_bgr)
+    exg = excess_green(image)
+    otsu, _ = cv2.threshold(np.clip(exg * 255, 0, 255).astype(np.uint8), 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+    return _the_plant(vegetation_mask(image, ClassicalConfig(min_exg=max(min_exg, otsu / 255))))
+
+
+def normalise(image_bgr: np.ndarray) -> np.ndarray:
+    """Grey-world balance (held to ±25 % a channel, so a frame full of leaves
+    stays green) and a gain to put the lit pixels' 98th percentile at 230."""
+    pixels = image_bgr.astype(np.float32)
+    lit = pixels.max(axis=2) >= LIT
+    if np.count_nonzero(lit) < 0.01 * lit.size:
+        return image_bgr
+    means = pixels[lit].mean(axis=0) + 1e-3
+    pixels *= np.clip(means.mean() / means, 0.8, 1.25)
+    bright = np.percentile(pixels[lit].max(axis=1), 98) + 1e-3
+    return np.clip(pixels * (230.0 / bright), 0, 255).astype(np.uint8)
+
+
+def _the_plant(mask: np.ndarray) -> np.ndarray:
+    count, labels, stats, centroids = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    if count <= 1:
+        return np.zeros_like(mask)
+    height, width = mask.shape
+    offsets = (centroids[1:] - [width / 2, height / 2]) / [width / 2, height / 2]
+    score = stats[1:, cv2.CC_STAT_AREA] * np.exp(-(offsets ** 2).sum(axis=1) / (2 * CENTRE_SIGMA ** 2))
+    rings = np.array([_rings_the_centre(labels == label) for label in range(1, count)])
+    if rings.all():
+        return np.zeros_like(mask)
+    score[rings] = -1
+    boxes = stats[1:, :4].astype(float)
+    chosen = np.zeros(count - 1, bool)
+    chosen[int(np.argmax(score))] = True
+    margin = JOIN_MARGIN * width
+    while True:  # add every component whose box comes within the margin of the plant's box
+        x0, y0 = boxes[chosen, 0].min() - margin, boxes[chosen, 1].min() - margin
+        x1 = (boxes[chosen, 0] + boxes[chosen, 2]).max() + margin
+        y1 = (boxes[chosen, 1] + boxes[chosen, 3]).max() + margin
+        near = ~chosen & ~rings & (boxes[:, 0] <= x1) & (boxes[:, 0] + boxes[:, 2] >= x0) & \
+            (boxes[:, 1] <= y1) & (boxes[:, 1] + boxes[:, 3] >= y0)
+        if not near.any():
+            break
+        chosen |= near
+    return np.isin(labels, np.flatnonzero(chosen) + 1).astype(np.uint8) * 255
+
+
+def _rings_the_centre(component: np.ndarray) -> bool:
+    """Whether a component is a ring around the image centre: the centre is
+    not in it but in a hole of it that is larger than the ring itself."""
+    height, width = component.shape
+    centre = (height // 2, width // 2)
+    if component[centre]:
+        return False
+    outside = component.astype(np.uint8) * 255
+    padded = cv2.copyMakeBorder(outside, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
+    cv2.floodFill(padded, None, (0, 0), 255)  # everything reachable from the border without crossing the ring
+    holes = padded[1:-1, 1:-1] == 0
+    return bool(holes[centre]) and np.count_nonzero(holes) > np.count_nonzero(component)
+
+
+def projected_area(image_bgr: np.ndarray, zoom: int = 0) -> tuple[int, float]:
+    """(pixels of plant, the same in pixels at zoom level 0)."""
+    pixels = int(np.count_nonzero(plant_mask(image_bgr)))
+    return pixels, pixels * window_fraction(zoom) ** 2
+
+
+def measure(series: list[Capture]) -> list[Area]:
+    areas = []
+    for capture in series:
+        image = cv2.imread(str(capture.image))
+        if image is None:
+            raise ValueError(f"{capture.image}: cannot be read as an image")
+        pixels, at_zoom0 = projected_area(image, capture.zoom)
+        areas.append(Area(capture.plant_id, capture.night, capture.zoom, pixels, at_zoom0))
+    return areas
+
+
+def rank_correlation(values: list[float]) -> float | None:
+    """Spearman's rank correlation of the values with their order (1: always
+    rising); None for fewer than two values."""
+    n = len(values)
+    if n < 2:
+        return None
+    ranks = np.argsort(np.argsort(values))
+    return float(1 - 6 * np.sum((ranks - np.arange(n)) ** 2) / (n * (n ** 2 - 1)))
+
+
+def growth_summary(areas: list[Area]) -> dict[str, dict]:
+    """Per plant: its nights, areas at zoom 0, the rank correlation of area
+    with time, and the last area over the first (None when the first is 0)."""
+    summary: dict[str, dict] = {}
+    for plant in sorted({a.plant_id for a in areas}):
+        own = sorted((a for a in areas if a.plant_id == plant), key=lambda a: a.night)
+        values = [a.area_px0 for a in own]
+        summary[plant] = {"nights": [a.night.isoformat() for a in own], "area_px0": values,
+                          "zoom": [a.zoom for a in own], "rank_correlation": rank_correlation(values),
+                          "growth": values[-1] / values[0] if values[0] > 0 else None}
+    return summary
+
+
+def contact_grid(series: list[Capture], thumb: int = 160, masks: bool = False):
+    """A matplotlib figure: one row per plant, one column per night; with
+    ``masks`` the plant's segmented outline is drawn on each image."""
+    import matplotlib.pyplot as plt
+
+    plants = sorted({c.plant_id for c in series})
+    nights = sorted({c.night for c in series})
+    figure, axes = plt.subplots(len(plants), len(nights), squeeze=False,
+                                figsize=(1.3 * len(nights) + 0.5, 1.1 * len(plants) + 0.5))
+    by_key = {(c.plant_id, c.night): c for c in series}
+    for row, plant in enumerate(plants):
+        for column, night in enumerate(nights):
+            axis = axes[row][column]
+            axis.set_xticks([])
+            axis.set_yticks([])
+            if column == 0:
+                axis.set_ylabel(plant, rotation=0, ha="right", va="center")
+            if row == 0:
+                axis.set_title(night.strftime("%m-%d"), fontsize=8)
+            capture = by_key.get((plant, night))
+            if capture is not None:
+                axis.imshow(_thumbnail(capture.image, thumb, masks))
+    figure.tight_layout()
+    return figure
+
+
+def _thumbnail(path: Path, width: int, with_mask: bool) -> np.ndarray:
+    image = cv2.imread(str(path))
+    if with_mask:
+        contours, _ = cv2.findContours(plant_mask(image), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        cv2.drawContours(image, contours, -1, (255, 0, 255), max(1, image.shape[1] // 160))
+    height = max(1, round(image.shape[0] * width / image.shape[1]))
+    return cv2.cvtColor(cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA), cv2.COLOR_BGR2RGB)
+
+
+def plot_growth(areas: list[Area]):
+    """Projected area at zoom 0 against the night, one line per plant."""
+    import matplotlib.pyplot as plt
+
+    figure, axis = plt.subplots(figsize=(7, 4))
+    for plant, data in growth_summary(areas).items():
+        axis.plot([dt.date.fromisoformat(n) for n in data["nights"]], data["area_px0"], marker="o", label=plant)
+    axis.set_xlabel("night")
+    axis.set_ylabel("projected area (pixels at zoom 0)")
+    axis.legend(title="plant")
+    figure.autofmt_xdate()
+    figure.tight_layout()
+    return figure
+
+
+def summary_html(summary: dict[str, dict]) -> str:
+    """``growth_summary`` as an HTML table, for the notebook."""
+    def cell(value: float | None, digits: int = 2) -> str:
+        return "-" if value is None else f"{value:.{digits}f}"
+    rows = "".join(f"<tr><td>{html.escape(plant)}</td><td>{len(s['nights'])}</td><td>{cell(s['area_px0'][0], 0)}</td>"
+                   f"<td>{cell(s['area_px0'][-1], 0)}</td><td>{cell(s['growth'])}</td>"
+                   f"<td>{cell(s['rank_correlation'])}</td></tr>" for plant, s in summary.items())
+    return ("<table><tr><th>plant</th><th>nights</th><th>first area (px at zoom 0)</th><th>last area</th>"
+            "<th>last / first</th><th>rank correlation with time</th></tr>" + rows + "</table>")
