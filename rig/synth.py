@@ -50,7 +50,8 @@ from rig.sim import textures
 from rig.sim.world import Lighting, View, World, WorldConfig
 from rig.zoom import Z_MAX
 
-GENERATOR_VERSION = 1  # bump when a change below makes a recipe give other images
+GENERATOR_VERSION = 2  # bump when a change below makes a recipe give other images or labels
+# 1: OpenCV's RNG was not reseeded per scene (sets rebuild exactly only with --workers 1).
 # A geared, micro-stepped head: centring is exact to a fraction of a pixel even
 # with the longest lens, so the labels measure the labeller, not the motor steps.
 FINE_STEPS = StepSize(0.001, 0.001)
@@ -316,6 +317,9 @@ def make_scene(plan: ScenePlan, recipe: SynthRecipe, root: Path,
                on_image: Callable[[], None] = lambda: None) -> SceneSummary:
     """Capture every subject of one scene and write its part files."""
     started, cpu_started = time.perf_counter(), time.process_time()
+    # FLANN's k-d trees draw from OpenCV's global RNG: seeded per scene, a scene's
+    # labels do not depend on what the process matched before (worker count, order).
+    cv2.setRNGSeed(plan.world_seed % 2**31)
     world = build_world(plan, recipe)
     size = (recipe.capture_width, recipe.capture_height)
     clock = SimClock()
