@@ -87,8 +87,13 @@ class Journal:
         return runs[-1] if runs and not runs[-1].finished else None
 
     def serving(self, fire_time: str) -> Run | None:
-        """The run started or resumed for this scheduled fire time."""
-        return next((run for run in self.runs() if fire_time in run.serves), None)
+        """The run that serves this scheduled fire time: one started or resumed
+        for it, else one that started after it (a person ran the night by hand
+        after the schedule missed it: the night is imaged, not to be imaged twice)."""
+        fire = dt.datetime.fromisoformat(fire_time)
+        runs = self.runs()
+        return next((run for run in runs if fire_time in run.serves), None) or next(
+            (run for run in runs if dt.datetime.fromisoformat(run.started) >= fire), None)
 
     def start_run(self, origin: str, plants: list[str], policy: str, scheduled_for: str | None) -> Run:
         run_id = uuid.uuid4().hex[:12]

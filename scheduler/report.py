@@ -88,9 +88,15 @@ def _runs_section(record: NightRecord) -> str:
                                      "failed", "fallbacks", "retries", "message"], rows)
 
 
+def _in_roster_order(record: NightRecord, rows: list[dict[str, str]]) -> list[dict[str, str]]:
+    """Rows by the plants' order on the roster (as the last run listed them), then by time."""
+    order = {plant: index for index, plant in enumerate(record.runs[-1].plants)} if record.runs else {}
+    return sorted(rows, key=lambda row: (order.get(row["plant_id"], len(order)), row["plant_id"], row["time"]))
+
+
 def _contact_sheet(record: NightRecord) -> str:
     figures = []
-    for row in record.rows:
+    for row in _in_roster_order(record, record.rows):
         if not row.get("image") or row["image"] not in record.sidecars:
             continue
         thumb = _thumbnail(record.captures / row["image"])
@@ -119,7 +125,7 @@ def _plants_section(record: NightRecord) -> str:
              f"<span class=\"{_e(row['status'])}\">{_e(row['status'])}</span>", row["steps"], row["pan"], row["tilt"],
              row["zoom"], row["policy"], row["fallback"] or "-",
              record.sidecars.get(row["image"], {}).get("attempts", "-"), row["image"] or "-", row["error"]]
-            for row in record.rows]
+            for row in _in_roster_order(record, record.rows)]
     rows += [[plant, "", "<span class=\"failed\">not imaged</span>", "", "", "", "", "", "", "", "-", why]
              for plant, why in _not_imaged(record).items()]
     return "<h2>Plants</h2>" + _table(["plant", "name", "status", "moves", "pan °", "tilt °", "zoom", "policy",

@@ -162,7 +162,7 @@ def _image(request: NightRequest, policy: Policy, store: CaptureStore, journal: 
 def _context(request: NightRequest, built: BuiltRig, policy: Policy, store: CaptureStore, journal: Journal,
              run: Run, hooks: NightHooks) -> NightContext:
     site, rig = request.site, built.rig
-    start = sim_start_time(site, request.night) if built.simulated else dt.datetime.now(site.timezone)
+    start = _sim_start(site, store, request.night) if built.simulated else dt.datetime.now(site.timezone)
     zero = rig.clock.now()
     settings = LoopSettings(max_steps=request.max_steps or site["policy"]["max_steps"],
                             conversion=site["policy"]["conversion"],
@@ -183,6 +183,15 @@ def _context(request: NightRequest, built: BuiltRig, policy: Policy, store: Capt
                         fallback_policy=hooks.wrap_fallback(classical_policy(site)),
                         retry=retry, min_free_bytes=int(site["site"]["min_free_mb"]) * 1_000_000,
                         free_bytes=hooks.free_bytes, on_event=on_event)
+
+
+def _sim_start(site: Site, store: CaptureStore, night: dt.date) -> dt.datetime:
+    """The simulated night's start time, or, when the night is taken up again,
+    a second after its last attempt: simulated time, too, only goes forward."""
+    times = [dt.datetime.fromisoformat(row["time"]) for row in store.rows()
+             if row.get("night") == night.isoformat() and row.get("time")]
+    start = sim_start_time(site, night)
+    return max([start] + [t + dt.timedelta(seconds=1) for t in times])
 
 
 def _truth(built: BuiltRig) -> Callable[[str], dict]:

@@ -189,6 +189,15 @@ def test_on_start_a_night_cut_short_within_the_window_is_taken_up(sim_site):
     assert missed_night(site, state, now) is None  # done: nothing to catch up
 
 
+def test_a_night_a_person_ran_after_the_missed_time_is_not_caught_up_again(sim_site):
+    fire = minutes_ago(30)
+    site = load_site(scheduled_site(sim_site, fire))
+    journal = Journal(site.output, fire.date())
+    run = journal.start_run("manual", ["A1", "A2", "B3"], "classical", None)  # selfcam night, just now
+    journal.append("finished", run.id, images=3, failed=[])
+    assert missed_night(site, state_dir(site), dt.datetime.now(site.timezone)) is None
+
+
 # -- locks ----------------------------------------------------------------------------------------
 
 def test_a_night_refuses_to_drive_a_rig_someone_else_drives(sim_site, capsys):
