@@ -43,6 +43,47 @@ def make_norm(train: bool, dtype: Dtype) -> ModuleDef:
                              epsilon=1e-5, dtype=dtype)
 
 
+class DepthwiseConv(nn.Module):
+    """A drop-in for ``nn.Conv`` with ``feature_group_count`` = channels (one
+    filter per channel, no bias): k² shifted multiply-adds that XLA fuses into
+    one loop. XLA:CPU runs grouped convolutions 10–20× slower than that. The
+    parameter is the same ``kernel`` of shape (kh, kw, 1, C)."""
+
+    features: int
+    kernel_size: tuple[int, int]
+    strides: int = 1
+    padding: tuple[tuple[int, int], tuple[int, int]] = ((1, 1), (1, 1))
+    kernel_dilation: int = 1
+    feature_group_count: int = 1
+    use_bias: bool = False
+    dtype: Dtype = jnp.float32
+    kernel_init: Callable = conv_init
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        channels, (kh, kw), s = x.shape[-1], self.kernel_size, self.strides
+        if not self.features == self.feature_group_count == channels or self.kernel_dilation != 1 \
+                or self.use_bias:
+            raise ValueError("DepthwiseConv is only a depthwise, undilated, bias-free convolution")
+        kernel = self.param("kernel", self.kernel_init, (kh, kw, 1, channels), jnp.float32)
+        x, kernel = jnp.asarray(x, self.dtype), jnp.asarray(kernel, self.dtype)
+        padded = jnp.pad(x, ((0, 0), *self.padding, (0, 0)))
+        out_h = (padded.shape[1] - kh) // s + 1
+        out_w = (padded.shape[2] - kw) // s + 1
+        out = jnp.zeros((x.shape[0], out_h, out_w, channels), self.dtype)
+        for i in range(kh):
+            for j in range(kw):
+                window = jax.lax.slice(padded, (0, i, j, 0),
+                                       (x.shape[0], i + s * (out_h - 1) + 1,
+                                        j + s * (out_w - 1) + 1, channels), (1, s, s, 1))
+                out = out + window * kernel[i, j, 0]
+        return out
+
+
+def make_depthwise_conv(dtype: Dtype) -> ModuleDef:
+    return functools.partial(DepthwiseConv, dtype=dtype)
+
+
 class ConvNormAct(nn.Module):
     """Conv -> BatchNorm -> activation, named ``conv`` and ``bn``."""
 

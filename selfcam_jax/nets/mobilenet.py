@@ -9,7 +9,8 @@ import jax
 import jax.numpy as jnp
 
 from selfcam_jax.nets.heads import ActionHeads
-from selfcam_jax.nets.layers import ConvNormAct, Dtype, ModuleDef, make_conv, make_norm
+from selfcam_jax.nets.layers import (ConvNormAct, Dtype, ModuleDef, make_conv, make_depthwise_conv,
+                                     make_norm)
 from selfcam_jax.nets.resnet import check_channels
 
 # (expansion t, output channels c, repeats n, first stride s), the paper's Table 2.
@@ -36,6 +37,7 @@ class InvertedResidual(nn.Module):
     strides: int
     expand_ratio: int
     conv: ModuleDef
+    depthwise_conv: ModuleDef
     norm: ModuleDef
 
     @nn.compact
@@ -45,7 +47,7 @@ class InvertedResidual(nn.Module):
         y = x
         if self.expand_ratio != 1:
             y = ConvNormAct(hidden, 1, self.conv, self.norm, relu6, name="expand")(y)
-        y = ConvNormAct(hidden, 3, self.conv, self.norm, relu6, strides=self.strides,
+        y = ConvNormAct(hidden, 3, self.depthwise_conv, self.norm, relu6, strides=self.strides,
                         groups=hidden, name="depthwise")(y)
         y = self.conv(self.out_channels, (1, 1), name="project_conv")(y)
         y = self.norm(name="project_bn")(y)
@@ -67,6 +69,7 @@ class MobileNetV2(nn.Module):
     def __call__(self, x: jax.Array, train: bool = False) -> dict[str, jax.Array]:
         check_channels(x, self.in_channels)
         conv, norm = make_conv(self.dtype), make_norm(train, self.dtype)
+        depthwise = make_depthwise_conv(self.dtype)
         x = jnp.asarray(x, self.dtype)
         x = ConvNormAct(make_divisible(32 * self.width), 3, conv, norm, relu6, strides=2,
                         name="features_0")(x)
@@ -74,14 +77,11 @@ class MobileNetV2(nn.Module):
         for expand_ratio, channels, repeats, first_stride in INVERTED_RESIDUAL_SETTING:
             for repeat in range(repeats):
                 x = InvertedResidual(make_divisible(channels * self.width),
-                                     first_stride if repeat == 0 else 1, expand_ratio, conv, norm,
-                                     name=f"features_{index}")(x)
+                                     first_stride if repeat == 0 else 1, expand_ratio, conv,
+                                     depthwise, norm, name=f"features_{index}")(x)
                 index += 1
         last_channels = make_divisible(1280 * max(1.0, self.width))
         x = ConvNormAct(last_channels, 1, conv, norm, relu6, name=f"features_{index}")(x)
         x = jnp.mean(x, axis=(1, 2))
         x = nn.Dropout(self.dropout_rate, deterministic=not train)(x)
         return ActionHeads(self.head_sizes, self.regression, name="heads")(x)
-
-
-NUM_FEATURE_LAYERS = 1 + sum(n for _, _, n, _ in INVERTED_RESIDUAL_SETTING) + 1  # 19, as torchvision
