@@ -12,10 +12,13 @@ from __future__ import annotations
 
 import datetime as dt
 import logging
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from rig.camera import CameraError
+from rig.gimbal import GimbalError
 from rig.problems import bad_input
 from scheduler.captures import CaptureStore
 from scheduler.journal import Journal, Recovery, Run, recover
@@ -150,13 +153,40 @@ def _open_run(journal: Journal, request: NightRequest, policy: Policy) -> NightO
 
 def _image(request: NightRequest, policy: Policy, store: CaptureStore, journal: Journal, run: Run,
            plants: list[Plant], should_stop, watcher: NightWatcher, hooks: NightHooks) -> NightProgress:
-    site = request.site
-    built = hooks.build_rig(site, request.roster, request.day)
+    built = _open_rig(request, hooks, journal, run, should_stop)
+    if isinstance(built, NightProgress):
+        return built
     try:
         ctx = _context(request, built, policy, store, journal, run, hooks)
         return image_night(ctx, plants, _truth(built) if built.simulated else None, should_stop, watcher)
     finally:
         built.rig.close()
+
+
+def _open_rig(request: NightRequest, hooks: NightHooks, journal: Journal, run: Run,
+              should_stop: Callable[[], bool]) -> BuiltRig | NightProgress:
+    """Build the rig, trying again with the night's back-off when a device is
+    not there yet (a USB camera or serial adapter still enumerating after a
+    power cut); if it never comes, the night stops as for a dead device."""
+    retry, attempt = retry_settings(request.site), 1
+    while True:
+        try:
+            return hooks.build_rig(request.site, request.roster, request.day)
+        except (CameraError, GimbalError, OSError) as error:
+            problem = f"opening the rig: {type(error).__name__}: {error}"
+        if attempt == retry.attempts or should_stop():
+            return NightProgress(stopped="devices", message=f"{problem} ({attempt} tries); check the camera and "
+                                                            "the gimbal, then run the night again")
+        attempt += 1
+        wait = retry.wait_before(attempt)
+        journal.append("retry", run.id, plant="", attempt=attempt, after_s=wait, error=problem)
+        log.warning("%s; trying again in %.0f s", problem, wait)
+        time.sleep(wait)
+
+
+def retry_settings(site: Site) -> RetrySettings:
+    return RetrySettings(attempts=site["site"]["device_retries"] + 1, backoff_s=float(site["site"]["retry_backoff_s"]),
+                         stop_after_failed_plants=site["site"]["stop_after_failed_plants"])
 
 
 def _context(request: NightRequest, built: BuiltRig, policy: Policy, store: CaptureStore, journal: Journal,
@@ -167,8 +197,7 @@ def _context(request: NightRequest, built: BuiltRig, policy: Policy, store: Capt
     settings = LoopSettings(max_steps=request.max_steps or site["policy"]["max_steps"],
                             conversion=site["policy"]["conversion"],
                             max_wander_deg=float(site["site"]["max_wander_deg"]))
-    retry = RetrySettings(attempts=site["site"]["device_retries"] + 1, backoff_s=float(site["site"]["retry_backoff_s"]),
-                          stop_after_failed_plants=site["site"]["stop_after_failed_plants"])
+    retry = retry_settings(site)
 
     def on_event(event: str, **fields) -> None:
         journal.append(event, run.id, **fields)

@@ -21,10 +21,12 @@ from pathlib import Path
 import cv2
 import pytest
 
+from rig.camera import CameraError
 from rig.sim.faults import Fault, FaultPlan
 from scheduler.captures import CaptureStore
 from scheduler.cli import main
 from scheduler.journal import Journal, audit_night
+from scheduler.rigs import build_rig
 from scheduler.roster import load_roster
 from scheduler.runner import NightHooks, NightOutcome, NightRequest, run_night
 from scheduler.site import load_site
@@ -140,6 +142,37 @@ def test_a_dead_device_stops_the_night_and_a_rerun_completes_it(small_site, caps
     assert code == 0 and "taking up run" in capsys.readouterr().out
     assert_consistent(small_site)
     SUMMARY["gimbal dead: night stopped after 2 failed plants, rerun completed it"] += 1
+
+
+class Enumerating:
+    """A rig that is not there for its first ``absent`` openings (a USB camera
+    still enumerating after a power cut), then is."""
+
+    def __init__(self, absent: int):
+        self.absent, self.openings = absent, 0
+
+    def __call__(self, site, roster, day):
+        self.openings += 1
+        if self.openings <= self.absent:
+            raise CameraError("no camera at /dev/video0")
+        return build_rig(site, roster, day)
+
+
+@pytest.mark.parametrize("absent, complete", [(2, True), (10, False)])
+def test_a_rig_absent_when_the_night_starts_is_waited_for_then_given_up(small_site, absent, complete):
+    edit_site(small_site, retry_backoff_s=0.01)
+    outcome = run(small_site, NightHooks(build_rig=Enumerating(absent)))
+    store, journal, rows = night_of(small_site)
+    retries = [e for e in journal.events() if e["event"] == "retry"]
+    assert outcome.complete is complete and all("opening the rig: CameraError" in e["error"] for e in retries)
+    if complete:
+        assert len(retries) == 2
+        assert_consistent(small_site)
+        SUMMARY["rig absent at night start (camera enumerating): waited for, night completed"] += 1
+    else:
+        assert len(retries) == 3 and outcome.progress.stopped == "devices" and rows == []
+        assert journal.runs()[-1].stop_reason == "devices"
+        SUMMARY["rig never there: night stopped (devices), recorded, resumable"] += 1
 
 
 # -- the model ------------------------------------------------------------------------------------
