@@ -18,6 +18,7 @@ import pytest
 from rig.collect import (CollectionAborted, CollectSettings, Layout, LineKeys, ObjectInfo, OffsetBounds,
                          SiftLabeller, TerminalKeys, TerminalOperator, check_dataset, collect_object, keys_from)
 from rig.labels import read_labels, write_labels
+from rig.offsets import estimate_offset
 from rig.synth import SimOperator, SimWitness
 from scheduler.cli import main
 from scheduler.rigs import build_rig
@@ -231,3 +232,19 @@ def test_collect_command_on_a_real_rig_grbl_and_a_camera(tmp_path, monkeypatch, 
     assert all(r.true_dx is None and r.matches >= 12 for r in rows if r.centred_image)
     assert not (tmp_path / "set" / "masks").exists()  # no simulator, no masks
     assert check_dataset(tmp_path / "set") == []
+
+
+def test_the_caching_labeller_gives_what_estimate_offset_gives(built):
+    rig = built.rig
+    rig.move_to(-15.0, -38.0, 0)
+    centred = rig.frame()
+    labeller = SiftLabeller()
+    for pan, tilt in ((-14.0, -38.5), (-16.2, -37.4)):
+        rig.move_to(pan, tilt, 0)
+        offset = rig.frame()
+        cv2.setRNGSeed(0)  # FLANN's k-d trees draw from OpenCV's RNG
+        cached = labeller(centred, offset)
+        cv2.setRNGSeed(0)
+        direct = estimate_offset(centred, offset)
+        assert cached.ok and (cached.x_px, cached.y_px, cached.matches, cached.inliers) == \
+            (direct.x_px, direct.y_px, direct.matches, direct.inliers)
