@@ -50,7 +50,8 @@ def tinted_noise(rng: np.random.Generator, size: tuple[int, int], base_bgr: np.n
     """A surface of one colour with multi-scale mottling (soil, cloth, paint)."""
     field = sum(smooth_noise(rng, size, s) * (0.5 ** i) for i, s in enumerate(scales))
     field = field / sum(0.5 ** i for i in range(len(scales))) - 0.5
-    image = base_bgr[None, None, :] * (1.0 + contrast * field[..., None])
+    # float32 throughout: a bench texture is 12 megapixels, and float64 doubles its build time
+    image = np.asarray(base_bgr, np.float32)[None, None, :] * (1.0 + np.float32(contrast) * field[..., None])
     return np.clip(image, 0, 255).astype(np.uint8)
 
 
