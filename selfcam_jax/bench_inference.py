@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from selfcam_jax.nets import (SaliencyAugmentedNet, build_frame_to_action, build_saliency,
-                              init_variables)
+                              inference_compiler_options, init_variables)
 from selfcam_jax.pretrained import export_state_dict
 
 
@@ -49,6 +49,7 @@ class BenchSettings:
     rounds: int = 3  # alternating JAX / PyTorch rounds
     warmup: int = 3  # untimed frames per framework before timing
     pause_s: float = 0.2  # idle time between blocks
+    ynn: bool = True  # XLA:CPU convolutions through YNNPACK (nets.inference_compiler_options)
 
 
 @dataclass(frozen=True)
@@ -60,6 +61,7 @@ class Contenders:
     torch_step: Callable[[], dict[str, np.ndarray]]
     params: int
     flops: float
+    compiler_options: dict[str, str]
 
 
 def _random_frame(size: int) -> np.ndarray:
@@ -95,9 +97,10 @@ def build_contenders(model: BenchModel, settings: BenchSettings) -> Contenders:
 
     frame = _random_frame(settings.size)
     jax_frame = jnp.asarray(frame)
-    compiled = jax.jit(augmented.apply).lower(variables, jax_frame)
-    flops = float(compiled.cost_analysis().get("flops", float("nan")))
-    jax_apply = compiled.compile()
+    options = inference_compiler_options() if settings.ynn else {}
+    lowered = jax.jit(augmented.apply).lower(variables, jax_frame)
+    flops = float(lowered.cost_analysis().get("flops", float("nan")))
+    jax_apply = lowered.compile(options or None)
     torch_frame = torch.from_numpy(frame.transpose(0, 3, 1, 2).copy()).contiguous(
         memory_format=torch.channels_last)
 
@@ -112,29 +115,41 @@ def build_contenders(model: BenchModel, settings: BenchSettings) -> Contenders:
 
     params = sum(int(np.prod(leaf.shape)) for leaf in jax.tree.leaves(
         {name: v["params"] for name, v in variables.items()}))
-    return Contenders(jax_step, torch_step, params, flops)
+    return Contenders(jax_step, torch_step, params, flops, options)
 
 
-def _time_block(step: Callable[[], Any], frames: int) -> list[float]:
-    times = []
+@dataclass
+class Timings:
+    """Per-frame wall-clock and process CPU seconds (all threads) of one side.
+    On a shared machine the CPU time is the steadier figure: it does not
+    count the time other processes hold the cores."""
+
+    wall: list[float]
+    cpu: list[float]
+
+    def medians_ms(self) -> tuple[float, float]:
+        return float(np.median(self.wall) * 1e3), float(np.median(self.cpu) * 1e3)
+
+
+def _time_block(step: Callable[[], Any], frames: int, into: Timings) -> None:
     for _ in range(frames):
-        start = time.perf_counter()
+        wall, cpu = time.perf_counter(), time.process_time()
         step()
-        times.append(time.perf_counter() - start)
-    return times
+        into.wall.append(time.perf_counter() - wall)
+        into.cpu.append(time.process_time() - cpu)
 
 
-def time_contenders(contenders: Contenders, settings: BenchSettings) -> tuple[float, float]:
-    """Median per-frame milliseconds (JAX, PyTorch) over alternating blocks."""
+def time_contenders(contenders: Contenders, settings: BenchSettings) -> tuple[Timings, Timings]:
+    """(JAX, PyTorch) timings over alternating blocks, after a warm-up."""
     steps = (contenders.jax_step, contenders.torch_step)
     for step in steps:
-        _time_block(step, settings.warmup)
-    times: tuple[list[float], list[float]] = ([], [])
+        _time_block(step, settings.warmup, Timings([], []))
+    timings = (Timings([], []), Timings([], []))
     for _ in range(settings.rounds):
-        for step, collected in zip(steps, times):
+        for step, into in zip(steps, timings):
             time.sleep(settings.pause_s)
-            collected.extend(_time_block(step, settings.frames))
-    return float(np.median(times[0]) * 1e3), float(np.median(times[1]) * 1e3)
+            _time_block(step, settings.frames, into)
+    return timings
 
 
 def max_output_difference(contenders: Contenders) -> float:
@@ -145,23 +160,33 @@ def max_output_difference(contenders: Contenders) -> float:
 def benchmark_model(model: BenchModel, settings: BenchSettings) -> dict[str, Any]:
     contenders = build_contenders(model, settings)
     difference = max_output_difference(contenders)
-    jax_ms, torch_ms = time_contenders(contenders, settings)
+    jax_timings, torch_timings = time_contenders(contenders, settings)
+    (jax_ms, jax_cpu_ms), (torch_ms, torch_cpu_ms) = (jax_timings.medians_ms(),
+                                                      torch_timings.medians_ms())
     return {"model": model.name, "jax_ms": round(jax_ms, 2), "torch_ms": round(torch_ms, 2),
             "ratio": round(jax_ms / torch_ms, 3), "params": contenders.params,
-            "gflops": round(contenders.flops / 1e9, 3), "max_abs_diff": difference,
-            "size": settings.size, "width": settings.width, "threads": _torch_threads(),
-            "load_avg_1min": round(os.getloadavg()[0], 2)}
+            "gflops": round(contenders.flops / 1e9, 3),
+            "jax_cpu_ms": round(jax_cpu_ms, 2), "torch_cpu_ms": round(torch_cpu_ms, 2),
+            "cpu_ratio": round(jax_cpu_ms / torch_cpu_ms, 3), "max_abs_diff": difference,
+            "size": settings.size, "width": settings.width, "frames_timed":
+                settings.frames * settings.rounds, "xla_options": contenders.compiler_options,
+            **_torch_settings(), "load_avg_1min": round(os.getloadavg()[0], 2)}
 
 
-def _torch_threads() -> int:
+def _torch_settings() -> dict[str, Any]:
     import torch
-    return torch.get_num_threads()
+    return {"torch_threads": torch.get_num_threads(),
+            "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "default")}
 
 
 def format_table(rows: list[dict[str, Any]]) -> str:
-    header = f"{'model':<20} {'JAX ms':>8} {'PyTorch ms':>10} {'ratio':>6} {'params':>11} {'GFLOPs':>7}"
+    header = (f"{'model':<20} {'JAX ms':>8} {'PyTorch ms':>10} {'ratio':>6} {'CPU ratio':>9} "
+              f"{'params':>11} {'GFLOPs':>7}")
     lines = [header, "-" * len(header)]
     for row in rows:
         lines.append(f"{row['model']:<20} {row['jax_ms']:>8.1f} {row['torch_ms']:>10.1f} "
-                     f"{row['ratio']:>6.2f} {row['params']:>11,} {row['gflops']:>7.2f}")
+                     f"{row['ratio']:>6.2f} {row['cpu_ratio']:>9.2f} {row['params']:>11,} "
+                     f"{row['gflops']:>7.2f}")
+    loads = ", ".join(f"{row['load_avg_1min']:.1f}" for row in rows)
+    lines.append(f"(medians per frame; ratio = JAX / PyTorch; load average during the rows: {loads})")
     return "\n".join(lines)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 
 from rig.problems import ProblemList
@@ -40,6 +41,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="timed frames per framework per round")
     parser.add_argument("--rounds", type=int, default=defaults.rounds,
                         help="alternating JAX / PyTorch rounds")
+    parser.add_argument("--plain-xla", action="store_true",
+                        help="compile without the YNNPACK convolution option (XLA's own convolutions)")
 
 
 def _settings(args: argparse.Namespace):
@@ -61,11 +64,16 @@ def _settings(args: argparse.Namespace):
             problems.add("must be at least 1", key=f"--{key}", value=getattr(args, key))
     problems.raise_if_any()
     return names, BenchSettings(size=args.size, width=args.width, frames=args.frames,
-                                rounds=args.rounds)
+                                rounds=args.rounds, ynn=not args.plain_xla)
 
 
 def run(args: argparse.Namespace) -> int:
     names, settings = _settings(args)
+    if "torch" not in sys.modules:
+        # PyTorch's OpenMP workers spin while they wait; on a shared machine
+        # they then lose their time slices (10x slower at load 10 on 2 cores).
+        # Sleeping is its best setting there; OMP_WAIT_POLICY=ACTIVE overrides.
+        os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     try:
         import torch  # noqa: F401  (the reference side of every row)
     except ImportError:

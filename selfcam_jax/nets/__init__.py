@@ -65,6 +65,19 @@ def build_saliency(backbone: str = "resnet50", width: float = 1.0,
     return PFA(backbone, width, dtype)
 
 
+# XLA:CPU runs convolutions through YNNPACK when asked: ResNet-50 inference on
+# this 2-core Xeon needs 25 % less CPU time (docs/networks.md, "Inference
+# speed"). The option is per compilation, so it changes nothing else in the
+# process; other backends ignore it.
+CPU_INFERENCE_COMPILER_OPTIONS = {
+    "xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_CONVOLUTION"}
+
+
+def inference_compiler_options() -> dict[str, str]:
+    """``compiler_options`` for ``jax.jit`` of an inference forward pass."""
+    return dict(CPU_INFERENCE_COMPILER_OPTIONS) if jax.default_backend() == "cpu" else {}
+
+
 # The initialiser runs once, so it is compiled without LLVM's optimisations:
 # its random-number code otherwise takes ~8× longer to compile (20 s for a
 # ResNet-18 on 2 cores) than it will ever take to run.
@@ -83,4 +96,4 @@ def init_variables(model: nn.Module, key: jax.Array, in_channels: int,
 __all__ = ["ARCHITECTURES", "SALIENCY_BACKBONES", "HEAD_KINDS", "INPUT_SIZE", "BinSpec",
            "MobileNetV2", "MultiHeadResNet", "PFA", "SaliencyAugmentedNet",
            "actions_from_outputs", "build_frame_to_action", "build_saliency", "decode_outputs",
-           "init_variables", "saliency_maps", "threshold_saliency"]
+           "inference_compiler_options", "init_variables", "saliency_maps", "threshold_saliency"]
