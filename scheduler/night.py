@@ -10,10 +10,11 @@ What can go wrong, and what a night does about it:
   is recorded as failed with the reason and the night goes on with the next
   plant. Several plants failing in a row means the device is gone: the night
   stops, and a rerun completes the rest.
-- The policy misbehaves: it raises or returns NaN, oscillates (the offset on an
-  axis flips sign without shrinking, three frames running), would take the
-  camera away from the plant (further than ``max_wander_deg`` from the stored
-  position), or does not converge within the step limit. With a fallback
+- The policy misbehaves: it raises or returns NaN, oscillates (the offset on
+  an axis flips sign without shrinking, four frames running, by more than a
+  fifth of the half-frame), would take the camera away from the plant
+  (further than ``max_wander_deg`` from the stored position), or does not
+  converge within the step limit. With a fallback
   policy configured the plant is then framed again from its stored position
   by the classical policy, whose view is kept even unconverged (it hovers
   within a few pixels); if the classical policy misbehaves as well, the image
@@ -55,7 +56,7 @@ class LoopSettings:
     max_steps: int = 8
     conversion: str = "ray"
     max_wander_deg: float = 6.0  # farther than this from the stored position is another plant
-    oscillation_min: float = 0.05  # offsets smaller than this flipping sign are hovering, not oscillating
+    oscillation_min: float = 0.2  # swings smaller than this (share of the half-frame) are hovering
 
 
 @dataclass(frozen=True)
@@ -211,31 +212,34 @@ def _misbehaved(run: PolicyRun, reason: str) -> PolicyRun:
 
 
 def _ask(policy: Policy, frame: np.ndarray, zoom: int, checked: bool) -> tuple[Action | None, str]:
-    """The policy's action, or (None, what went wrong) when it misbehaves."""
-    if not checked:
-        action = policy(frame, zoom_level=zoom)
-        _check_action(action)
-        return action, ""
+    """The policy's action, or (None, what went wrong) when it misbehaves and
+    ``checked`` (unchecked, its error propagates)."""
     try:
         action = policy(frame, zoom_level=zoom)
         _check_action(action)
     except DEVICE_ERRORS:
         raise
     except Exception as error:  # any failure of a model is the model's, not the night's
+        if not checked:
+            raise
         return None, f"{type(error).__name__}: {error}"
     return action, ""
 
 
 def oscillation(trace: list[dict], smallest: float) -> str:
-    """Why the loop is oscillating, or "": on pan or tilt the last three
-    offsets alternate in sign, none is below ``smallest`` (hovering within a
-    few pixels of the centre is not oscillating) and none is smaller than 0.8
-    of the one before (a loop that converges shrinks them). Zoom is left out:
-    going in and out by a level or two around a plant cut by the frame keeps
-    it centred, so the step limit ends that loop with a usable view."""
+    """Why the loop is oscillating, or "": over the last four frames, taken at
+    one zoom level (offsets at different levels are different angles), the pan
+    or tilt offset alternates in sign without shrinking (a loop that converges
+    shrinks it by more than a fifth a frame), and never comes within
+    ``smallest`` of the centre. Smaller swings are hovering around the plant:
+    the step limit ends those with a usable view. Zoom is left out: going in
+    and out by a level or two around a plant cut by the frame keeps it centred."""
+    last = trace[-4:]
+    if len(last) < 4 or len({step["zoom"] for step in last}) > 1:
+        return ""
     for key in ("dx", "dy"):
-        values = [step[key] for step in trace[-3:]]
-        if len(values) < 3 or min(abs(v) for v in values) < smallest:
+        values = [step[key] for step in last]
+        if min(abs(v) for v in values) < smallest:
             continue
         alternating = all(a * b < 0 for a, b in zip(values, values[1:]))
         not_shrinking = all(abs(b) >= 0.8 * abs(a) for a, b in zip(values, values[1:]))
