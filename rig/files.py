@@ -22,6 +22,8 @@ def atomic_open(path: str | Path, mode: str = "w", **kwargs) -> Iterator[IO]:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        # mkstemp makes the file private (0600); captures are for the whole lab to read.
+        os.fchmod(fd, 0o666 & ~_umask())
         with os.fdopen(fd, mode, **kwargs) as handle:
             yield handle
             handle.flush()
@@ -51,6 +53,13 @@ def atomic_write_image(path: str | Path, image_bgr: np.ndarray) -> None:
     if not ok:
         raise ValueError(f"{path}: OpenCV could not encode a {image_bgr.shape} image as {path.suffix}")
     atomic_write_bytes(path, encoded.tobytes())
+
+
+def _umask() -> int:
+    """The process's umask (reading it means setting it, so set it straight back)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 def fsync_dir(directory: str | Path) -> None:

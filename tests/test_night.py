@@ -99,3 +99,13 @@ def test_summary_and_exit_code_when_the_output_cannot_be_written(tmp_path, sim_s
     blocker.write_text("not a folder")
     with pytest.raises(OSError):
         main(["night", "--site", str(sim_site), "--out", str(blocker / "captures"), "--quiet"])
+
+
+def test_saved_files_are_readable_by_the_lab(tmp_path):
+    target = tmp_path / "A1.png"
+    old = os.umask(0o022)
+    try:
+        atomic_write_image(target, np.zeros((8, 8, 3), np.uint8))
+    finally:
+        os.umask(old)
+    assert target.stat().st_mode & 0o777 == 0o644
