@@ -6,7 +6,7 @@ problem names the file, line, ``[section] key = value`` and what is allowed.
     [augment]   flip, brightness, contrast, saturation, hue, zoom_crop, zoom_gate_x, zoom_gate_y
     [saliency]  enabled, backbone, width, epochs, lr, momentum, batch_size, pretrained, from_run
     [network]   arch, width, head_kind, pretrained
-    [train]     epochs, lr, momentum, decay_at, decay, seed, dtype
+    [train]     epochs, lr, momentum, decay_at, decay, seed, dtype, max_class_weight
 
 Relative paths are relative to the preset file's folder.
 """
@@ -66,6 +66,7 @@ class TrainSection:
     decay: float = 0.1
     seed: int = 0
     dtype: str = "float32"  # compute dtype: float32 or bfloat16 (accelerators)
+    max_class_weight: float = 0.0  # cap on the inverse-support class weights; 0 = none (SPEC §4)
 
 
 @dataclass(frozen=True)

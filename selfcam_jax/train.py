@@ -7,7 +7,7 @@ after every epoch (a killed run restarts from the last one: every epoch's
 batches are reproducible, see ``selfcam_jax.data``), per-epoch metrics in
 ``metrics.csv``/``metrics.json`` and ``curves.png``. The frame-to-action stage
 keeps the epoch with the best validation model accuracy; the saliency stage
-the one with the lowest validation mean absolute error (the PFA metric).
+the one with the lowest validation loss (the PFA authors' checkpoint rule).
 
 Data parallel: the batch axis is sharded over every device of a
 ``("batch",)`` mesh (one CPU, one GPU, or many accelerators), parameters are
@@ -515,7 +515,9 @@ def train_saliency(config, saliency, key, train_examples, val_examples, run, pla
         return state, {"train_loss": float(np.mean(jax.device_get(total))), "val_loss": val_loss,
                        "val_mae": mae, "seconds": time.perf_counter() - started}
 
-    stage = Stage("saliency", cfg.epochs, run_epoch, "val_mae", higher_is_better=False)
+    # Kept by validation loss, the PFA authors' choice: the MAE rewards a blank map
+    # when subjects cover a few per cent of the frame.
+    stage = Stage("saliency", cfg.epochs, run_epoch, "val_loss", higher_is_better=False)
     best_folder = run / "saliency_best"
     state, history = run_stage(stage, state, run, [], best_folder, options.stop_after_epochs)
     if sum(r["stage"] == "saliency" for r in history) < cfg.epochs:
@@ -547,6 +549,10 @@ def train_action(config, model, saliency_vars, key, dropout_key, train_examples,
     optimizer = sgd(cfg.lr, cfg.momentum, cfg.epochs, len(first_epoch), cfg.decay_at, cfg.decay)
     # Class weights from the labels the training batches carry (zoom crops included).
     weights = losses.class_weights(*first_epoch.labels(), bins)
+    if cfg.max_class_weight:
+        # A class seen a handful of times gets a weight near 100, and those few
+        # frames then dominate every gradient they are in.
+        weights = {k: np.minimum(v, cfg.max_class_weight) for k, v in weights.items()}
     variables = fresh_variables(model.network, key, model.in_channels, config.data.image_size,
                                 config.network.pretrained)
     state = placement.put_state(new_state(variables, optimizer))

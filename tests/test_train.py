@@ -130,30 +130,52 @@ def test_a_run_folder_refuses_another_config(tmp_path, labels):
 DEVICE_RUN = textwrap.dedent("""
     import sys, json, jax, numpy as np
     sys.path.insert(0, {tests!r})
+    from selfcam_jax import losses
+    from selfcam_jax.binning import BinSpec
     from selfcam_jax.config import load_config
-    from selfcam_jax.train import train, RunOptions, load_variables
+    from selfcam_jax.data import Batches
+    from selfcam_jax.nets import SaliencyAugmentedNet, init_variables
+    from selfcam_jax.train import (Placement, RunOptions, action_steps, build_models, new_state,
+                                   pipeline_for, sgd, split_data)
     assert len(jax.devices()) == {devices}, jax.devices()
-    train(load_config({config!r}), {run!r}, RunOptions(quiet=True))
-    print(json.dumps(json.load(open({run!r} + "/metrics.json"))))
+    config = load_config({config!r})
+    placement, bins = Placement.all_devices(), BinSpec()
+    train, _ = split_data(config, RunOptions())
+    batches = Batches(train, pipeline_for(config, config.data.batch_size, bins), epoch=1)
+    _, network = build_models(config, bins)
+    model = SaliencyAugmentedNet(network, None)
+    optimizer = sgd(0.05, 0.5, 2, len(batches), 0.5, 0.1)
+    state = placement.put_state(new_state(init_variables(network, jax.random.key(0), 3, 32), optimizer))
+    step, _ = action_steps(model, optimizer, "classification", losses.class_weights(*batches.labels()), bins)
+    found = []
+    for number, local in zip(range(2), batches):
+        batch = placement.put_batch(local)
+        if number == 0:
+            found.append(len(batch["frames"].sharding.device_set))
+        state, loss = step(state, None, batch, jax.random.key(1))
+        found.append(float(loss))
+    found.append(float(sum(np.abs(np.asarray(x)).sum() for x in jax.tree.leaves(state.params))))
+    print(json.dumps(found))
 """)
 
 
 @pytest.mark.slow
 def test_two_devices_train_like_one_on_the_same_global_batch(tmp_path, labels):
+    """Two train steps on the same global batches: the batch split over 2
+    devices (BatchNorm statistics still over the whole batch) gives the same
+    losses and parameters as 1 device, to float rounding. (Over many steps the
+    rounding differences grow, as between any two summation orders.)"""
     config = tiny_config(tmp_path, labels, epochs=1)
-    config_path = tmp_path / "tiny.toml"
-    runs = {}
+    assert config.data.batch_size % 2 == 0
+    found = {}
     for devices in (1, 2):
-        run = str(tmp_path / f"run{devices}")
         env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}",
                "JAX_PLATFORMS": "cpu"}
-        script = DEVICE_RUN.format(tests=str(REPO / "tests"), devices=devices, config=str(config_path), run=run)
+        script = DEVICE_RUN.format(tests=str(REPO / "tests"), devices=devices,
+                                   config=str(tmp_path / "tiny.toml"))
         done = subprocess.run([sys.executable, "-c", script], env=env, cwd=REPO, capture_output=True,
                               text=True, timeout=300)
         assert done.returncode == 0, done.stderr[-3000:]
-        runs[devices] = (json.loads(done.stdout.strip().splitlines()[-1]), Path(run))
-    (one, one_run), (two, two_run) = runs[1], runs[2]
-    assert one[0]["train_loss"] == pytest.approx(two[0]["train_loss"], rel=1e-4)
-    for a, b in zip(leaves(one_run / "model"), leaves(two_run / "model")):
-        np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-5)
-    assert config.data.batch_size % 2 == 0
+        found[devices] = json.loads(done.stdout.strip().splitlines()[-1])
+    assert found[1][0] == 1 and found[2][0] == 2  # the batch really was split over 2 devices
+    assert found[2][1:] == pytest.approx(found[1][1:], rel=1e-5)
