@@ -152,14 +152,18 @@ def time_contenders(contenders: Contenders, settings: BenchSettings) -> tuple[Ti
     return timings
 
 
-def max_output_difference(contenders: Contenders) -> float:
+def output_difference(contenders: Contenders) -> tuple[float, float]:
+    """Max abs difference of the two sides' head outputs, and that relative to
+    the largest output (random deep nets give logits in the thousands)."""
     jax_out, torch_out = contenders.jax_step(), contenders.torch_step()
-    return max(float(np.abs(jax_out[name] - torch_out[name]).max()) for name in jax_out)
+    difference = max(float(np.abs(jax_out[name] - torch_out[name]).max()) for name in jax_out)
+    scale = max(float(np.abs(value).max()) for value in torch_out.values())
+    return difference, difference / max(scale, 1e-12)
 
 
 def benchmark_model(model: BenchModel, settings: BenchSettings) -> dict[str, Any]:
     contenders = build_contenders(model, settings)
-    difference = max_output_difference(contenders)
+    difference, relative = output_difference(contenders)
     jax_timings, torch_timings = time_contenders(contenders, settings)
     (jax_ms, jax_cpu_ms), (torch_ms, torch_cpu_ms) = (jax_timings.medians_ms(),
                                                       torch_timings.medians_ms())
@@ -168,6 +172,7 @@ def benchmark_model(model: BenchModel, settings: BenchSettings) -> dict[str, Any
             "gflops": round(contenders.flops / 1e9, 3),
             "jax_cpu_ms": round(jax_cpu_ms, 2), "torch_cpu_ms": round(torch_cpu_ms, 2),
             "cpu_ratio": round(jax_cpu_ms / torch_cpu_ms, 3), "max_abs_diff": difference,
+            "max_rel_diff": relative,
             "size": settings.size, "width": settings.width, "frames_timed":
                 settings.frames * settings.rounds, "xla_options": contenders.compiler_options,
             **_torch_settings(), "load_avg_1min": round(os.getloadavg()[0], 2)}

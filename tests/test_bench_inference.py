@@ -30,12 +30,14 @@ def test_json_rows_on_a_tiny_saliency_model(monkeypatch, capsys):
     assert {"model", "jax_ms", "torch_ms", "ratio", "params", "gflops"} <= set(row)
     assert row["model"] == "tiny" and row["size"] == 32
     assert row["jax_ms"] > 0 and row["torch_ms"] > 0
-    assert row["ratio"] == pytest.approx(row["jax_ms"] / row["torch_ms"], rel=0.02)
-    assert row["cpu_ratio"] == pytest.approx(row["jax_cpu_ms"] / row["torch_cpu_ms"], rel=0.02)
+    # Ratios are rounded to 3 decimals, the times to 2.
+    assert row["ratio"] == pytest.approx(row["jax_ms"] / row["torch_ms"], rel=0.02, abs=1e-3)
+    assert row["cpu_ratio"] == pytest.approx(row["jax_cpu_ms"] / row["torch_cpu_ms"], rel=0.02,
+                                             abs=1e-3)
     assert row["params"] > 0 and row["gflops"] > 0
     assert "xla_cpu_experimental_ynn_fusion_type" in row["xla_options"]
     # Both sides ran the same weights: the outputs agree.
-    assert row["max_abs_diff"] < 1e-3
+    assert row["max_rel_diff"] < 1e-4
 
 
 @pytest.mark.parametrize("argv, message", [
