@@ -11,6 +11,7 @@ import math
 import os
 import random
 import resource
+import shutil
 import signal
 import subprocess
 import sys
@@ -275,11 +276,16 @@ def _assert_six_plants_complete(site: Path) -> None:
 
 
 def test_a_night_killed_at_random_moments_and_rerun_has_every_plant_once(small_site):
+    """Kill a night twice at random moments after it has written something, then
+    rerun it. A run that finishes the whole night before its kill lands proves
+    nothing: on a fast machine that happens, so the night is started over with
+    the kill drawn sooner (a rerun of a finished night is a new night's work)."""
     (small_site.parent / "roster.toml").write_text(SIX_PLANTS)
     rng = random.Random(7)
-    night_folder = small_site.parent / "captures" / NIGHT
-    kills = 0
-    for _ in range(2):
+    captures = small_site.parent / "captures"
+    night_folder = captures / NIGHT
+    kills, latest_kill, finished_by_a_rerun = 0, 0.6, False
+    while kills < 2 and not finished_by_a_rerun:
         child = subprocess.Popen(_night_command(small_site), cwd=REPO, stdout=subprocess.DEVNULL,
                                  stderr=subprocess.DEVNULL)
         existing = len(list(night_folder.glob("*"))) if night_folder.exists() else 0
@@ -287,14 +293,23 @@ def test_a_night_killed_at_random_moments_and_rerun_has_every_plant_once(small_s
         while child.poll() is None and time.monotonic() < deadline and (
                 not night_folder.exists() or len(list(night_folder.glob("*"))) <= existing):
             time.sleep(0.005)  # until this run has written something
-        time.sleep(rng.uniform(0.0, 0.6))
+        time.sleep(rng.uniform(0.0, latest_kill))
         if child.poll() is None:
             child.send_signal(signal.SIGKILL)
-            kills += 1
         child.wait(timeout=60)
-    assert kills >= 1
-    done = subprocess.run(_night_command(small_site), cwd=REPO, capture_output=True, text=True, timeout=120)
-    assert done.returncode == 0, done.stdout + done.stderr
+        # A kill that lands after the night was recorded finished (while the
+        # process prints its summary) cut nothing short either.
+        runs = night_of(small_site)[1].runs()
+        if not runs or not runs[-1].finished:
+            kills += 1
+        elif kills == 0:
+            shutil.rmtree(captures)
+            latest_kill /= 2
+        else:
+            finished_by_a_rerun = True
+    if not finished_by_a_rerun:
+        done = subprocess.run(_night_command(small_site), cwd=REPO, capture_output=True, text=True, timeout=120)
+        assert done.returncode == 0, done.stdout + done.stderr
     _assert_six_plants_complete(small_site)
     SUMMARY["SIGKILL at a random moment (twice on one night): rerun completed it, nothing twice"] += kills
 
