@@ -69,32 +69,47 @@ def _random_frame(size: int) -> np.ndarray:
     return np.random.default_rng(0).integers(0, 256, (1, size, size, 3)).astype(np.float32)
 
 
-def build_contenders(model: BenchModel, settings: BenchSettings) -> Contenders:
-    """The Flax nets with random weights, and the PyTorch twins given the very
-    same weights."""
+def _flax_models(model: BenchModel, settings: BenchSettings
+                 ) -> tuple[SaliencyAugmentedNet, dict[str, Any]]:
+    """The Flax nets of a row and their (random) variables."""
+    in_channels = 3 if model.saliency is None else 4
+    net = build_frame_to_action(model.arch, in_channels, width=settings.width)
+    variables = {"network": init_variables(net, jax.random.key(0), in_channels, settings.size)}
+    saliency = None
+    if model.saliency is not None:
+        saliency = build_saliency(model.saliency, settings.width)
+        variables["saliency"] = init_variables(saliency, jax.random.key(1), 3, settings.size)
+    return SaliencyAugmentedNet(net, saliency), variables
+
+
+def _torch_twin(model: BenchModel, settings: BenchSettings, augmented: SaliencyAugmentedNet,
+                variables: dict[str, Any]):
+    """The PyTorch twin of ``augmented``, given the very same weights."""
     import torch
 
     from selfcam_jax.nets import torch_reference as reference
 
-    in_channels = 3 if model.saliency is None else 4
-    net = build_frame_to_action(model.arch, in_channels, width=settings.width)
-    variables = {"network": init_variables(net, jax.random.key(0), in_channels, settings.size)}
-    sizes = dict(net.head_sizes)
+    sizes, width = dict(augmented.network.head_sizes), settings.width
     if model.arch == "mobilenet_v2":
-        twin_net = reference.MobileNetV2(in_channels, sizes, width=settings.width)
+        network = reference.MobileNetV2(augmented.in_channels, sizes, width=width)
     else:
-        twin_net = reference.ResNet(model.arch, in_channels, sizes, width=settings.width)
-    reference.load_exported(twin_net, export_state_dict(net, variables["network"]))
-    saliency = twin_saliency = None
-    if model.saliency is not None:
-        saliency = build_saliency(model.saliency, settings.width)
-        variables["saliency"] = init_variables(saliency, jax.random.key(1), 3, settings.size)
-        twin_saliency = reference.load_exported(reference.PFA(model.saliency, settings.width),
-                                                export_state_dict(saliency, variables["saliency"]))
-    augmented = SaliencyAugmentedNet(net, saliency)
-    twin = reference.SaliencyAugmented(twin_net, twin_saliency).eval()
-    twin = twin.to(memory_format=torch.channels_last)
+        network = reference.ResNet(model.arch, augmented.in_channels, sizes, width=width)
+    reference.load_exported(network, export_state_dict(augmented.network, variables["network"]))
+    saliency = None
+    if augmented.saliency is not None:
+        saliency = reference.load_exported(reference.PFA(model.saliency, width),
+                                           export_state_dict(augmented.saliency,
+                                                             variables["saliency"]))
+    twin = reference.SaliencyAugmented(network, saliency).eval()
+    return twin.to(memory_format=torch.channels_last)
 
+
+def build_contenders(model: BenchModel, settings: BenchSettings) -> Contenders:
+    """Both sides of a row, each ready to run one frame."""
+    import torch
+
+    augmented, variables = _flax_models(model, settings)
+    twin = _torch_twin(model, settings, augmented, variables)
     frame = _random_frame(settings.size)
     jax_frame = jnp.asarray(frame)
     options = inference_compiler_options() if settings.ynn else {}

@@ -13,6 +13,7 @@ from selfcam_jax.binning import BinSpec
 from selfcam_jax.nets import (ARCHITECTURES, SaliencyAugmentedNet, actions_from_outputs,
                               build_frame_to_action, build_saliency, init_variables,
                               threshold_saliency)
+from selfcam_jax.nets.layers import resize_to
 from selfcam_jax.nets.pipeline import rgb_input
 
 KEY = jax.random.key(0)
@@ -199,3 +200,12 @@ def test_without_saliency_the_input_is_rgb():
     assert bool(produced[0])
     outputs, _ = jax.eval_shape(model.apply, variables, frames(1))
     assert outputs["tilt_mag"].shape == (1, 15)
+
+
+@pytest.mark.parametrize("shape, size", [((1, 7, 5, 3), (28, 20)), ((2, 6, 6, 2), (12, 24)),
+                                         ((1, 6, 4, 1), (9, 10))])
+def test_bilinear_upsampling_matches_jax_image_resize(shape, size):
+    # Whole factors take the fused path; 9×10 from 6×4 falls back to jax.image.resize.
+    x = jax.random.normal(jax.random.key(3), shape)
+    expected = jax.image.resize(x, (shape[0], *size, shape[3]), "bilinear")
+    np.testing.assert_allclose(resize_to(x, *size), expected, rtol=1e-5, atol=1e-6)
