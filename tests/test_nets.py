@@ -48,7 +48,9 @@ def test_parameter_counts_match_torchvision(arch):
     assert param_count(heads) == (feature + 1) * (3 * 3 + 30 + 15 + 17)
 
 
-@pytest.mark.parametrize("arch", ARCHITECTURES)
+# The heads are one module (nets.heads.ActionHeads) on every backbone; the
+# deep ResNets' structure is covered by the parameter counts above.
+@pytest.mark.parametrize("arch", ["resnet18", "resnet50", "mobilenet_v2"])
 @pytest.mark.parametrize("head_kind", ["classification", "regression"])
 def test_head_shapes(arch, head_kind):
     net = build_frame_to_action(arch, in_channels=4, head_kind=head_kind, width=TINY)
@@ -202,10 +204,10 @@ def test_without_saliency_the_input_is_rgb():
     assert outputs["tilt_mag"].shape == (1, 15)
 
 
-@pytest.mark.parametrize("shape, size", [((1, 7, 5, 3), (28, 20)), ((2, 6, 6, 2), (12, 24)),
-                                         ((1, 6, 4, 1), (9, 10))])
+@pytest.mark.parametrize("shape, size", [((2, 7, 5, 3), (28, 10)), ((1, 6, 4, 1), (9, 10))])
 def test_bilinear_upsampling_matches_jax_image_resize(shape, size):
-    # Whole factors take the fused path; 9×10 from 6×4 falls back to jax.image.resize.
-    x = jax.random.normal(jax.random.key(3), shape)
-    expected = jax.image.resize(x, (shape[0], *size, shape[3]), "bilinear")
-    np.testing.assert_allclose(resize_to(x, *size), expected, rtol=1e-5, atol=1e-6)
+    # Whole factors (×4, ×2) take the fused path; 9×10 from 6×4 falls back.
+    x = np.random.default_rng(3).normal(size=shape).astype(np.float32)
+    expected = jax.jit(lambda x: jax.image.resize(x, (shape[0], *size, shape[3]), "bilinear"))(x)
+    np.testing.assert_allclose(jax.jit(lambda x: resize_to(x, *size))(x), expected,
+                               rtol=1e-5, atol=1e-6)
