@@ -21,7 +21,7 @@ class DeadBands:
     def direction(self, value: float, band: float) -> int:
         if math.isnan(value):
             raise ValueError("offset is NaN")
-        if abs(value) <= band:
+        if abs(value) < band:  # SPEC §3: "none" is strictly below the band
             return NONE
         return POSITIVE if value > 0 else NEGATIVE
 
@@ -48,7 +48,7 @@ class Action:
                      saliency_found: bool = True) -> "Action":
         pan_dir = bands.direction(dx, bands.x)
         tilt_dir = bands.direction(dy, bands.y)
-        zoom_dir = bands.direction(float(dz), float(bands.zoom))
+        zoom_dir = bands.direction(float(dz), bands.zoom + 0.5)  # zoom steps are whole: |dz| <= zoom is "none"
         # A "none" direction means no move on that axis, so its magnitude is zeroed.
         return cls(dx=dx if pan_dir else 0.0, dy=dy if tilt_dir else 0.0,
                    dz=int(dz) if zoom_dir else 0, pan_dir=pan_dir, tilt_dir=tilt_dir,
