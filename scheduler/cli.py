@@ -31,19 +31,35 @@ COMMAND_MODULES = [
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The parser of every command, or of ``only`` that one. Each command
+    module imports what its work needs (JAX, OpenCV, APScheduler), so a
+    command line builds just its own command: `selfcam roster list` never
+    loads JAX. `selfcam --help` and a mistyped command see them all."""
     parser = argparse.ArgumentParser(
         prog="selfcam",
         description="selfcam: an autonomous pan-tilt camera that frames and images "
                     "each plant on a roster every night.")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for module_name in COMMAND_MODULES:
+        if only is not None and _command_name(module_name) != only:
+            continue
         module = importlib.import_module(module_name)
         sub = subparsers.add_parser(module.NAME, help=_first_sentence(module.HELP), description=module.HELP,
                                     formatter_class=argparse.RawDescriptionHelpFormatter)
         module.add_arguments(sub)
         sub.set_defaults(run=module.run)
     return parser
+
+
+def _command_name(module_name: str) -> str:
+    return module_name.rsplit(".", 1)[1]
+
+
+def _chosen_command(argv: Sequence[str]) -> str | None:
+    """The command named by the first argument, if it names one."""
+    names = {_command_name(m) for m in COMMAND_MODULES}
+    return argv[0] if argv and argv[0] in names else None
 
 
 def _first_sentence(text: str) -> str:
@@ -60,7 +76,8 @@ def _first_sentence(text: str) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(only=_chosen_command(argv))
     args = parser.parse_args(argv)
     try:
         return int(args.run(args))

@@ -28,3 +28,14 @@ def test_usage_errors_exit_2(capsys):
     with pytest.raises(SystemExit) as done:
         main(["night", "--day", "seven"])
     assert done.value.code == 2
+
+
+def test_a_command_loads_only_its_own_module():
+    """`selfcam roster list` must not pay for importing JAX."""
+    import subprocess
+    import sys
+    code = ("import sys; from scheduler.cli import main\n"
+            "try:\n    main(['roster', '--help'])\nexcept SystemExit:\n    pass\n"
+            "print('jax' in sys.modules, 'scheduler.commands.night' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split()[-2:] == ["False", "False"]
