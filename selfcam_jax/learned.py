@@ -5,7 +5,8 @@ The frame, of any size, is resized to the network's square input exactly as
 the training pipeline resizes it (``cv2.INTER_AREA``), run through the
 frozen saliency net and the frame-to-action net, and the six heads are
 decoded into an Action (directions as the network chose them, magnitudes at
-their bin centres). The offsets are normalised image offsets: the night loop
+their bin centres), and an axis whose decoded move is smaller than one
+magnitude bin counts as settled (``SETTLE_BANDS``). The offsets are normalised image offsets: the night loop
 turns them into gimbal targets through the rig's calibration
 (``Calibration.offset_to_target``), so one model serves any camera and head.
 """
@@ -23,12 +24,19 @@ import jax.numpy as jnp
 import numpy as np
 
 from rig.problems import bad_input
-from selfcam_jax.action import Action
+from selfcam_jax.action import Action, DeadBands
 from selfcam_jax.binning import BinSpec, actions_from_outputs
 from selfcam_jax.nets import SaliencyAugmentedNet, build_frame_to_action, build_saliency
 
 MODEL_JSON = "model.json"
 VARIABLES = "model"
+
+# The net cannot tell offsets apart inside its first magnitude bin (x: 1/30,
+# y: 1/15 of the half-frame; at 128 px input SPEC §3's x dead-band is one
+# pixel), so a move that decodes to the first bin is "no movement" and the loop
+# settles instead of dithering around the centre. Zoom: within one level, as
+# the classical policy.
+SETTLE_BANDS = DeadBands(x=1.0 / 30.0, y=1.0 / 15.0, zoom=1)
 
 
 @dataclass(frozen=True)
@@ -52,11 +60,12 @@ class LearnedPolicy:
     name = "learned"
 
     def __init__(self, description: dict[str, Any], model: SaliencyAugmentedNet, variables: dict,
-                 folder: Path):
+                 folder: Path, settle: DeadBands = SETTLE_BANDS):
         self.description = description
         self.model = model
         self.variables = variables
         self.folder = folder
+        self.settle = settle
         self.model_id = str(description["model_id"])
         self.image_size = int(description["image_size"])
         self.head_kind = str(description["head_kind"])
@@ -64,7 +73,7 @@ class LearnedPolicy:
         self._forward = jax.jit(self._outputs)
 
     @classmethod
-    def from_checkpoint(cls, folder: str | Path) -> "LearnedPolicy":
+    def from_checkpoint(cls, folder: str | Path, settle: DeadBands = SETTLE_BANDS) -> "LearnedPolicy":
         folder = Path(folder)
         described = folder / MODEL_JSON
         if not described.is_file():
@@ -77,7 +86,7 @@ class LearnedPolicy:
         model = model_from_description(description)
         from selfcam_jax.train import load_variables  # orbax restore, shared with training
         variables = load_variables(folder / VARIABLES)
-        return cls(description, model, variables, folder)
+        return cls(description, model, variables, folder, settle)
 
     def _outputs(self, variables: dict, frames: jax.Array):
         x, produced = self.model.inputs(variables, frames)
@@ -92,7 +101,7 @@ class LearnedPolicy:
 
     def analyse(self, frame_bgr: np.ndarray) -> Analysis:
         outputs, produced, saliency = self.predict_batch(resize_frame(frame_bgr, self.image_size)[None])
-        action = actions_from_outputs(outputs, self.bins, self.head_kind, produced)[0]
+        action = settled_actions(outputs, self.bins, self.head_kind, produced, self.settle)[0]
         return Analysis(action, saliency[0] if self.model.saliency is not None else None,
                         bool(produced[0]))
 
@@ -100,6 +109,14 @@ class LearnedPolicy:
         # The network infers the zoom step from the frame alone (thesis 3.1.1),
         # so the rig's current level is not an input.
         return self.analyse(frame_bgr).action
+
+
+def settled_actions(outputs: dict[str, np.ndarray], bins: BinSpec, head_kind: str,
+                    produced: np.ndarray | None = None, settle: DeadBands = SETTLE_BANDS
+                    ) -> list[Action]:
+    """The heads' Actions, with a move inside ``settle`` turned into "no movement"."""
+    return [Action.from_offsets(a.dx, a.dy, a.dz, settle, a.saliency_found)
+            for a in actions_from_outputs(outputs, bins, head_kind, produced)]
 
 
 def model_from_description(description: dict[str, Any]) -> SaliencyAugmentedNet:

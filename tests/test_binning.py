@@ -132,3 +132,18 @@ def test_regression_outputs_decode_clipped():
                "zoom_dir": one_hot_logits(DIR_POSITIVE, 3), "zoom_mag": np.array([2.6])}
     dx, dy, dz = decode_outputs(outputs, head_kind="regression")
     assert (dx[0], dy[0], dz[0]) == (-1.0, 0.25, 3)
+
+
+@pytest.mark.parametrize("pan_bin, tilt_bin, zoom_step, settled", [
+    (0, 0, 0, True), (0, 0, 1, True), (1, 0, 0, False), (0, 1, 0, False), (0, 0, 2, False)])
+def test_the_learned_policy_settles_inside_the_first_magnitude_bin(pan_bin, tilt_bin, zoom_step, settled):
+    """A move the net proposes in its first bin (it cannot resolve finer) is
+    "no movement" for the learned policy; one bin further it moves."""
+    from selfcam_jax.learned import settled_actions
+    logits = {name: np.full((1, size), -9.0) for name, size in SPEC.num_classes().items()}
+    for head, index in (("pan_dir", DIR_POSITIVE), ("tilt_dir", DIR_NEGATIVE), ("zoom_dir", DIR_POSITIVE),
+                        ("pan_mag", pan_bin), ("tilt_mag", tilt_bin), ("zoom_mag", zoom_step)):
+        logits[head][0, index] = 9.0
+    (action,) = settled_actions(logits, SPEC, "classification")
+    assert action.converged == settled
+    assert (action.pan_dir == 0) == (pan_bin == 0) and (action.tilt_dir == 0) == (tilt_bin == 0)

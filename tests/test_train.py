@@ -21,7 +21,7 @@ from selfcam_jax.train import RunOptions, lr_schedule, train
 from tiny_dataset import make_dataset
 
 REPO = Path(__file__).resolve().parents[1]
-PRESETS = sorted((REPO / "configs" / "train").glob("*.toml"))
+PRESETS = sorted((REPO / "configs" / "train").rglob("*.toml"))
 
 TINY = """
 [data]
@@ -104,6 +104,37 @@ def test_two_stage_run_writes_the_run_folder_and_loads_as_a_policy(tmp_path, lab
     assert policy.analyse(np.zeros((9, 13, 3), np.uint8)).saliency.shape == (32, 32)
 
 
+def shrunk(preset: Path, labels: Path):
+    """A preset with its architecture, heads and saliency choice kept and
+    everything else made tiny: 32 px, 1/16 width, one epoch per stage, its own
+    saliency stage, no downloaded weights."""
+    return load_config(preset).with_changes(
+        data={"labels": str(labels), "image_size": 32, "batch_size": 4, "workers": 1},
+        saliency={"width": 0.0625, "epochs": 1, "batch_size": 4, "pretrained": "", "from_run": ""},
+        network={"width": 0.0625, "pretrained": ""}, train={"epochs": 1, "dtype": "float32"})
+
+
+def distinct_presets() -> list[Path]:
+    """One preset per distinct shrunk model (arch, heads, saliency or not; the
+    PFA backbones have tests of their own in test_nets)."""
+    seen: dict[tuple, Path] = {}
+    for preset in PRESETS:
+        config = load_config(preset)
+        seen.setdefault((config.network.arch, config.network.head_kind, config.saliency.enabled), preset)
+    return list(seen.values())
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("preset", distinct_presets(), ids=lambda p: str(p.relative_to(REPO / "configs" / "train")))
+def test_every_preset_trains_on_a_tiny_data_set(preset, tmp_path, labels):
+    config = shrunk(preset, labels)
+    description = train(config, tmp_path / "run", RunOptions(quiet=True))
+    assert description["arch"] == config.network.arch
+    assert description["head_kind"] == config.network.head_kind
+    assert (description["saliency"] is not None) == config.saliency.enabled
+    assert description["in_channels"] == (4 if config.saliency.enabled else 3)
+
+
 @pytest.mark.slow
 def test_killed_and_restarted_run_ends_where_an_uninterrupted_one_does(tmp_path, labels):
     config = tiny_config(tmp_path, labels, epochs=3)
@@ -179,3 +210,29 @@ def test_two_devices_train_like_one_on_the_same_global_batch(tmp_path, labels):
         found[devices] = json.loads(done.stdout.strip().splitlines()[-1])
     assert found[1][0] == 1 and found[2][0] == 2  # the batch really was split over 2 devices
     assert found[2][1:] == pytest.approx(found[1][1:], rel=1e-5)
+
+
+@pytest.mark.slow
+def test_ship_model_swaps_in_a_run_with_its_recipe_and_reports(tmp_path, labels):
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("ship_model", REPO / "scripts" / "ship_model.py")
+    ship_model = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ship_model)
+    from selfcam_jax import load_policy
+    import shutil
+    data = tmp_path / "data"
+    shutil.copytree(labels.parent, data)
+    labels = data / labels.name
+    (data / "recipe.json").write_text(json.dumps({"images": 48, "width": 96, "height": 54, "seed": 0,
+                                                  "scenes": []}))
+    run = tmp_path / "run"
+    train(tiny_config(tmp_path, labels, epochs=1), run, RunOptions(quiet=True))
+    into = tmp_path / "shipped"
+    (into / "model").mkdir(parents=True)  # an older model, replaced whole
+    ship_model.main([str(run), "--data", str(data), "--eval", f"{labels}:test", "--into", str(into)])
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith("shipped")) == ["shipped"]
+    recipe = json.loads((into / "recipe.json").read_text())
+    assert recipe["seed"] == 0 and recipe["commands"][0].startswith("selfcam synth --out")
+    report = json.loads((into / "eval-data.json").read_text())
+    assert report["model"]["subset"] == "test"
+    assert load_policy(into).model_id == json.loads((run / "model.json").read_text())["model_id"]

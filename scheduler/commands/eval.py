@@ -14,7 +14,7 @@ matrix per direction head. Writes PREFIX.md and PREFIX.json.
 
 examples:
   selfcam eval --checkpoint runs/shipped --labels data/synth-heldout/labels.csv
-  selfcam eval --labels data/synth-v1/labels.csv --subset val --out reports/shipped-val"""
+  selfcam eval --labels data/synth-v2/labels.csv --subset val --out reports/shipped-val"""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

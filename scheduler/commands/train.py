@@ -14,7 +14,7 @@ same command again after an interruption and it resumes. The kept model
 `selfcam night --policy RUN` or selfcam_jax.load_policy("RUN").
 
 examples:
-  selfcam train --config configs/train/shipped.toml --labels data/synth-v1/labels.csv
+  selfcam train --config configs/train/shipped.toml --labels data/synth-v2/labels.csv
   selfcam train --config configs/train/class_resnet101_sal_tl.toml --out runs/r101 --distributed"""
 
 
