@@ -92,7 +92,8 @@ def main() -> None:
     step, _ = action_steps(model, optimizer, config.network.head_kind, weights, bins)
     times = time_step(step, placement.put_state(new_state(variables, optimizer)),
                       (saliency_vars, batch, key), args.batches)
-    rows.append(("frame-to-action train step (+ saliency forward)", median_rate(times, batch_size)))
+    label = "frame-to-action train step" + (" (+ saliency forward)" if saliency is not None else "")
+    rows.append((label, median_rate(times, batch_size)))
 
     print(f"preset {config.name}: {config.data.image_size}px, batch {batch_size}, "
           f"{config.data.workers} pipeline threads, {placement.devices} {jax.devices()[0].platform} device(s)")

@@ -88,13 +88,14 @@ class Example:
     dx: float
     dy: float
     zoom: int  # the optimal level of the centred view
+    width: int  # pixels across, as stored
 
     @classmethod
     def from_row(cls, csv_path: Path, row: LabelRow) -> "Example":
         image = resolve_image(csv_path, row.image)
         return cls(image=image, mask=mask_path(csv_path, row.image), object_id=row.object_id,
                    scene_id=row.scene_id, subset=row.subset, is_plant=row.is_plant,
-                   dx=row.dx, dy=row.dy, zoom=row.zoom)
+                   dx=row.dx, dy=row.dy, zoom=row.zoom, width=row.width)
 
 
 def mask_path(csv_path: Path, image: str) -> Path:

@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rig.problems import bad_input
+from rig.zoom import window_fraction
 from selfcam_jax.action import Action, DeadBands
 from selfcam_jax.binning import BinSpec, actions_from_outputs
 from selfcam_jax.nets import SaliencyAugmentedNet, build_frame_to_action, build_saliency
@@ -46,11 +47,24 @@ class Analysis:
     produced: bool
 
 
-def resize_frame(frame_bgr: np.ndarray, size: int) -> np.ndarray:
-    """Any H×W×3 uint8 BGR frame -> size×size, as the training pipeline does."""
+def resize_frame(frame_bgr: np.ndarray, size: int, zoom_level: int | None = None,
+                 source_width: int | None = None) -> np.ndarray:
+    """Any H×W×3 uint8 BGR frame -> size×size, as the training pipeline does.
+
+    Training frames at zoom level n are centred crops of level-0 images
+    ``source_width`` pixels wide, so they hold (1 − n/20)·source_width pixels
+    across, upscaled: the more zoom, the softer. Given the rig's level, the
+    frame is first brought to that width, so the net sees the sharpness it
+    learned for that level (a sharp frame reads as "not zoomed in yet")."""
     if frame_bgr.ndim != 3 or frame_bgr.shape[2] != 3 or frame_bgr.dtype != np.uint8:
         raise ValueError(f"expected an H×W×3 uint8 BGR frame, got {frame_bgr.dtype} "
                          f"{frame_bgr.shape}")
+    if zoom_level is not None and source_width:
+        height, width = frame_bgr.shape[:2]
+        across = max(1, round(source_width * window_fraction(zoom_level)))
+        if across < width:
+            frame_bgr = cv2.resize(frame_bgr, (across, max(1, round(across * height / width))),
+                                   interpolation=cv2.INTER_AREA)
     return cv2.resize(frame_bgr, (size, size), interpolation=cv2.INTER_AREA)
 
 
@@ -69,6 +83,7 @@ class LearnedPolicy:
         self.model_id = str(description["model_id"])
         self.image_size = int(description["image_size"])
         self.head_kind = str(description["head_kind"])
+        self.source_width = description.get("source_width")  # width of the training images
         self.bins = BinSpec(**description.get("bins", {}))
         self._forward = jax.jit(self._outputs)
 
@@ -99,16 +114,18 @@ class LearnedPolicy:
         outputs, produced, saliency = self._forward(self.variables, jnp.asarray(frames))
         return jax.tree.map(np.asarray, outputs), np.asarray(produced), np.asarray(saliency)
 
-    def analyse(self, frame_bgr: np.ndarray) -> Analysis:
-        outputs, produced, saliency = self.predict_batch(resize_frame(frame_bgr, self.image_size)[None])
+    def analyse(self, frame_bgr: np.ndarray, zoom_level: int | None = None) -> Analysis:
+        """The action for one frame; ``zoom_level`` (the rig's) when known."""
+        frame = resize_frame(frame_bgr, self.image_size, zoom_level, self.source_width)
+        outputs, produced, saliency = self.predict_batch(frame[None])
         action = settled_actions(outputs, self.bins, self.head_kind, produced, self.settle)[0]
         return Analysis(action, saliency[0] if self.model.saliency is not None else None,
                         bool(produced[0]))
 
     def __call__(self, frame_bgr: np.ndarray, zoom_level: int | None = None) -> Action:
-        # The network infers the zoom step from the frame alone (thesis 3.1.1),
-        # so the rig's current level is not an input.
-        return self.analyse(frame_bgr).action
+        # The network infers the zoom step from the frame alone (thesis 3.1.1);
+        # the rig's level only sets how sharp the frame is made (resize_frame).
+        return self.analyse(frame_bgr, zoom_level).action
 
 
 def settled_actions(outputs: dict[str, np.ndarray], bins: BinSpec, head_kind: str,

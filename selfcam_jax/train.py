@@ -488,7 +488,8 @@ def train(config: TrainConfig, run: Path, options: RunOptions = RunOptions(),
                                             history, bins)
     if not finished:
         return {}
-    return export_model(config, run, model, saliency_vars, history)
+    source_width = int(np.median([e.width for e in train_examples]))
+    return export_model(config, run, model, saliency_vars, history, source_width)
 
 
 def train_saliency(config, saliency, key, train_examples, val_examples, run, placement, options,
@@ -582,9 +583,10 @@ def train_action(config, model, saliency_vars, key, dropout_key, train_examples,
 
 
 def export_model(config: TrainConfig, run: Path, model: SaliencyAugmentedNet, saliency_vars,
-                 history: list[dict]) -> dict:
+                 history: list[dict], source_width: int) -> dict:
     """model/: the best epoch's frame-to-action variables and the frozen
-    saliency variables, described by model.json."""
+    saliency variables, described by model.json. ``source_width``: how wide
+    the training images are (the policy matches rig frames to it)."""
     variables = {"network": load_variables(run / "action_best")}
     if saliency_vars is not None:
         variables["saliency"] = jax.device_get(saliency_vars)
@@ -594,7 +596,8 @@ def export_model(config: TrainConfig, run: Path, model: SaliencyAugmentedNet, sa
         "format": MODEL_FORMAT, "model_id": f"{config.name}-{int(time.time())}",
         "name": config.name, "arch": config.network.arch, "width": config.network.width,
         "head_kind": config.network.head_kind, "in_channels": model.in_channels,
-        "image_size": config.data.image_size, "augment": dataclasses.asdict(config.augment),
+        "image_size": config.data.image_size, "source_width": source_width,
+        "augment": dataclasses.asdict(config.augment),
         "pretrained": bool(config.network.pretrained or config.saliency.pretrained),
         "saliency": dataclasses.asdict(config.saliency) if config.saliency.enabled else None,
         "bins": {"x_bins": BinSpec().x_bins, "y_bins": BinSpec().y_bins, "zoom_max": BinSpec().zoom_max},

@@ -77,3 +77,18 @@ def test_a_night_with_the_learned_policy(sim_site, tmp_path):
     assert len(sidecars) == 3
     assert {s["policy"] for s in sidecars} == {"learned"}
     assert {s["model_id"] for s in sidecars} == {load_policy().model_id}
+
+
+def test_rig_frames_are_brought_to_the_training_images_sharpness():
+    """At zoom level n a training frame is a (1 − n/20) crop of a
+    source_width-wide image; a rig frame at level n is first brought to that
+    many pixels across, then to the net's input."""
+    from selfcam_jax.learned import resize_frame
+    frame = np.random.default_rng(3).integers(0, 256, (1080, 1920, 3), np.uint8)
+    as_trained = resize_frame(frame, 32, zoom_level=10, source_width=320)
+    softened = cv2.resize(frame, (160, 90), interpolation=cv2.INTER_AREA)
+    np.testing.assert_array_equal(as_trained, cv2.resize(softened, (32, 32), interpolation=cv2.INTER_AREA))
+    direct = cv2.resize(frame, (32, 32), interpolation=cv2.INTER_AREA)
+    np.testing.assert_array_equal(resize_frame(frame, 32), direct)
+    np.testing.assert_array_equal(resize_frame(frame[:100, :150], 32, 10, 320),
+                                  cv2.resize(frame[:100, :150], (32, 32), interpolation=cv2.INTER_AREA))
