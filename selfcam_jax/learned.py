@@ -6,8 +6,10 @@ the training pipeline resizes it (``cv2.INTER_AREA``), run through the
 frozen saliency net and the frame-to-action net, and the six heads are
 decoded into an Action (directions as the network chose them, magnitudes at
 their bin centres), and an axis whose decoded move is smaller than one
-magnitude bin counts as settled (``SETTLE_BANDS``). The offsets are normalised image offsets: the night loop
-turns them into gimbal targets through the rig's calibration
+magnitude bin counts as settled (``SETTLE_BANDS``). Given the rig's zoom
+level, a zoom step is cut to the levels there are: at level 16 "zoom in by
+3" is no move, so the loop can converge there. The offsets are normalised
+image offsets: the night loop turns them into gimbal targets through the rig's calibration
 (``Calibration.offset_to_target``), so one model serves any camera and head.
 """
 
@@ -24,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rig.problems import bad_input
-from rig.zoom import window_fraction
+from rig.zoom import clamp_level, window_fraction
 from selfcam_jax.action import Action, DeadBands
 from selfcam_jax.binning import BinSpec, actions_from_outputs
 from selfcam_jax.nets import SaliencyAugmentedNet, build_frame_to_action, build_saliency
@@ -119,6 +121,8 @@ class LearnedPolicy:
         frame = resize_frame(frame_bgr, self.image_size, zoom_level, self.source_width)
         outputs, produced, saliency = self.predict_batch(frame[None])
         action = settled_actions(outputs, self.bins, self.head_kind, produced, self.settle)[0]
+        if zoom_level is not None:
+            action = within_zoom_range(action, zoom_level, self.settle)
         return Analysis(action, saliency[0] if self.model.saliency is not None else None,
                         bool(produced[0]))
 
@@ -134,6 +138,17 @@ def settled_actions(outputs: dict[str, np.ndarray], bins: BinSpec, head_kind: st
     """The heads' Actions, with a move inside ``settle`` turned into "no movement"."""
     return [Action.from_offsets(a.dx, a.dy, a.dz, settle, a.saliency_found)
             for a in actions_from_outputs(outputs, bins, head_kind, produced)]
+
+
+def within_zoom_range(action: Action, zoom_level: int, settle: DeadBands = SETTLE_BANDS) -> Action:
+    """The action with its zoom step cut to the levels reachable from
+    ``zoom_level``. The net asks for more zoom on a plant that is already at
+    the last level (it cannot know the lens ends there); counting that as a
+    move would keep the loop from ever converging."""
+    dz = clamp_level(zoom_level + action.dz) - zoom_level
+    if dz == action.dz:
+        return action
+    return Action.from_offsets(action.dx, action.dy, dz, settle, action.saliency_found)
 
 
 def model_from_description(description: dict[str, Any]) -> SaliencyAugmentedNet:

@@ -147,3 +147,16 @@ def test_the_learned_policy_settles_inside_the_first_magnitude_bin(pan_bin, tilt
     (action,) = settled_actions(logits, SPEC, "classification")
     assert action.converged == settled
     assert (action.pan_dir == 0) == (pan_bin == 0) and (action.tilt_dir == 0) == (tilt_bin == 0)
+
+
+@pytest.mark.parametrize("level, dz, reachable", [
+    (16, 3, 0), (15, 3, 0), (14, 3, 2), (2, -5, -2), (0, -1, 0), (8, 4, 4), (8, -4, -4)])
+def test_the_learned_policy_never_asks_for_zoom_past_the_last_level(level, dz, reachable):
+    """A zoom step is cut to the levels there are (a cut step of one level is
+    inside the zoom dead-band), so a plant at the end of the range with pan
+    and tilt settled converges instead of asking for zoom forever."""
+    from selfcam_jax.action import Action
+    from selfcam_jax.learned import SETTLE_BANDS, within_zoom_range
+    action = within_zoom_range(Action.from_offsets(0.0, 0.0, dz, SETTLE_BANDS), level)
+    assert action.dz == reachable
+    assert action.converged == (reachable == 0)

@@ -41,6 +41,16 @@ def test_any_frame_size_gives_an_action(policy, shape):
     assert action.converged == (action.pan_dir == action.tilt_dir == action.zoom_dir == 0)
 
 
+def test_zoom_steps_stay_inside_the_levels_the_rig_has(policy):
+    """A small plant in the middle asks for zoom; at level 16 there is none
+    left to give, and from level 14 at most two levels."""
+    frame, _ = draw_frame(np.random.default_rng(1), 320, 180, 0.0, 0.0, 12, True)
+    asked = policy(frame, zoom_level=0).dz
+    assert asked > 2, "the test frame should ask for a large zoom in"
+    assert policy(frame, zoom_level=16).dz == 0
+    assert 0 <= policy(frame, zoom_level=14).dz <= 2
+
+
 def test_bad_frames_are_refused(policy):
     with pytest.raises(ValueError, match="uint8 BGR"):
         policy(np.zeros((10, 10), np.uint8))
