@@ -3,8 +3,7 @@ the two networks and both training stages. Every key is checked; every
 problem names the file, line, ``[section] key = value`` and what is allowed.
 
     [data]      labels, val_fraction, image_size, batch_size, oversample_plants, workers, seed
-    [augment]   flip, brightness, contrast, saturation, hue, zoom_crop, zoom_gate_x, zoom_gate_y,
-                shift_crop
+    [augment]   flip, brightness, contrast, saturation, hue, zoom_crop, zoom_gate_x, zoom_gate_y
     [saliency]  enabled, backbone, width, epochs, lr, momentum, batch_size, pretrained, from_run
     [network]   arch, width, head_kind, pretrained
     [train]     epochs, lr, momentum, decay_at, decay, seed, dtype, max_class_weight

@@ -10,10 +10,7 @@ One example is read from disk, augmented and resized in NumPy/OpenCV:
    window of 1 − n/20, as the digital zoom does) and labelled
    ``dz = n_gt − n``, with dx, dy rescaled to the cropped frame. Further out
    the label is ``dz = 0``: centre first, then zoom, which is also what keeps
-   the subject in view in the closed loop. With ``shift_crop`` (training
-   only) the window also slides off-centre, as far as the image allows: the
-   captures hold few subjects a few pixels from the centre, which is where
-   the closed loop ends and must tell "centred" from "nearly centred";
+   the subject in view in the closed loop.
 2. the random **horizontal flip**, negating dx (so the pan direction swaps);
 3. the resize to the network's square input;
 4. the random **colour jitter** (brightness, contrast, saturation, hue).
@@ -67,7 +64,6 @@ class AugmentConfig:
     zoom_crop: bool = True
     zoom_gate_x: float = 0.25  # share of the x bins where zoom labels apply
     zoom_gate_y: float = 0.5  # share of the y bins
-    shift_crop: bool = False  # slide the zoom-crop window off-centre (training only; module doc)
 
     def gate(self, bins: BinSpec) -> tuple[float, float]:
         """The |dx|, |dy| below which a frame gets a zoom label."""
@@ -187,31 +183,22 @@ def read_image(path: Path, flags: int = cv2.IMREAD_COLOR) -> np.ndarray:
     return image
 
 
-def zoom_window(image: np.ndarray, level: int, shift: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
-    """The window the digital zoom keeps at ``level`` (rig.zoom), its centre
-    moved by ``shift`` = (sx, sy) in normalised offsets of the whole image
-    (SPEC §2 signs: right, up); (0, 0) is the zoom's own centred window."""
+def centre_crop(image: np.ndarray, level: int) -> np.ndarray:
+    """The centred window the digital zoom keeps at ``level`` (rig.zoom)."""
     if level == 0:
         return image
     height, width = image.shape[:2]
     keep = window_fraction(level)
     w, h = max(1, round(width * keep)), max(1, round(height * keep))
-    x0 = min(max(round((width - w) / 2 + shift[0] * width / 2), 0), width - w)
-    y0 = min(max(round((height - h) / 2 - shift[1] * height / 2), 0), height - h)
+    x0, y0 = (width - w) // 2, (height - h) // 2
     return image[y0:y0 + h, x0:x0 + w]
-
-
-def _inside_gate(dx: float, dy: float, augment: AugmentConfig, bins: BinSpec) -> bool:
-    """Whether a subject this far from the centre of the level-0 view gets a
-    zoom label (the gate is on the uncropped offset, as in thesis 3.1.1)."""
-    gate_x, gate_y = augment.gate(bins)
-    return abs(dx) < gate_x and abs(dy) < gate_y
 
 
 def zoom_choice(example: Example, augment: AugmentConfig, bins: BinSpec,
                 rng: np.random.Generator) -> tuple[int, int]:
     """(crop level n, label dz) for one example (module doc, step 1)."""
-    if not _inside_gate(example.dx, example.dy, augment, bins):
+    gate_x, gate_y = augment.gate(bins)
+    if abs(example.dx) >= gate_x or abs(example.dy) >= gate_y:
         return 0, 0
     if not augment.zoom_crop:
         return 0, example.zoom
@@ -249,24 +236,10 @@ class Draw:
     """What the augmentations drew for one example, and its updated labels."""
 
     level: int  # zoom crop level
-    shift: tuple[float, float]  # the crop window's centre (zoom_window)
     flip: bool
     dx: float
     dy: float
     dz: int
-
-
-# A slid window keeps the subject's centre this far inside its edges.
-SHIFT_MARGIN = 0.9
-
-
-def window_shift(example: Example, level: int, rng: np.random.Generator) -> tuple[float, float]:
-    """A random off-centre position for the level's window: inside the image,
-    and with the subject's centre at most SHIFT_MARGIN of the way to its edge."""
-    keep = window_fraction(level)
-    return tuple(float(rng.uniform(max(-(1 - keep), offset - SHIFT_MARGIN * keep),
-                                   min(1 - keep, offset + SHIFT_MARGIN * keep)))
-                 for offset in (example.dx, example.dy))
 
 
 def draw_labels(example: Example, augment: AugmentConfig, bins: BinSpec,
@@ -275,12 +248,9 @@ def draw_labels(example: Example, augment: AugmentConfig, bins: BinSpec,
     used without the pixels (class weights see the labels training sees)."""
     level, dz = zoom_choice(example, augment, bins, rng)
     keep = window_fraction(level)
-    shift = window_shift(example, level, rng) if train and augment.shift_crop and level else (0.0, 0.0)
-    if shift != (0.0, 0.0) and not _inside_gate(example.dx - shift[0], example.dy - shift[1], augment, bins):
-        dz = 0  # slid off the subject: centre first, as for any frame further out
-    dx, dy = (example.dx - shift[0]) / keep, (example.dy - shift[1]) / keep
     flip = bool(train and augment.flip and rng.random() < 0.5)
-    return Draw(level, shift, flip, -dx if flip else dx, dy, dz)
+    dx, dy = example.dx / keep, example.dy / keep
+    return Draw(level, flip, -dx if flip else dx, dy, dz)
 
 
 def make_sample(example: Example, size: int, augment: AugmentConfig, bins: BinSpec,
@@ -298,7 +268,7 @@ def make_sample(example: Example, size: int, augment: AugmentConfig, bins: BinSp
 
 
 def _crop_flip_resize(image: np.ndarray, draw: Draw, size: int) -> np.ndarray:
-    image = zoom_window(image, draw.level, draw.shift)
+    image = centre_crop(image, draw.level)
     if draw.flip:
         image = image[:, ::-1]
     return cv2.resize(np.ascontiguousarray(image), (size, size), interpolation=cv2.INTER_AREA)

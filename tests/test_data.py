@@ -50,22 +50,20 @@ def test_a_csv_val_split_is_kept_and_checked(examples):
         object_split(leaky)
 
 
-@pytest.mark.parametrize("shift_crop", [False, True])
 @pytest.mark.parametrize("seed", range(6))
-def test_flip_and_zoom_crop_move_labels_with_pixels(examples, seed, shift_crop):
+def test_flip_and_zoom_crop_move_labels_with_pixels(examples, seed):
     """Whatever the draw, the subject's mask sits where the updated label says."""
     rng = np.random.default_rng(seed)
     size = 96
-    augment = AugmentConfig(shift_crop=shift_crop)
     for example in examples:
-        draw_seed = rng.integers(1 << 30)
-        sample = make_sample(example, size, augment, BINS, np.random.default_rng(draw_seed), with_mask=True)
+        sample = make_sample(example, size, AugmentConfig(), BINS, np.random.default_rng(rng.integers(1 << 30)),
+                             with_mask=True)
         if sample.mask[[0, -1], :].any() or sample.mask[:, [0, -1]].any():
             continue  # the subject is cut by the frame edge: its visible box is off-centre
         mx, my = mask_offset(sample.mask)
         # A pixel of the stored 96×54 image is at most ~2/54 of the half-height; crops magnify it.
-        keep = window_fraction(draw_labels(example, augment, BINS, np.random.default_rng(draw_seed)).level)
-        tolerance = 2.5 / (54 / 2) / keep
+        keep = example.dx / sample.dx if sample.dx else 1.0
+        tolerance = 2.5 / (54 / 2) / max(abs(keep), 0.2)
         assert mx == pytest.approx(sample.dx, abs=tolerance)
         assert my == pytest.approx(sample.dy, abs=tolerance)
 
@@ -81,30 +79,6 @@ def test_zoom_labels_only_near_the_centre(examples):
             assert draw.dz == example.zoom - draw.level
             assert draw.dx == pytest.approx(example.dx / window_fraction(draw.level))
             assert max(abs(draw.dx), abs(draw.dy)) < 1
-
-
-def test_the_slid_zoom_crop_brings_subjects_near_the_centre(examples):
-    """The captures hold few subjects just off the centre; the slid window
-    makes them, and keeps the zoom label only for a subject that is still
-    near the centre of the uncropped view."""
-    gate_x, gate_y = AugmentConfig().gate(BINS)
-    slid = AugmentConfig(flip=False, shift_crop=True)
-    near = [e for e in examples if abs(e.dx) < gate_x and abs(e.dy) < gate_y and max(abs(e.dx), abs(e.dy)) > 0.1]
-    assert near, "the tiny data set should hold gated frames off the centre"
-    draws = [draw_labels(e, slid, BINS, np.random.default_rng(s)) for e in near for s in range(40)]
-    centred = [d for d in draws if max(abs(d.dx), abs(d.dy)) < 0.1]
-    assert len(centred) > 0.02 * len(draws)
-    assert all(max(abs(e.dx), abs(e.dy)) >= 0.1 for e in near)  # ... which no centred crop gives
-    for example in near:
-        for s in range(40):
-            draw = draw_labels(example, slid, BINS, np.random.default_rng(s))
-            keep = window_fraction(draw.level)
-            assert max(abs(draw.dx), abs(draw.dy)) <= 0.9 + 1e-9
-            assert all(abs(c) <= 1 - keep + 1e-9 for c in draw.shift)
-            still_near = abs(example.dx - draw.shift[0]) < gate_x and abs(example.dy - draw.shift[1]) < gate_y
-            assert draw.dz == (example.zoom - draw.level if still_near else 0)
-    # validation and test frames keep the zoom's own centred window
-    assert all(draw_labels(e, slid, BINS, np.random.default_rng(0), train=False).shift == (0.0, 0.0) for e in near)
 
 
 def test_flip_negates_dx(examples):
