@@ -3,8 +3,9 @@
 
 The frame, of any size, is resized to the network's square input exactly as
 the training pipeline resizes it (``cv2.INTER_AREA``), run through the
-frozen saliency net and the frame-to-action net, and the six heads are
-decoded into an Action (directions as the network chose them, magnitudes at
+frozen saliency net and the frame-to-action net together with its mirror
+image, whose head outputs, read back through the flip, are averaged with the
+frame's (``mirror_averaged``), and the six heads are decoded into an Action (directions as the network chose them, magnitudes at
 their bin centres), and an axis whose decoded move is smaller than one
 magnitude bin counts as settled (``SETTLE_BANDS``). Given the rig's zoom
 level, a zoom step is cut to the levels there are: at level 16 "zoom in by
@@ -28,7 +29,7 @@ import numpy as np
 from rig.problems import bad_input
 from rig.zoom import clamp_level, window_fraction
 from selfcam_jax.action import Action, DeadBands
-from selfcam_jax.binning import BinSpec, actions_from_outputs
+from selfcam_jax.binning import MAGNITUDE_HEADS, BinSpec, actions_from_outputs
 from selfcam_jax.nets import SaliencyAugmentedNet, build_frame_to_action, build_saliency
 
 MODEL_JSON = "model.json"
@@ -119,8 +120,9 @@ class LearnedPolicy:
     def analyse(self, frame_bgr: np.ndarray, zoom_level: int | None = None) -> Analysis:
         """The action for one frame; ``zoom_level`` (the rig's) when known."""
         frame = resize_frame(frame_bgr, self.image_size, zoom_level, self.source_width)
-        outputs, produced, saliency = self.predict_batch(frame[None])
-        action = settled_actions(outputs, self.bins, self.head_kind, produced, self.settle)[0]
+        outputs, produced, saliency = self.predict_batch(np.stack([frame, frame[:, ::-1]]))
+        averaged = mirror_averaged(outputs, self.head_kind)
+        action = settled_actions(averaged, self.bins, self.head_kind, produced[:1], self.settle)[0]
         if zoom_level is not None:
             action = within_zoom_range(action, zoom_level, self.settle)
         return Analysis(action, saliency[0] if self.model.saliency is not None else None,
@@ -138,6 +140,32 @@ def settled_actions(outputs: dict[str, np.ndarray], bins: BinSpec, head_kind: st
     """The heads' Actions, with a move inside ``settle`` turned into "no movement"."""
     return [Action.from_offsets(a.dx, a.dy, a.dz, settle, a.saliency_found)
             for a in actions_from_outputs(outputs, bins, head_kind, produced)]
+
+
+def mirror_averaged(outputs: dict[str, np.ndarray], head_kind: str) -> dict[str, np.ndarray]:
+    """The head outputs of frame 0 averaged with those of frame 1, its mirror
+    image, read back through the flip: its pan direction classes swap, the
+    rest (magnitudes are unsigned) stay. Class heads are averaged as
+    probabilities and handed back as log-probabilities, so decoding takes
+    them as it takes logits; regression magnitudes are averaged as values.
+    Training flips half the frames, so both views are ones the net knows, and
+    the average is steadier in the loop than either (docs/training.md); the
+    policy also becomes exactly mirror-symmetric."""
+    averaged = {}
+    for name, value in outputs.items():
+        value = np.asarray(value, np.float64)
+        if name in MAGNITUDE_HEADS and head_kind != "classification":
+            averaged[name] = value[:1] / 2 + value[1:2] / 2
+            continue
+        probabilities = _softmax(value)
+        mirrored = probabilities[1][::-1] if name == "pan_dir" else probabilities[1]
+        averaged[name] = np.log(np.maximum(probabilities[:1] / 2 + mirrored[None] / 2, 1e-300))
+    return averaged
+
+
+def _softmax(logits: np.ndarray) -> np.ndarray:
+    exp = np.exp(logits - logits.max(axis=-1, keepdims=True))
+    return exp / exp.sum(axis=-1, keepdims=True)
 
 
 def within_zoom_range(action: Action, zoom_level: int, settle: DeadBands = SETTLE_BANDS) -> Action:

@@ -51,6 +51,31 @@ def test_zoom_steps_stay_inside_the_levels_the_rig_has(policy):
     assert 0 <= policy(frame, zoom_level=14).dz <= 2
 
 
+def test_the_policy_is_mirror_symmetric(policy):
+    """It averages each frame with its mirror image, so a mirrored frame gets
+    exactly the mirrored action: pan negated, tilt and zoom the same."""
+    for seed in range(4):
+        frame, _ = draw_frame(np.random.default_rng(seed), 320, 180, 0.3 - 0.2 * seed, 0.1, 15, seed % 2 == 0)
+        action, mirrored = policy(frame, zoom_level=2), policy(np.ascontiguousarray(frame[:, ::-1]), zoom_level=2)
+        assert (mirrored.pan_dir, mirrored.dx) == (-action.pan_dir, pytest.approx(-action.dx))
+        assert (mirrored.tilt_dir, mirrored.dy, mirrored.zoom_dir, mirrored.dz) == \
+            (action.tilt_dir, pytest.approx(action.dy), action.zoom_dir, action.dz)
+
+
+def test_mirror_averaging_reads_the_mirror_back_through_the_flip():
+    from selfcam_jax.learned import mirror_averaged
+    logits = {"pan_dir": np.array([[2.0, 0.0, -1.0], [-1.0, 0.0, 2.0]]),  # mirror: the same, flipped
+              "tilt_dir": np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 3.0]]),
+              "pan_mag": np.array([[1.0, 0.0], [1.0, 0.0]])}
+    averaged = mirror_averaged(logits, "classification")
+    softmax = lambda z: np.exp(z) / np.exp(z).sum()
+    np.testing.assert_allclose(np.exp(averaged["pan_dir"][0]), softmax(logits["pan_dir"][0]))
+    np.testing.assert_allclose(np.exp(averaged["tilt_dir"][0]),
+                               (softmax(logits["tilt_dir"][0]) + softmax(logits["tilt_dir"][1])) / 2)
+    regression = mirror_averaged({"pan_mag": np.array([0.2, 0.4])}, "regression")
+    np.testing.assert_allclose(regression["pan_mag"], [0.3])
+
+
 def test_bad_frames_are_refused(policy):
     with pytest.raises(ValueError, match="uint8 BGR"):
         policy(np.zeros((10, 10), np.uint8))
