@@ -130,7 +130,8 @@ class LearnedPolicy:
 
     def __call__(self, frame_bgr: np.ndarray, zoom_level: int | None = None) -> Action:
         # The network infers the zoom step from the frame alone (thesis 3.1.1);
-        # the rig's level only sets how sharp the frame is made (resize_frame).
+        # the rig's level sets how sharp the frame is made (resize_frame) and
+        # which zoom steps there are (within_zoom_range).
         return self.analyse(frame_bgr, zoom_level).action
 
 
