@@ -158,25 +158,29 @@ class SketchLink:
                 return self._checked_banner(line[line.index(BANNER_PREFIX):])
             if line:
                 received.append(line)
-        if received:
-            raise GimbalError(_not_a_sketch_message(self.port, received))
-        return self._checked_banner(self._ask_for_identity(timeout))
+        return self._checked_banner(self._ask_for_identity(timeout, received))
 
-    def _ask_for_identity(self, waited: float) -> str:
-        """No banner: the board may not reset on open (no DTR); ask it who it is."""
+    def _ask_for_identity(self, waited: float, received: list[str]) -> str:
+        """No banner: the board may not reset on open (no DTR); ask it who it
+        is. What it said so far may be the tail of a banner printed while the
+        port opened, cut by the open's input flush (a board without DTR reset
+        that has just powered up says "power-on"), so only an answer that is
+        not the banner makes it "not the sketch"."""
         try:
             reply = self.request("I")
         except LinkLost:
             reply = None
         except GimbalError as exc:
-            raise GimbalError(_not_a_sketch_message(self.port, [str(exc)])) from exc
-        if reply is None or not reply.startswith(BANNER_PREFIX):
-            raise GimbalError(
-                f"{self.port}: no banner from the gimbal within {waited:.1f} s and no answer to 'I'. "
-                f"The board is not running the selfcam sketch, is still starting, or hangs: press "
-                f"the Uno's reset button and retry, raise banner_timeout, or "
-                + FLASH_HINT.format(port=self.port) + ".")
-        return reply
+            raise GimbalError(_not_a_sketch_message(self.port, received + [str(exc)])) from exc
+        if reply is not None and reply.startswith(BANNER_PREFIX):
+            return reply
+        if received or reply is not None:
+            raise GimbalError(_not_a_sketch_message(self.port, received + ([reply] if reply else [])))
+        raise GimbalError(
+            f"{self.port}: no banner from the gimbal within {waited:.1f} s and no answer to 'I'. "
+            f"The board is not running the selfcam sketch, is still starting, or hangs: press "
+            f"the Uno's reset button and retry, raise banner_timeout, or "
+            + FLASH_HINT.format(port=self.port) + ".")
 
     def _checked_banner(self, banner: str) -> str:
         fields = banner.split()

@@ -331,6 +331,30 @@ class FakeDevice:
         os.close(self.master)
 
 
+class BannerCutByTheOpen(FakeDevice):
+    """A board without DTR reset whose power-on banner was printed while the
+    host opened the port: the open's input flush ate its start, so the host
+    reads only its tail, then the board answers 'I' as the sketch does."""
+
+    def _talk(self) -> None:
+        time.sleep(0.1)  # the host has opened the port by now, and waits for a banner
+        os.write(self.master, b"power-on\r\n")
+        while not self._stop.wait(0.01):
+            if select.select([self.master], [], [], 0)[0] and b"I\n" in os.read(self.master, 1024):
+                os.write(self.master, b"ok selfcam-gimbal 1.0 speed=2000,2000 accel=8000,8000 "
+                                      b"limits=-841,841,-1404,351 position=power-on\r\n")
+
+
+def test_a_banner_cut_by_the_open_is_not_taken_for_another_device():
+    device = BannerCutByTheOpen()
+    try:
+        link = SketchLink(device.port, banner_timeout=0.3)
+        assert link.banner.startswith("selfcam-gimbal 1.0") and not link.position_restored
+        link.close()
+    finally:
+        device.close()
+
+
 @pytest.mark.parametrize("chatter, hint", [
     (b"Grbl 1.1h ['$' for help]\r\n", 'gimbal.backend = "grbl"'),
     (b"\x00\xfe\x13 T=23.5C\r\n", "flash firmware/gimbal/gimbal.ino"),
@@ -342,7 +366,9 @@ def test_a_device_that_is_not_the_sketch_is_named_as_such(chatter, hint):
         with pytest.raises(GimbalError, match="is not a selfcam gimbal sketch") as caught:
             SketchGimbal(device.port, LIMITS, STEPS, banner_timeout=1.0)
         assert hint in str(caught.value)
-        assert open_descriptors() == fds  # the port was released
+        # The port was released: no descriptor is left that was not open before
+        # (one open before may close meanwhile, when an earlier test's pipes are collected).
+        assert not open_descriptors() - fds
     finally:
         device.close()
 
@@ -356,7 +382,7 @@ def test_a_silent_device_times_out_with_advice():
             SketchGimbal(device.port, LIMITS, STEPS, banner_timeout=0.3, reply_timeout=0.3)
         assert time.monotonic() - started < 2.0
         assert "reset button" in str(caught.value)
-        assert open_descriptors() == fds
+        assert not open_descriptors() - fds
     finally:
         device.close()
 
