@@ -157,11 +157,16 @@ bool runAxis(Axis &a, unsigned long now) {
   unsigned long due = (unsigned long)a.interval;
   unsigned long late = now - a.lastStepUs;
   if (late < due) return true;
+  // Count the next interval from this pulse, never from when it was due or
+  // from when this loop read the clock: a late step is not made up by a
+  // short one, so the speed limit holds.  Interrupts are held off so that no
+  // serial or timer interrupt falls between the time stamp and the pulse
+  // (one there made the following interval short by its length, ~17 us).
+  noInterrupts();
+  a.lastStepUs = micros();
   pulse(a);
+  interrupts();
   a.position += a.dir;
-  // Count the next interval from this pulse, never from when it was due: a
-  // late step is not made up by a short one, so the speed limit holds.
-  a.lastStepUs = now;
   planNextStep(a);
   return a.interval != 0;
 }
