@@ -2,15 +2,16 @@
 ``policy(frame_bgr, zoom_level=None) -> Action``.
 
 The frame, of any size, is resized to the network's square input exactly as
-the training pipeline resizes it (``cv2.INTER_AREA``), run through the
-frozen saliency net and the frame-to-action net together with its mirror
-image, whose head outputs, read back through the flip, are averaged with the
-frame's (``mirror_averaged``), and the six heads are decoded into an Action (directions as the network chose them, magnitudes at
-their bin centres), and an axis whose decoded move is smaller than one
-magnitude bin counts as settled (``SETTLE_BANDS``). Given the rig's zoom
-level, a zoom step is cut to the levels there are: at level 16 "zoom in by
-3" is no move, so the loop can converge there. The offsets are normalised
-image offsets: the night loop turns them into gimbal targets through the rig's calibration
+the training pipeline resizes it (``cv2.INTER_AREA``) and run, together with
+its mirror image, through the frozen saliency net and the frame-to-action net.
+The mirror's head outputs, read back through the flip, are averaged with the
+frame's (``mirror_averaged``), and the six heads are decoded into an Action
+(directions as the network chose them, magnitudes at their bin centres); an
+axis whose decoded move is smaller than one magnitude bin counts as settled
+(``SETTLE_BANDS``). Given the rig's zoom level, a zoom step is cut to the
+levels there are: at level 16 "zoom in by 3" is no move, so the loop can
+converge there. The offsets are normalised image offsets: the night loop
+turns them into gimbal targets through the rig's calibration
 (``Calibration.offset_to_target``), so one model serves any camera and head.
 """
 

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from selfcam_jax.action import DeadBands
+from selfcam_jax.action import Action, DeadBands
 from selfcam_jax.binning import (DIR_NEGATIVE, DIR_NONE, DIR_POSITIVE, BinSpec,
                                  actions_from_outputs, decode, decode_outputs, encode,
                                  regression_targets)
@@ -155,7 +155,6 @@ def test_the_learned_policy_never_asks_for_zoom_past_the_last_level(level, dz, r
     """A zoom step is cut to the levels there are (a cut step of one level is
     inside the zoom dead-band), so a plant at the end of the range with pan
     and tilt settled converges instead of asking for zoom forever."""
-    from selfcam_jax.action import Action
     from selfcam_jax.learned import SETTLE_BANDS, within_zoom_range
     action = within_zoom_range(Action.from_offsets(0.0, 0.0, dz, SETTLE_BANDS), level)
     assert action.dz == reachable
