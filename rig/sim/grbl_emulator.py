@@ -28,6 +28,19 @@ What it does as GRBL 1.1h documents (gnea/grbl doc/markdown, source 1.1h):
 * soft limits (``$20``, machine space ``[-$13x, 0]``, ALARM:2), hard limits
   (``$21``, ALARM:1 when the head reaches a switch) with the critical lock that
   answers nothing but a reset, and homing (``$H``, ALARM:9 without switches);
+* every alarm as report.c and protocol.c print it: ``ALARM:N``, then GRBL sits
+  in report_alarm_message's delay (``alarm_delay``, 500 ms on the board) and
+  answers nothing; a hard or soft limit then clears any reset that came in the
+  meantime ("Disable any existing reset") and prints ``[MSG:Reset to
+  continue]``, and only a reset after that gets it out; the other alarms
+  (ALARM:3 after a reset in motion, a failed homing cycle) end in the reset
+  that raised them;
+* a reset that aborts a line still in execution (a soft-limited move, a move
+  waiting for planner room, a dwell, ``$H``) lets that line finish with a
+  leftover ``ok`` before the banner, and the reset empties the RX buffer;
+* now and then a ``?`` that goes unanswered (``status_loss_every``: GRBL's
+  serial interrupt is off while it writes EEPROM, and a USB link can drop a
+  byte);
 * a power cycle forgets position and G92 but keeps the EEPROM ($ settings,
   G54-G59); a soft reset keeps the position.
 
@@ -153,14 +166,16 @@ class GrblEmulator:
 
     def __init__(self, link: str | os.PathLike | None = None, *, speedup: float = 1.0,
                  settings: dict[int, float] | None = None, reset_on_open: bool = True,
-                 boot_delay: float = 0.5, head: tuple[float, float] = (0.0, 0.0),
-                 limit_switches: tuple[float, float] | None = None):
+                 boot_delay: float = 0.5, alarm_delay: float = 0.5, status_loss_every: int = 0,
+                 head: tuple[float, float] = (0.0, 0.0), limit_switches: tuple[float, float] | None = None):
         if speedup <= 0:
             raise ValueError(f"speedup must be > 0, got {speedup}")
         self.link = Path(link) if link is not None else None
         self.speedup = speedup
         self.reset_on_open = reset_on_open
         self.boot_delay = boot_delay
+        self.alarm_delay = alarm_delay  # emulated seconds, like boot_delay
+        self.status_loss_every = status_loss_every  # every Nth '?' goes unanswered; 0: none
         self.limit_switches = limit_switches
         # The EEPROM survives power cycles; everything else does not.
         self.settings = {**DEFAULT_SETTINGS, **(settings or {})}
@@ -171,6 +186,8 @@ class GrblEmulator:
         self.dropped_bytes = 0
         self.lines: list[str] = []  # every line GRBL executed, as filtered
         self.status_queries: list[float] = []  # wall times of '?' requests answered
+        self.status_requests = 0  # every '?' that reached GRBL, answered or not
+        self.ignored_resets = 0  # Ctrl-X that GRBL threw away (inside an alarm's delay)
         self.resets = 0
         self._lock = threading.RLock()
         self._t0 = time.monotonic()
@@ -391,6 +408,9 @@ class GrblEmulator:
         self._hold: Hold | None = None
         self._pending: _Wait | None = None  # what blocks the main loop, if anything
         self._locked = False  # GRBL's critical-event loop: only a reset gets out
+        self._alarm_until: float | None = None  # inside report_alarm_message's delay until then
+        self._after_alarm: Callable[[], None] | None = None  # what GRBL does once the delay is over
+        self._unanswered = False  # a line is in execution: a reset makes it answer "ok"
         self._homing_until: float | None = None
         self._status_deferred = False
         self._wco_counter = 0
@@ -404,16 +424,30 @@ class GrblEmulator:
         self._parser_mm = list(self._machine_mm())
 
     def _soft_reset(self, now: float) -> None:
+        """Ctrl-X: mc_reset(). In motion (or homing) it raises ALARM:3 (6), which
+        ends in the reset after the alarm's delay; inside an alarm's delay the
+        reset is already flagged, and a limit alarm clears the flag: lost."""
+        if self._alarm_until is not None:
+            self.ignored_resets += 1
+            return
         self._advance(now)
         in_motion = self._in_motion(now) or self._homing_until is not None
         alarm = 6 if self._homing_until is not None else 3
         self._freeze_motion()
-        self.resets += 1
-        self._reset_volatile(now)
         if in_motion:
-            self._say(f"ALARM:{alarm}")
-            self._state = "Alarm"
-        elif self._state != "Alarm":
+            self._raise_alarm(alarm, critical=False)
+        else:
+            self._complete_reset()
+
+    def _complete_reset(self) -> None:
+        """The abort reaches main(): a line still in execution returns "ok" on the
+        way out, then the RX buffer, planner and parser are reset and the banner
+        printed; an alarm state survives (GRBL comes up locked)."""
+        if self._unanswered:
+            self._say("ok")
+        self.resets += 1
+        self._reset_volatile(self._now())
+        if self._state != "Alarm":
             self._state = "Idle"
         self._print_banner()
 
@@ -423,14 +457,24 @@ class GrblEmulator:
             self._say("[MSG:'$H'|'$X' to unlock]")
 
     def _raise_alarm(self, code: int, critical: bool) -> None:
-        """Hard and soft limits lock GRBL until a reset; the others leave it in Alarm."""
+        """protocol_exec_rt_system(): ALARM:N, report_alarm_message's delay, then a
+        hard or soft limit locks GRBL until a reset; the others end in a reset."""
         self._freeze_motion()
         self._pending = None
         self._state = "Alarm"
         self._say(f"ALARM:{code}")
-        if critical:
-            self._say("[MSG:Reset to continue]")
-            self._locked = True
+        self._alarm_until = self._now() + self.alarm_delay
+        self._after_alarm = self._enter_critical_loop if critical else self._complete_reset
+
+    def _enter_critical_loop(self) -> None:
+        """The critical-event loop: any reset flagged so far is cleared first."""
+        self._say("[MSG:Reset to continue]")
+        self._locked = True
+
+    def _end_alarm_delay(self, now: float) -> None:
+        if self._alarm_until is not None and now >= self._alarm_until:
+            then, self._alarm_until, self._after_alarm = self._after_alarm, None, None
+            then()
 
     # -- bytes in ------------------------------------------------------------------------------
 
@@ -456,8 +500,11 @@ class GrblEmulator:
         self._run_main_loop(now)
 
     def _status_request(self, now: float) -> None:
-        if self._locked:
-            return  # the critical-event loop serves nothing but reset
+        self.status_requests += 1
+        if self._locked or self._alarm_until is not None:
+            return  # the alarm's delay and the critical-event loop serve nothing; a reset clears the request
+        if self.status_loss_every and self.status_requests % self.status_loss_every == 0:
+            return
         if self._homing_until is not None:
             self._status_deferred = True  # homing does not run the real-time checks
             return
@@ -491,7 +538,7 @@ class GrblEmulator:
 
     def _run_main_loop(self, now: float) -> None:
         """Parse and execute lines from the RX buffer until one blocks."""
-        while not self._locked:
+        while not self._locked and self._alarm_until is None:
             if self._pending is not None:
                 wait = self._pending
                 if not wait.ready(now):
@@ -548,6 +595,13 @@ class GrblEmulator:
             return
         if done:
             self._say("ok")
+        else:
+            self._unanswered = True
+
+    def _answer_line(self) -> None:
+        """The "ok" of a line that finished after blocking the main loop."""
+        self._unanswered = False
+        self._say("ok")
 
     # -- motion --------------------------------------------------------------------------------
 
@@ -590,6 +644,7 @@ class GrblEmulator:
             self._state = "Idle"
         if self._homing_until is not None and now >= self._homing_until:
             self._finish_homing(now)
+        self._end_alarm_delay(now)
 
     def _freeze_motion(self) -> None:
         self._blocks.clear()
@@ -633,6 +688,8 @@ class GrblEmulator:
             events.append(self._homing_until)
         if self._pending is not None and self._pending.until is not None:
             events.append(self._pending.until)
+        if self._alarm_until is not None:
+            events.append(self._alarm_until)
         return min(events)
 
     def _plan(self, target_mm: list[float], rapid: bool) -> None:
@@ -721,7 +778,7 @@ class GrblEmulator:
         if len(self._blocks) < PLANNER_BLOCKS:
             plan()
             return True
-        self._pending = _Wait(lambda t: len(self._blocks) < PLANNER_BLOCKS, then=lambda: (plan(), self._say("ok")))
+        self._pending = _Wait(lambda t: len(self._blocks) < PLANNER_BLOCKS, then=lambda: (plan(), self._answer_line()))
         return False
 
     def _sync(self, action: Callable[[], None]) -> bool:
@@ -729,7 +786,7 @@ class GrblEmulator:
         if not self._blocks:
             action()
             return True
-        self._pending = _Wait(lambda t: not self._blocks, then=lambda: (action(), self._say("ok")))
+        self._pending = _Wait(lambda t: not self._blocks, then=lambda: (action(), self._answer_line()))
         return False
 
     def _dwell(self, seconds: float | None, now: float) -> bool:
@@ -739,7 +796,7 @@ class GrblEmulator:
 
         def start_dwell() -> None:
             until = self._now() + seconds
-            self._pending = _Wait(lambda t: t >= until, then=lambda: self._say("ok"), until=until)
+            self._pending = _Wait(lambda t: t >= until, then=self._answer_line, until=until)
 
         self._pending = _Wait(lambda t: not self._blocks, then=start_dwell)
         return False
@@ -869,16 +926,13 @@ class GrblEmulator:
         self._parser_mm = list(self._machine_mm())
         self._switches_closed = self._switches()  # limits are off while homing: these edges do not count
         self._state = "Idle"
-        self._say("ok")
+        self._answer_line()
         self._answer_deferred_status(now)
 
     def _fail_homing(self, code: int) -> None:
-        """limits_go_home() failing: alarm, then mc_reset() brings GRBL up locked."""
-        self._say(f"ALARM:{code}")
-        self._reset_volatile(self._now())
-        self._state = "Alarm"
-        self.resets += 1
-        self._print_banner()
+        """limits_go_home() failing: alarm, then mc_reset() brings GRBL up locked
+        (``$H`` answers its leftover "ok" first)."""
+        self._raise_alarm(code, critical=False)
 
     def _answer_deferred_status(self, now: float) -> None:
         if self._status_deferred:
