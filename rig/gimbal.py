@@ -15,6 +15,13 @@ class GimbalError(RuntimeError):
     """The gimbal could not do what was asked (fault, alarm, lost link)."""
 
 
+class GimbalGone(GimbalError):
+    """The gimbal's port went away and did not come back within the driver's
+    reconnect window (the board unplugged for good, its power off): trying the
+    same plant again at once would only wait as long again. The next command
+    tries to reconnect once more."""
+
+
 class LimitError(GimbalError, ValueError):
     """A target outside the soft limits; nothing was moved."""
 

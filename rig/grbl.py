@@ -5,8 +5,11 @@ GRBL is a CNC firmware, so the driver makes one "mm" one degree: ``$100`` and
 tilt, and every move is ``G1 X<pan> Y<tilt> F<deg/min>`` in absolute work
 coordinates. What the protocol asks of a host, and how this driver does it:
 
-* opening the port resets the Uno (DTR): wait for ``Grbl 1.1x ['$' for help]``;
-  where no banner comes (no DTR), send a soft reset (0x18) and wait again;
+* opening the port resets the Uno (DTR) and GRBL prints ``Grbl 1.1x ['$' for
+  help]``, but a board without DTR reset keeps running and says nothing: the
+  driver asks ``?`` at once (and again while a reset board boots), takes the
+  version from the banner or from ``$I``, and sends a soft reset (0x18) only
+  when neither answers;
 * lines are streamed by character counting, never more than GRBL's 128-byte RX
   buffer holds (bytes beyond it are silently dropped); EEPROM writes
   (``$N=value``, ``G10``) are sent one at a time, as GRBL's docs ask;
@@ -16,8 +19,17 @@ coordinates. What the protocol asks of a host, and how this driver does it:
   says ``Idle`` at the target;
 * on any failure the head is stopped: feed hold, then a soft reset once the
   hold is complete, which keeps GRBL's position (a reset in motion would not);
+  a line GRBL does not answer gets the same, and GRBL's RX buffer is then empty,
+  so nothing more is streamed into a board that stopped reading;
+* after ``ALARM:N`` GRBL waits about 500 ms and, for a hard or soft limit,
+  throws away any reset sent in that time before it prints ``[MSG:Reset to
+  continue]``: the driver resets after that message, and sends the reset again
+  until the banner comes;
+* an unanswered ``?`` (GRBL loses one now and then) is asked again;
 * every read has a timeout; a lost port (USB unplugged) is reopened and the
-  position re-synced from a status report before the move is sent again.
+  position re-synced from a status report before the move is sent again; a port
+  that does not come back within ``reconnect_timeout`` raises GimbalGone, and
+  the next command tries to reconnect once more.
 
 The settings a user flashes by hand, wiring and homing: ``docs/grbl.md``.
 """
@@ -36,7 +48,7 @@ from dataclasses import dataclass, field
 import serial
 import serial.tools.list_ports
 
-from rig.gimbal import Gimbal, GimbalError, GimbalLimits, StepSize
+from rig.gimbal import Gimbal, GimbalError, GimbalGone, GimbalLimits, LimitError, StepSize
 from rig.problems import BadInput, Problem
 from rig.sketch_gimbal import BANNER_PREFIX as SKETCH_BANNER_PREFIX
 
@@ -49,7 +61,15 @@ SOFT_RESET = b"\x18"
 FEED_HOLD = b"!"
 STATUS_QUERY = b"?"
 
+RESET_RETRY_S = 1.0  # a reset unanswered this long is sent again: GRBL loses one inside its 500 ms alarm delay
+STATUS_REASK_S = 0.5  # a '?' unanswered this long was lost: ask again (still under GRBL's 5 Hz)
+CONNECT_PROBE_S = 0.25  # while a board reset by the open boots, its bootloader swallows '?': ask again
+CRITICAL_ALARMS = frozenset({1, 2})  # hard and soft limits: only a reset after "Reset to continue" gets out
+RESET_TO_CONTINUE = "[MSG:Reset to continue]"
+BUSY_STATES = frozenset({"Run", "Hold", "Jog", "Home", "Door"})
+
 BANNER_RE = re.compile(r"Grbl (\d+\.\d+)(\w*) \['\$' for help\]")
+VERSION_RE = re.compile(r"^\[VER:(\d+\.\d+)(\w*)\.")
 SETTING_RE = re.compile(r"^\$(\d+)=(-?[\d.]+)")
 
 # GRBL 1.1 error codes: (short name, GRBL's description), from gnea/grbl doc/csv/error_codes_en_US.csv.
@@ -148,6 +168,11 @@ class GrblAlarm(GimbalError):
         advice = ALARM_ADVICE.get(code)
         super().__init__(f"GRBL ALARM:{code} ({name}: {meaning})" + (f" {context}" if context else "")
                          + (f"; what to do: {advice}" if advice else ""))
+
+
+class GrblSoftLimit(GrblAlarm, LimitError):
+    """ALARM:2: GRBL's own travel limits refused a target the site allows. The
+    same target would be refused again, so it is a limit error, not a fault to retry."""
 
 
 class LinkLost(GimbalError):
@@ -298,6 +323,7 @@ class GrblGimbal(Gimbal):
         self._last_known: tuple[float, float] | None = None
         self._idle_not_at_target = 0
         self._recovering = False
+        self._needs_reset = False  # a recovery failed: reset and re-sync before anything else is sent
         self._connect(first=True)
 
     # -- the Gimbal interface ----------------------------------------------------------
@@ -423,11 +449,8 @@ class GrblGimbal(Gimbal):
         return _port_problem(self.port, f"cannot open the port ({error}); ports on this computer: {ports}")
 
     def _await_version(self, first: bool) -> str:
-        """Wait for the banner; if opening did not reset the board, reset it ourselves."""
-        version = self._await_banner(self.banner_timeout)
-        if version is None:
-            self._link.write(SOFT_RESET)
-            version = self._await_banner(self.banner_timeout)
+        """Ask first; reset only a board that neither printed its banner nor answered."""
+        version = self._probe() or self._reset_until_banner(self.banner_timeout)
         if version is None:
             raise self._no_banner_error(first)
         if not version.startswith("1.1"):
@@ -435,15 +458,65 @@ class GrblGimbal(Gimbal):
                                            "flash GRBL 1.1h (docs/grbl.md)")
         return version
 
+    def _probe(self) -> str | None:
+        """The version of a GRBL that talks without a reset: the banner of a board
+        the open reset (its bootloader swallows '?', so it is asked again while
+        it boots), or ``$I`` from one that kept running and answered '?'. A head
+        still moving from an earlier session is held first; None: reset it."""
+        deadline = time.monotonic() + self.banner_timeout
+        while time.monotonic() < deadline:
+            self._io().write(STATUS_QUERY)
+            asked_until = min(deadline, time.monotonic() + CONNECT_PROBE_S)
+            while (line := self._io().read_line(asked_until)) is not None:
+                if match := BANNER_RE.search(line):
+                    return match.group(1) + match.group(2)
+                if line.startswith("<"):
+                    return self._running_version(line)
+        return None
+
+    def _running_version(self, report: str) -> str | None:
+        try:
+            status = parse_status(report)
+        except ValueError:
+            return None  # not GRBL 1.1's report: the banner after a reset will say what it is
+        if status.state in BUSY_STATES:
+            self._io().write(FEED_HOLD)  # a reset in motion would lose the position
+            self._await_hold_complete(time.monotonic() + self.command_timeout)
+            return None
+        return self._build_info_version()
+
+    def _build_info_version(self) -> str | None:
+        """``$I``: ``[VER:1.1h.20190830:]``, ``[OPT:...]``, ``ok``; read up to that
+        ``ok`` so no answer is left over for the next command."""
+        self._io().write(b"\n$I\n")  # the newline first ends anything an earlier session left half-sent
+        deadline = time.monotonic() + self.command_timeout
+        version = None
+        while (line := self._io().read_line(deadline)) is not None:
+            if match := VERSION_RE.match(line):
+                version = match.group(1) + match.group(2)
+            elif line == "ok" and version is not None:
+                return version
+        return None
+
+    def _reset_until_banner(self, timeout: float) -> str | None:
+        """Soft reset, sent again every RESET_RETRY_S until the banner comes
+        within ``timeout``: GRBL throws away a reset that lands in an alarm's delay."""
+        deadline = time.monotonic() + timeout
+        while (left := deadline - time.monotonic()) > 0:
+            self._io().write(SOFT_RESET)
+            if (version := self._await_banner(min(RESET_RETRY_S, left))) is not None:
+                return version
+        return None
+
     def _await_banner(self, timeout: float) -> str | None:
         deadline = time.monotonic() + timeout
-        while (line := self._link.read_line(deadline)) is not None:
+        while (line := self._io().read_line(deadline)) is not None:
             if match := BANNER_RE.search(line):
                 return match.group(1) + match.group(2)
         return None
 
     def _no_banner_error(self, first: bool) -> GimbalError | BadInput:
-        heard = " | ".join(self._link.received + [self._link.unread_text()]).strip(" |")
+        heard = " | ".join(self._io().received + [self._io().unread_text()]).strip(" |")
         self.close()
         wait = f"{2 * self.banner_timeout:.1f} s"
         if SKETCH_BANNER_PREFIX in heard:
@@ -517,8 +590,12 @@ class GrblGimbal(Gimbal):
         self._synced = True
 
     def _with_reconnect(self, operation):
-        """Run ``operation``; if the port is lost, reconnect once and run it again."""
+        """Run ``operation``; if the port is lost (now, or by an earlier command),
+        reconnect once and run it again. A board left unanswered by an earlier
+        failure is reset and re-synced first."""
         try:
+            if self._needs_reset:
+                self._recover(rehome=True)
             return operation()
         except LinkLost as error:
             log.warning("lost the gimbal on %s (%s); reconnecting", self.port, error)
@@ -531,14 +608,21 @@ class GrblGimbal(Gimbal):
         while True:
             try:
                 self._connect(first=False)
+                self._needs_reset = False  # connecting reset and re-synced it
                 return
             except LinkLost:
                 self.close()
                 if time.monotonic() >= deadline:
-                    raise GimbalError(
+                    raise GimbalGone(
                         f"lost the gimbal on {self.port} ({cause}) and it did not come back within "
                         f"{self.reconnect_timeout:.0f} s: check the USB cable and the board's power") from cause
                 time.sleep(0.1)
+
+    def _io(self) -> _Link:
+        """The open port; LinkLost where an earlier loss left none, so the caller reconnects."""
+        if self._link is None:
+            raise LinkLost(f"{self.port} is not open: it was lost earlier")
+        return self._link
 
     # -- talking ---------------------------------------------------------------------------
 
@@ -553,7 +637,7 @@ class GrblGimbal(Gimbal):
             data = (line.strip() + "\n").encode("ascii")
             while in_flight and sum(n for _, n in in_flight) + len(data) > window:
                 self._answer(in_flight.popleft()[0], timeout)
-            self._link.write(data)
+            self._io().write(data)
             in_flight.append((line, len(data)))
         while in_flight:
             self._answer(in_flight.popleft()[0], timeout)
@@ -565,19 +649,24 @@ class GrblGimbal(Gimbal):
     def _answer(self, line: str, timeout: float) -> None:
         deadline = time.monotonic() + timeout
         while not self._responses:
-            self._pump(deadline, f"the answer to {line!r}")
+            if not self._pump(deadline):
+                # The bytes still in GRBL's RX buffer are unaccounted for: stop, reset (which
+                # empties the buffer) and re-sync before anything else is sent.
+                self._make_safe()
+                raise GimbalError(f"GRBL on {self.port} did not answer {line!r} within {timeout:g} s; it has "
+                                  "been stopped with a feed hold, reset and re-synced. If this repeats, the board "
+                                  "may be hanging: power-cycle it")
         answer = self._responses.popleft()
         if answer.startswith("error:"):
             self._make_safe()
             raise GrblError(int(answer[6:]), line)
 
-    def _pump(self, deadline: float, waiting_for: str) -> None:
+    def _pump(self, deadline: float) -> bool:
         """Read one line and file it: answers queue up, reports update the status,
-        an alarm or an unexpected reset raises."""
-        line = self._link.read_line(deadline)
+        an alarm or an unexpected reset raises. False if none came before ``deadline``."""
+        line = self._io().read_line(deadline)
         if line is None:
-            raise GimbalError(f"GRBL on {self.port} sent nothing for {waiting_for} in time; the board may "
-                              "have hung: power-cycle it")
+            return False
         if line == "ok" or line.startswith("error:"):
             self._responses.append(line)
         elif line.startswith("<"):
@@ -590,17 +679,29 @@ class GrblGimbal(Gimbal):
             self._feedback.append(line)
             if line.startswith("[MSG:"):
                 self.messages.append(line)
+        return True
 
     def _on_alarm(self, code: int) -> None:
-        """After ALARM:N GRBL either waits for a reset (limits) or has reset itself
+        """After ALARM:N GRBL either waits for a reset (limits) or resets itself
         and sits locked: reset it, then unlock or home as configured so the next
         move can run, and raise. A failed homing cycle is left locked."""
         context = f"while moving to {self._target}" if self._target else ""
         try:
+            if code in CRITICAL_ALARMS:
+                self._await_reset_to_continue()
             self._recover(rehome=code in POSITION_LOST, set_up=code not in HOMING_FAILURES)
         except GimbalError as error:
             log.error("GRBL on %s stays in alarm: %s", self.port, error)
-        raise GrblAlarm(code, context)
+        raise (GrblSoftLimit if code == 2 else GrblAlarm)(code, context)
+
+    def _await_reset_to_continue(self) -> None:
+        """A reset sent before this message is thrown away; if the message itself
+        is lost, the reset is sent anyway, and again until the banner comes."""
+        deadline = time.monotonic() + 2 * RESET_RETRY_S
+        while (line := self._io().read_line(deadline)) is not None:
+            if line == RESET_TO_CONTINUE:
+                self.messages.append(line)
+                return
 
     def _file_status(self, status: GrblStatus) -> None:
         self._status = status
@@ -615,9 +716,15 @@ class GrblGimbal(Gimbal):
         self._last_query = time.monotonic()
         deadline = self._last_query + self.command_timeout
         self._status = None
-        self._link.write(STATUS_QUERY)
         while self._status is None:
-            self._pump(deadline, "a status report")
+            if time.monotonic() >= deadline:
+                self._needs_reset = True
+                raise GimbalError(f"GRBL on {self.port} answered none of the status queries ('?') sent over "
+                                  f"{self.command_timeout:g} s; the board may be hanging: power-cycle it")
+            self._io().write(STATUS_QUERY)  # again, if the last one was lost
+            asked_until = min(deadline, time.monotonic() + STATUS_REASK_S)
+            while self._status is None and self._pump(asked_until):
+                pass
         self._status_is_current = self._status.state == "Idle"
         return self._status
 
@@ -641,10 +748,17 @@ class GrblGimbal(Gimbal):
 
     def _make_safe(self) -> None:
         """Stop the head without losing position: feed hold, wait for the hold to
-        complete, then soft reset (which clears the queue and any pending lines)."""
+        complete, then soft reset (which clears the queue and any pending lines).
+        A board that does not report the hold is reset all the same."""
         try:
-            self._link.write(FEED_HOLD)
+            self._io().write(FEED_HOLD)
             self._await_hold_complete(time.monotonic() + self.command_timeout)
+        except LinkLost as error:
+            log.error("could not stop GRBL on %s: %s", self.port, error)
+            return
+        except GimbalError as error:
+            log.warning("GRBL on %s did not report the feed hold (%s); resetting it anyway", self.port, error)
+        try:
             self._recover(rehome=True)
         except GimbalError as error:  # includes a lost link: nothing more can be done from here
             log.error("could not stop GRBL on %s cleanly: %s", self.port, error)
@@ -654,14 +768,17 @@ class GrblGimbal(Gimbal):
         configured), restore the modal state and take the pose from GRBL, whose
         step count a soft reset keeps. Not re-entered if setting up fails."""
         self._synced = False
+        self._needs_reset = True  # until GRBL is back and set up
         self._soft_reset()
-        if not set_up or self._recovering:
-            return
-        self._recovering = True
-        try:
-            self._set_up_after_reset(rehome=rehome, trust_grbl=True)
-        finally:
-            self._recovering = False
+        if self._recovering:
+            return  # the recovery this one interrupted sets GRBL up
+        if set_up:
+            self._recovering = True
+            try:
+                self._set_up_after_reset(rehome=rehome, trust_grbl=True)
+            finally:
+                self._recovering = False
+        self._needs_reset = False
 
     def _await_hold_complete(self, deadline: float) -> None:
         while True:
@@ -671,13 +788,15 @@ class GrblGimbal(Gimbal):
                 return
 
     def _soft_reset(self) -> None:
-        """Ctrl-X, then wait for the banner and let the lines after it pass: GRBL may
-        have reset itself as well (after some alarms), so a second banner can follow."""
-        self._link.write(SOFT_RESET)
-        if self._await_banner(self.command_timeout) is None:
-            raise GimbalError(f"GRBL on {self.port} did not come back after a soft reset")
+        """Ctrl-X until the banner, then let the lines after it pass: GRBL may have
+        reset itself as well (after some alarms), so a second banner can follow. A
+        line that the reset aborted answers "ok" before the banner: skipped with
+        everything else before it."""
+        if self._reset_until_banner(self.command_timeout) is None:
+            raise GimbalError(f"GRBL on {self.port} did not come back after a soft reset (sent every "
+                              f"{RESET_RETRY_S:g} s for {self.command_timeout:g} s): power-cycle the board")
         deadline = time.monotonic() + self.command_timeout
-        while time.monotonic() < deadline and (line := self._link.read_line(time.monotonic() + 0.05)) is not None:
+        while time.monotonic() < deadline and (line := self._io().read_line(time.monotonic() + 0.05)) is not None:
             if line.startswith("[MSG:"):
                 self.messages.append(line)
         self._responses.clear()

@@ -153,12 +153,15 @@ def test_connect_waits_for_the_banner_and_sets_steps_per_degree(emulator):
         assert described["state"] == "Idle" and described["settings"]["$110"] == 1800
 
 
-def test_connect_without_dtr_sends_a_soft_reset(tmp_path):
+def test_connect_without_dtr_asks_grbl_instead_of_resetting_it(tmp_path):
     with GrblEmulator(tmp_path / "tty", speedup=25, boot_delay=0.2, reset_on_open=False) as emu:
         time.sleep(0.05)  # the board booted long ago; its banner went nowhere
-        with connect(emu) as gimbal:
+        started = time.monotonic()
+        with GrblGimbal(emu.port, status_interval=0.02) as gimbal:  # the default banner_timeout of 3 s
+            took = time.monotonic() - started
             assert gimbal.version == "1.1h"
-        assert emu.resets == 1  # the driver's Ctrl-X, since opening did not reset it
+        assert emu.resets == 0 and "$I" in emu.lines  # '?' answered, then the build info: no reset needed
+        assert took < 1.0  # it waited 3 s for a banner, then reset, before
 
 
 def test_move_reaches_the_quantised_target(emulator):

@@ -10,7 +10,7 @@ import time
 import pytest
 import serial
 
-from rig.gimbal import GimbalError, GimbalGone, GimbalLimits
+from rig.gimbal import GimbalError, GimbalGone, GimbalLimits, LimitError
 from rig.grbl import GrblAlarm, GrblGimbal
 from rig.sim.grbl_emulator import GrblEmulator
 
@@ -76,8 +76,78 @@ def test_a_reset_in_motion_prints_alarm_3_then_the_banner_after_the_delay(tmp_pa
 def test_some_status_queries_go_unanswered(tmp_path):
     with GrblEmulator(tmp_path / "tty", speedup=25, boot_delay=0.2, status_loss_every=3) as emu, \
             raw_port(emu) as port:
+        port.timeout = 0.2
         answered = 0
         for _ in range(6):
             port.write(b"?")
             answered += port.read_until(b">\r\n").endswith(b">\r\n")
         assert answered == 4 and emu.status_requests == 6
+
+
+# -- the driver --------------------------------------------------------------------------------------
+
+def test_connect_resets_a_board_left_locked_by_a_limit_alarm(tmp_path):
+    with homing_emulator(tmp_path, reset_on_open=False) as emu:
+        with raw_port_without_dtr(emu) as port:  # an earlier session ran into GRBL's soft limit
+            port.write(b"$H\nG1 X-200 F1000\n")
+            assert b"Reset to continue" in port.read_until(b"continue]\r\n")
+        with GrblGimbal(emu.port, **{**FAST, **HOMED}) as gimbal:  # '?' unanswered: only a reset gets it out
+            assert gimbal.describe()["state"] == "Idle"
+        assert emu.resets == 2 and emu.lines.count("$H") == 2  # the driver's reset; re-homed: the reset came up locked
+
+
+def raw_port_without_dtr(emu: GrblEmulator) -> serial.Serial:
+    port = serial.Serial(emu.port, 115200, timeout=3.0)
+    port.write(b"\x18")  # the board booted before anyone listened
+    assert b"Grbl 1.1h" in port.read_until(b"unlock]\r\n")
+    return port
+
+
+def test_a_soft_limit_alarm_is_reset_after_grbl_asks_for_it_and_the_next_move_runs(tmp_path):
+    with homing_emulator(tmp_path, alarm_delay=5.0, speedup=10) as emu:  # GRBL's delay is 0.5 s of wall time
+        with GrblGimbal(emu.port, **{**FAST, **HOMED}) as gimbal:
+            started = time.monotonic()
+            with pytest.raises(GrblAlarm, match="Soft limit") as caught:
+                gimbal.move_to(-99, 0)  # inside the site's limits, beyond GRBL's travel
+            took = time.monotonic() - started
+            assert isinstance(caught.value, LimitError)  # the same target would be refused again
+            assert emu.ignored_resets == 0 and took < 2.0  # reset once, after "Reset to continue"
+            assert close_to(gimbal.move_to(5, -5), (5, -5))
+
+
+def test_a_line_grbl_does_not_answer_is_followed_by_a_hold_a_reset_and_a_resync(tmp_path):
+    with GrblEmulator(tmp_path / "tty", speedup=25, boot_delay=0.2, settings=RIG_SETTINGS) as emu:
+        with GrblGimbal(emu.port, **FAST) as gimbal:
+            gimbal.move_to(10, 5)
+            resets = emu.resets
+            with pytest.raises(GimbalError, match="did not answer 'G4 P30'.*reset and re-synced"):
+                gimbal.stream(["G4 P30", "G1 X20 F600"], timeout=0.3)  # a dwell GRBL answers only after 30 s
+            assert emu.resets == resets + 1 and "G1X20F600" not in emu.lines  # its RX buffer was emptied
+            # The aborted dwell's leftover "ok" is not taken for the next line's answer.
+            assert close_to(gimbal.move_to(-5, 2), (-5, 2)) and close_to(emu.head(), (-5, 2))
+
+
+def test_an_unanswered_status_query_is_asked_again(tmp_path):
+    with GrblEmulator(tmp_path / "tty", speedup=25, boot_delay=0.2, settings=RIG_SETTINGS,
+                      status_loss_every=4) as emu:
+        with GrblGimbal(emu.port, **FAST) as gimbal:
+            for target in [(10, 5), (-10, -5), (0, 0)]:
+                assert close_to(gimbal.move_to(*target), target)
+        assert emu.status_requests > len(emu.status_queries) >= 4  # some were lost, every move finished
+
+
+def test_a_port_that_never_comes_back_raises_gimbal_gone_and_the_next_command_tries_once_more(tmp_path):
+    with GrblEmulator(tmp_path / "tty", speedup=25, boot_delay=0.2, settings=RIG_SETTINGS) as emu:
+        with GrblGimbal(emu.port, **FAST, reconnect_timeout=0.5) as gimbal:
+            emu.unplug()
+            for _ in range(2):  # the second try reconnects again: no AttributeError on a closed port
+                started = time.monotonic()
+                with pytest.raises(GimbalGone, match="did not come back within"):
+                    gimbal.move_to(5, 5)
+                assert time.monotonic() - started < 2.0
+            emu.plug_in()
+            assert close_to(gimbal.move_to(5, 5), (5, 5))
+
+
+def close_to(a, b, tolerance=0.06) -> bool:
+    return all(abs(x - y) <= tolerance for x, y in zip(a, b))
