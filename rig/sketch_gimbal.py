@@ -11,7 +11,9 @@ for the banner ``selfcam-gimbal <version> position=<restored|power-on>``.  The
 sketch keeps its position in EEPROM between moves, which is what lets this
 driver recover a lost link: it reconnects, re-reads the position and retries
 the command, unless the board came back without its position (it was reset in
-mid-move), which is reported as an error with the motors stopped.
+mid-move), which is reported as an error with the motors stopped. A port that
+does not come back within ``reconnect_timeout`` raises GimbalGone, and the
+next command tries to reconnect once more.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ from dataclasses import dataclass
 
 import serial
 
-from rig.gimbal import Gimbal, GimbalError, GimbalLimits, LimitError, StepSize
+from rig.gimbal import Gimbal, GimbalError, GimbalGone, GimbalLimits, LimitError, StepSize
 
 BANNER_PREFIX = "selfcam-gimbal "
 SUPPORTED_MAJOR = 1
@@ -230,6 +232,7 @@ class SketchGimbal(Gimbal):
         self._moving = False
         self._last_steps = (0, 0)
         self._target_steps = (0, 0)
+        self._lost = False  # the link went and reconnecting failed: the next command tries again
         self._link: SketchLink | None = self._connect()
 
     # -- Gimbal interface ------------------------------------------------------
@@ -268,6 +271,7 @@ class SketchGimbal(Gimbal):
 
     def close(self) -> None:
         """Stop any motion, then release the port."""
+        self._lost = False  # closed on purpose: nothing to reconnect
         if self._link is None:
             return
         try:
@@ -330,9 +334,10 @@ class SketchGimbal(Gimbal):
     # -- the link --------------------------------------------------------------
 
     def _connected_link(self) -> SketchLink:
+        if self._link is None and self._lost:
+            raise LinkLost(f"{self.port}: the link was lost earlier and reconnecting failed")
         if self._link is None:
-            raise GimbalError(f"{self.port}: the gimbal is not connected (closed, or reconnecting "
-                              f"failed); open a new SketchGimbal")
+            raise GimbalError(f"{self.port}: the gimbal is closed; open a new SketchGimbal")
         return self._link
 
     def _request(self, line: str) -> str:
@@ -380,17 +385,19 @@ class SketchGimbal(Gimbal):
                 raise GimbalError(f"{exc} — check the gimbal limits and motion settings of the site") from exc
 
     def _reconnect(self, lost: LinkLost) -> None:
-        self._connected_link().close()
-        self._link = None
+        if self._link is not None:
+            self._link.close()
+        self._link, self._lost = None, True
         deadline = time.monotonic() + self.reconnect_timeout
         while True:
             time.sleep(0.2)  # let the board re-enumerate; also a clean close-open for its DTR reset
             try:
                 self._link = self._connect()
-                self._moving = False  # the reset stopped the motors
+                self._lost = self._moving = False  # the reset stopped the motors
                 return
             except PortUnavailable as exc:
                 if time.monotonic() > deadline:
-                    raise GimbalError(f"{lost} — reconnecting failed: {exc}") from exc
+                    raise GimbalGone(f"{lost} — the port did not come back within {self.reconnect_timeout:g} s: "
+                                     f"{exc}") from exc
             except GimbalError as exc:
                 raise GimbalError(f"{lost} — reconnecting failed: {exc}") from exc

@@ -9,7 +9,12 @@ What can go wrong, and what a night does about it:
   bounded number of times (the backends reconnect on the next call); then it
   is recorded as failed with the reason and the night goes on with the next
   plant. Several plants failing in a row means the device is gone: the night
-  stops, and a rerun completes the rest.
+  stops, every plant it did not try is recorded as failed with the reason,
+  and a rerun completes the rest.
+- The gimbal's port went away and did not come back within the driver's own
+  reconnect window (GimbalGone): the plant is recorded as failed at once (a
+  retry would wait as long again), the next plant tries to reconnect once
+  more, and if that fails too the night stops as for a dead device.
 - The policy misbehaves: it raises or returns NaN, oscillates (the offset on
   an axis flips sign without shrinking, four frames running, by more than a
   fifth of the half-frame), would take the camera away from the plant
@@ -38,7 +43,7 @@ import numpy as np
 
 from rig.calibration import Calibration
 from rig.camera import CameraError
-from rig.gimbal import GimbalError, LimitError
+from rig.gimbal import GimbalError, GimbalGone, LimitError
 from rig.rig import Pose, Rig
 from rig.zoom import clamp_level
 from scheduler.captures import CaptureStore, row_from_sidecar
@@ -49,6 +54,7 @@ from selfcam_jax.policy import Policy
 DEVICE_ERRORS = (CameraError, GimbalError)
 NO_SPACE_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
 STORED_POSITION = "stored_position"
+GONE_PLANTS_TO_STOP = 2  # a gimbal gone on this many plants in a row is dead: its reconnects failed twice
 
 
 @dataclass(frozen=True)
@@ -88,6 +94,7 @@ class PlantResult:
     fallback: str = ""  # "", the fallback policy's name, or "stored_position"
     attempts: int = 1
     device_failure: bool = False  # failed because the camera or gimbal did
+    device_gone: bool = False  # failed because the gimbal's port went away for good
     truth: dict | None = None  # the simulator's truth for the final view
     trace: list[dict] = field(default_factory=list)
     policy_runs: list[dict] = field(default_factory=list)  # each policy tried: name, outcome, steps
@@ -290,6 +297,8 @@ def image_plant(ctx: NightContext, plant: Plant, truth: Callable[[str], dict] | 
             break
         except LimitError as error:  # a bug or a bad config: trying again would do the same
             return _failed(ctx, plant, f"{type(error).__name__}: {error}", attempt)
+        except GimbalGone as error:  # the driver's reconnect window has passed: a retry would wait it out again
+            return _failed(ctx, plant, f"{type(error).__name__}: {error}", attempt, device=True, gone=True)
         except DEVICE_ERRORS as error:
             failures.append(f"{type(error).__name__}: {error}")
         except ValueError as error:  # a policy's bad output, with fallbacks off
@@ -304,8 +313,10 @@ def image_plant(ctx: NightContext, plant: Plant, truth: Callable[[str], dict] | 
     return result
 
 
-def _failed(ctx: NightContext, plant: Plant, error: str, attempts: int, device: bool = False) -> PlantResult:
-    result = PlantResult(plant, status="failed", error=error, attempts=attempts, device_failure=device)
+def _failed(ctx: NightContext, plant: Plant, error: str, attempts: int, device: bool = False,
+            gone: bool = False) -> PlantResult:
+    result = PlantResult(plant, status="failed", error=error, attempts=attempts, device_failure=device,
+                         device_gone=gone)
     taken = ctx.clock_to_time(ctx.rig.clock.now())
     ctx.store.append(_record(ctx, result, taken))
     ctx.on_event("plant", plant=plant.id, status=result.status, image="", error=error, fallback="",
@@ -355,8 +366,8 @@ def image_night(ctx: NightContext, plants: list[Plant], truth: Callable[[str], d
     """Image the plants in order until done, or until a stop request, too
     little disk, or a device that keeps failing stops the night cleanly."""
     progress = NightProgress()
-    failed_in_a_row = 0
-    for plant in plants:
+    failed_in_a_row = gone_in_a_row = 0
+    for index, plant in enumerate(plants):
         if should_stop():
             return _stop(progress, "signal", f"asked to stop before {plant.id}")
         try:
@@ -367,10 +378,27 @@ def image_night(ctx: NightContext, plants: list[Plant], truth: Callable[[str], d
         progress.results.append(result)
         watcher.plant_done(result)
         failed_in_a_row = failed_in_a_row + 1 if result.device_failure else 0
-        if 0 < ctx.retry.stop_after_failed_plants <= failed_in_a_row:
-            return _stop(progress, "devices", f"{failed_in_a_row} plants in a row failed on the camera or gimbal "
-                                              f"(last: {result.error}); check them and run the night again")
+        gone_in_a_row = gone_in_a_row + 1 if result.device_gone else 0
+        if gone_in_a_row >= GONE_PLANTS_TO_STOP:
+            message = f"the gimbal is gone (last: {result.error}); check it and run the night again"
+        elif 0 < ctx.retry.stop_after_failed_plants <= failed_in_a_row:
+            message = (f"{failed_in_a_row} plants in a row failed on the camera or gimbal (last: {result.error}); "
+                       "check them and run the night again")
+        else:
+            continue
+        _record_untried(ctx, plants[index + 1:], progress, watcher, message)
+        return _stop(progress, "devices", message)
     return progress
+
+
+def _record_untried(ctx: NightContext, plants: list[Plant], progress: NightProgress, watcher: NightWatcher,
+                    why: str) -> None:
+    """A night stopped for its devices still accounts for every plant: each one
+    it will not try gets a failed row saying why (a rerun tries them again)."""
+    for plant in plants:
+        result = _failed(ctx, plant, f"not tried: the night stopped: {why}", attempts=0, device=True)
+        progress.results.append(result)
+        watcher.plant_done(result)
 
 
 def _stop(progress: NightProgress, reason: str, message: str) -> NightProgress:

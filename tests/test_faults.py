@@ -135,14 +135,15 @@ def test_a_device_gone_longer_than_the_retries_skips_the_plant_with_its_reason(s
 def test_a_dead_device_stops_the_night_and_a_rerun_completes_it(small_site, capsys):
     edit_site(small_site, stop_after_failed_plants=2)
     outcome = run(small_site, NightHooks(build_rig=faulty_rigs([], [Fault("unplug", 1, seconds=math.inf)], [])))
-    assert outcome.progress.stopped == "devices" and len(outcome.results) == 2
+    assert outcome.progress.stopped == "devices" and len(outcome.results) == 3
     store, journal, rows = night_of(small_site)
-    assert [r["status"] for r in rows] == ["failed", "failed"]
+    assert [r["status"] for r in rows] == ["failed", "failed", "failed"]  # every plant recorded
+    assert rows[2]["error"].startswith("not tried: the night stopped: 2 plants in a row failed")
     assert journal.runs()[-1].state == "stopped"
     code = main(["night", "--site", str(small_site), "--day", "7", "--quiet"])
     assert code == 0 and "taking up run" in capsys.readouterr().out
     assert_consistent(small_site)
-    SUMMARY["gimbal dead: night stopped after 2 failed plants, rerun completed it"] += 1
+    SUMMARY["gimbal dead: night stopped after 2 failed plants, the rest recorded, rerun completed it"] += 1
 
 
 class Enumerating:

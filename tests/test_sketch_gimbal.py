@@ -21,7 +21,7 @@ from pathlib import Path
 
 import pytest
 
-from rig.gimbal import GimbalError, GimbalLimits, LimitError, StepSize
+from rig.gimbal import GimbalError, GimbalGone, GimbalLimits, LimitError, StepSize
 from rig.sketch_gimbal import MotionProfile, PortUnavailable, SketchError, SketchGimbal, SketchLink
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -289,6 +289,18 @@ def test_a_reset_in_mid_move_is_reported_and_leaves_the_motors_stopped(board, gi
     m = board.motion()
     assert 0 < m["pan_pos"] < round(89.9 / STEPS.pan)
     board.assert_no_motion(wait=0.3)
+
+
+def test_a_board_unplugged_for_good_raises_gimbal_gone_and_the_next_command_tries_once_more(build, tmp_path):
+    sim = SimBoard(build, tmp_path / "ttyGONE")
+    with SketchGimbal(sim.port, LIMITS, STEPS, profile=FAST, reconnect_timeout=0.5) as g:
+        g.move_to(5.0, 0.0)
+        sim.close()  # the board and its port are gone
+        for _ in range(2):  # the second command reconnects again rather than giving up on the object
+            started = time.monotonic()
+            with pytest.raises(GimbalGone, match="did not come back within 0.5 s"):
+                g.move_to(6.0, 0.0)
+            assert time.monotonic() - started < 3.0
 
 
 def test_a_board_that_does_not_reset_on_open_is_asked_who_it_is(build, tmp_path):
