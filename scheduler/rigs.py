@@ -59,7 +59,8 @@ def _real_gimbal(site: Site) -> Gimbal:
     if g["backend"] == "grbl":
         from rig.grbl import GrblGimbal
         return GrblGimbal(g["port"], baud=g["baud"], limits=site.limits, steps=site.steps,
-                          feed_rate=float(g["feed_deg_per_min"]), homing=bool(g["homing"]))
+                          feed_rate=float(g["feed_deg_per_min"]), settings=site.grbl_settings,
+                          homing=bool(g["homing"]))
     from rig.sketch_gimbal import SketchGimbal
     return SketchGimbal(g["port"], site.limits, site.steps, baud=g["baud"])
 

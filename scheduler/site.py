@@ -16,6 +16,7 @@ from typing import Any
 from apscheduler.triggers.cron import CronTrigger
 
 from rig.gimbal import GimbalLimits, StepSize
+from rig.grbl import setting_problem, step_rate_problem
 from rig.problems import ProblemList
 from scheduler.tomlcheck import Field, KeyLines, check_table, in_range, one_of, read_toml, resolve
 
@@ -80,6 +81,8 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "baud": Field((int,), default=115200, check=one_of(9600, 19200, 38400, 57600, 115200, 250000)),
         "feed_deg_per_min": Field((int, float), default=1800.0, check=_positive),
         "homing": Field((bool,), default=False),
+        "settings": Field((dict,), default={}, allowed="a table of GRBL settings, [gimbal.settings] with "
+                                                       "lines such as 110 = 1800"),
     },
     "camera": {
         "backend": Field((str,), default="sim", check=one_of("sim", "opencv", "spinnaker")),
@@ -158,6 +161,11 @@ class Site:
         return StepSize(float(self["gimbal"]["pan_step_deg"]), float(self["gimbal"]["tilt_step_deg"]))
 
     @property
+    def grbl_settings(self) -> dict[int, float]:
+        """[gimbal.settings] as {N: value}: what the GRBL driver writes where GRBL differs."""
+        return {_setting_number(key): float(value) for key, value in self["gimbal"]["settings"].items()}
+
+    @property
     def is_simulated(self) -> bool:
         return self["gimbal"]["backend"] == "sim" and self["camera"]["backend"] == "sim"
 
@@ -192,8 +200,44 @@ def load_site(path: str | Path | None = None) -> Site:
     return Site(path, sections)
 
 
+def _setting_number(key: str) -> int:
+    """A [gimbal.settings] key: GRBL's setting number, written 110 or "$110"."""
+    return int(key.removeprefix("$"))
+
+
+def _check_grbl_settings(gimbal: dict[str, Any], problems: ProblemList, lines: KeyLines) -> None:
+    """Each key a setting the driver may write, each value what GRBL and the
+    driver accept; $20 = 1 needs homing on; rates GRBL can step at these step sizes."""
+    settings = gimbal.get("settings") or {}
+    if settings and gimbal.get("backend") == "sketch":
+        problems.add("GRBL settings are for backend = \"grbl\"; the sketch takes its limits and motion from the "
+                     "site's other keys", line=lines.table_line("gimbal.settings"), item="gimbal.settings")
+    steps = StepSize(float(gimbal.get("pan_step_deg") or 0.107), float(gimbal.get("tilt_step_deg") or 0.057))
+    numbers = {}
+    for key, value in settings.items():
+        line = lines.key_line("gimbal.settings", 0, key)
+        if not key.removeprefix("$").isdigit():
+            problems.add("keys are GRBL setting numbers, e.g. 110 = 1800 for $110", line=line,
+                         item="gimbal.settings", key=key, value=value)
+        elif isinstance(value, bool) or not isinstance(value, (int, float)):
+            problems.add("must be a number (GRBL's settings are numbers; write true/false as 1/0)", line=line,
+                         item="gimbal.settings", key=key, value=value)
+        elif problem := (setting_problem(_setting_number(key), value)
+                         or step_rate_problem(_setting_number(key), value, steps)):
+            problems.add(problem, line=line, item="gimbal.settings", key=key, value=value)
+        else:
+            numbers[_setting_number(key)] = value
+    if numbers.get(20) == 1 and (numbers.get(22) == 0 or gimbal.get("homing") is False):
+        problems.add("GRBL's soft limits count from the homing switches: $20 = 1 needs homing = true and $22 = 1",
+                     line=lines.table_line("gimbal.settings"), item="gimbal.settings", key="20", value=1)
+    if numbers.get(22) == 0 and gimbal.get("homing"):
+        problems.add("homing = true needs GRBL's homing cycle: set 22 = 1 or homing = false",
+                     line=lines.table_line("gimbal.settings"), item="gimbal.settings", key="22", value=0)
+
+
 def _check_cross_fields(sections: dict[str, dict[str, Any]], problems: ProblemList, lines: KeyLines) -> None:
     g = sections["gimbal"]
+    _check_grbl_settings(g, problems, lines)
     for axis in ("pan", "tilt"):
         low, high = g.get(f"{axis}_min"), g.get(f"{axis}_max")
         if low is not None and high is not None and low >= high:

@@ -93,7 +93,9 @@ def test_rig_check_says_what_is_missing(real_site, capsys):
     site, _ = real_site
     site.write_text(site.read_text().replace('calibration = "cal.json"', 'calibration = ""'))
     assert main(["rig", "check", "--site", str(site)]) == 1
-    assert "PROBLEM: no calibration: run `selfcam calibrate --site" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    line = next(n for n, text in enumerate(site.read_text().splitlines(), start=1) if text.startswith("calibration"))
+    assert f"PROBLEM: {site}:{line}: [site] calibration = '': no calibration: run `selfcam calibrate --site" in out
 
 
 def test_a_wrong_port_is_bad_input(real_site, capsys):

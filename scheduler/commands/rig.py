@@ -5,19 +5,26 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from typing import Any
+
 from rig.camera import CameraError
 from rig.gimbal import GimbalError
-from rig.problems import BadInput
-from scheduler.rigs import build_rig
+from rig.problems import BadInput, Problem
+from scheduler.rigs import BuiltRig, build_rig
 from scheduler.roster import Roster
-from scheduler.site import load_site
+from scheduler.site import Site, load_site
+from scheduler.tomlcheck import KeyLines
 
 NAME = "rig"
 HELP = """Talk to the rig a site config describes.
 
   check   connect to the camera and the gimbal; print the firmware and its
           version, the position and state, a test frame's size and the
-          calibration in use, and say what is wrong if anything is
+          calibration in use; on GRBL, read $$ and compare its steps, travel,
+          soft limits and homing with the site's. Every problem is printed as
+          a line of the site file (file:line: [table] key = value: what is
+          wrong and the fix). Exit code 0: all well; 1: the rig has problems;
+          2: the site config (or the port it names) is wrong
 
 examples:
   selfcam rig check --site configs/site.toml
@@ -35,43 +42,99 @@ def run(args: argparse.Namespace) -> int:
     site = load_site(args.site)
     print(f"site {site.name} ({site.path}), rig {site.rig_id}: gimbal {site['gimbal']['backend']}, "
           f"camera {site['camera']['backend']}")
-    built = build_rig(site, Roster(site.path, ()), day=0, require_calibration=False)
-    problems: list[str] = []
-    try:
-        _report("gimbal", built.rig.gimbal.describe())
-        _test_frame(built, args.frame, problems)
-    except (GimbalError, CameraError) as error:
-        problems.append(f"{type(error).__name__}: {error}")
-    finally:
-        built.rig.close()
-    _report_calibration(site, built, problems)
+    at = SiteLines(site)
+    problems: list[Problem] = []
+    built = _connect(site, at, problems)
+    if built is not None:
+        try:
+            _check_gimbal(built, at, problems)
+            _test_frame(built, args.frame, at, problems)
+        except (GimbalError, CameraError) as error:
+            problems.append(at.device_fault(error))
+        finally:
+            built.rig.close()
+        _report_calibration(site, built, at, problems)
     for problem in problems:
         print(f"PROBLEM: {problem}")
     print("rig check: " + ("all well" if not problems else f"{len(problems)} problem(s)"))
     return 1 if problems else 0
 
 
+class SiteLines:
+    """Problems located in the site file: the line of the key they are about."""
+
+    def __init__(self, site: Site):
+        self.site = site
+        self.lines = KeyLines(site.path.read_text(encoding="utf-8"))
+
+    def problem(self, table: str, key: str, message: str, value: Any = None) -> Problem:
+        return Problem(str(self.site.path), message, line=self.lines.key_line(table, 0, key), item=table, key=key,
+                       value=self.site[table].get(key) if value is None else value)
+
+    def device_fault(self, error: Exception) -> Problem:
+        """A camera fault is about [camera] source; a gimbal fault about [gimbal] port."""
+        table, key = ("camera", "source") if isinstance(error, CameraError) else ("gimbal", "port")
+        return self.problem(table, key, f"{type(error).__name__}: {error}")
+
+
+def _connect(site: Site, at: SiteLines, problems: list[Problem]) -> BuiltRig | None:
+    """The rig, or None with the fault as a problem; bad input about the port
+    or the camera's source is raised again, located in the site file (exit 2)."""
+    try:
+        return build_rig(site, Roster(site.path, ()), day=0, require_calibration=False)
+    except BadInput as error:
+        raise BadInput([_located(at, problem) for problem in error.problems]) from None
+    except (GimbalError, CameraError, OSError) as error:
+        problems.append(at.device_fault(error))
+        return None
+
+
+def _located(at: SiteLines, problem: Problem) -> Problem:
+    """A driver's problem ("gimbal: port = ...") as a line of the site file."""
+    if problem.source not in ("gimbal", "camera"):
+        return problem
+    key = (problem.key or "").split(".")[0] or None
+    table = problem.source
+    if key == "settings":
+        return Problem(str(at.site.path), problem.message, line=at.lines.table_line("gimbal.settings"),
+                       item="gimbal.settings", key=problem.key.partition("$")[2], value=problem.value)
+    return at.problem(table, key, problem.message, problem.value) if key else Problem(
+        str(at.site.path), problem.message, line=at.lines.table_line(table), item=table)
+
+
+def _check_gimbal(built: BuiltRig, at: SiteLines, problems: list[Problem]) -> None:
+    gimbal = built.rig.gimbal
+    _report("gimbal", gimbal.describe())
+    check_settings = getattr(gimbal, "check_settings", None)  # GRBL's $$; other backends have none
+    if check_settings is None:
+        return
+    for disagreement in check_settings():
+        table = "gimbal.settings" if disagreement.key == "settings" else "gimbal"
+        problems.append(at.problem(table, disagreement.key, disagreement.message, disagreement.value))
+
+
 def _report(what: str, details: dict) -> None:
     print(f"{what}: " + ", ".join(f"{key}={value}" for key, value in details.items()))
 
 
-def _test_frame(built, save_to: Path | None, problems: list[str]) -> None:
+def _test_frame(built: BuiltRig, save_to: Path | None, at: SiteLines, problems: list[Problem]) -> None:
     _report("camera", built.rig.camera.describe())
     frame = built.rig.frame()
     height, width = frame.shape[:2]
     print(f"test frame: {width}×{height}, mean brightness {frame.mean():.0f}/255")
     if frame.mean() < 5 or frame.mean() > 250:
-        problems.append("the test frame is almost all black or all white: check the lens cap, exposure and light")
+        problems.append(at.problem("camera", "exposure", "the test frame is almost all black or all white: check "
+                                   "the lens cap, exposure and light"))
     if save_to:
         from rig.files import atomic_write_image
         atomic_write_image(save_to, frame)
         print(f"test frame saved to {save_to}")
 
 
-def _report_calibration(site, built, problems: list[str]) -> None:
+def _report_calibration(site: Site, built: BuiltRig, at: SiteLines, problems: list[Problem]) -> None:
     if built.calibration is None:
-        problems.append(f"no calibration: run `selfcam calibrate --site {site.path}` and set "
-                        "[site] calibration in the site config")
+        problems.append(at.problem("site", "calibration", f"no calibration: run `selfcam calibrate --site "
+                                   f"{site.path}` and set calibration = \"<file>.json\""))
         return
     cal = built.calibration
     print(f"calibration: {cal.id} ({site.calibration_path or 'ideal pinhole of the simulated camera'}), "
@@ -80,4 +143,4 @@ def _report_calibration(site, built, problems: list[str]) -> None:
     try:
         cal.check_resolution(*built.rig.camera.resolution)
     except BadInput as error:
-        problems.extend(str(p) for p in error.problems)
+        problems.extend(error.problems)
