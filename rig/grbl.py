@@ -70,6 +70,8 @@ BUSY_STATES = frozenset({"Run", "Hold", "Jog", "Home", "Door"})
 
 BANNER_RE = re.compile(r"Grbl (\d+\.\d+)(\w*) \['\$' for help\]")
 VERSION_RE = re.compile(r"^\[VER:(\d+\.\d+)(\w*)\.")
+ERROR_RE = re.compile(r"^error:(\d+)$")
+ALARM_RE = re.compile(r"^ALARM:(\d+)$")
 SETTING_RE = re.compile(r"^\$(\d+)=(-?[\d.]+)")
 
 # GRBL 1.1 error codes: (short name, GRBL's description), from gnea/grbl doc/csv/error_codes_en_US.csv.
@@ -825,9 +827,9 @@ class GrblGimbal(Gimbal):
                                   "been stopped with a feed hold, reset and re-synced. If this repeats, the board "
                                   "may be hanging: power-cycle it")
         answer = self._responses.popleft()
-        if answer.startswith("error:"):
+        if error := ERROR_RE.match(answer):
             self._make_safe()
-            raise GrblError(int(answer[6:]), line)
+            raise GrblError(int(error.group(1)), line)
 
     def _pump(self, deadline: float) -> bool:
         """Read one line and file it: answers queue up, reports update the status,
@@ -835,12 +837,12 @@ class GrblGimbal(Gimbal):
         line = self._io().read_line(deadline)
         if line is None:
             return False
-        if line == "ok" or line.startswith("error:"):
+        if line == "ok" or ERROR_RE.match(line):
             self._responses.append(line)
         elif line.startswith("<"):
-            self._file_status(parse_status(line))
-        elif line.startswith("ALARM:"):
-            self._on_alarm(int(line[6:]))
+            self._file_report(line)
+        elif match := ALARM_RE.match(line):
+            self._on_alarm(int(match.group(1)))
         elif BANNER_RE.search(line):
             raise LinkLost(f"GRBL on {self.port} reset itself unexpectedly")
         elif line:
@@ -870,6 +872,12 @@ class GrblGimbal(Gimbal):
             if line == RESET_TO_CONTINUE:
                 self.messages.append(line)
                 return
+
+    def _file_report(self, line: str) -> None:
+        try:
+            self._file_status(parse_status(line))
+        except ValueError:  # a report garbled on the wire: the next '?' brings a whole one
+            log.warning("GRBL on %s sent a garbled status report %r; ignored", self.port, line)
 
     def _file_status(self, status: GrblStatus) -> None:
         self._status = status
