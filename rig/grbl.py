@@ -380,9 +380,9 @@ def _travel_disagreements(settings: Mapping[int, float], limits: GimbalLimits, a
     if site_low < low - 1e-3:
         fix = (f"raise {axis}_min to {low:.3f}, or, if the switch is at the other end, send $23={mask_flipped}"
                if towards_minus else f"send ${travel_key}={travel + low - site_low:.3f}")
+        measured = ", from the homing switch" if towards_minus else ""
         found.append(Disagreement(f"{axis}_min", site_low, f"GRBL's soft limits ($20=1) stop {axis} at {low:.3f}° "
-                                  f"(${travel_key} = {travel:g}° of travel{', from the homing switch' if towards_minus else ''}), "
-                                  f"above {axis}_min: {fix}"))
+                                  f"(${travel_key} = {travel:g}° of travel{measured}), above {axis}_min: {fix}"))
     return found
 
 
