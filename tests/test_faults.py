@@ -8,7 +8,6 @@ from __future__ import annotations
 import datetime as dt
 import json
 import math
-import os
 import random
 import resource
 import shutil
@@ -22,8 +21,9 @@ from pathlib import Path
 import cv2
 import pytest
 
+from bench.faults import Fault, FaultPlan
+from bench.soak import DiskGauge, MisbehavingPolicy, faulty_rigs, soak
 from rig.camera import CameraError
-from rig.sim.faults import Fault, FaultPlan
 from scheduler.captures import CaptureStore
 from scheduler.cli import main
 from scheduler.journal import Journal, audit_night
@@ -31,7 +31,6 @@ from scheduler.rigs import build_rig
 from scheduler.roster import load_roster
 from scheduler.runner import NightHooks, NightOutcome, NightRequest, run_night
 from scheduler.site import load_site
-from scheduler.soak import DiskGauge, MisbehavingPolicy, faulty_rigs, soak
 from tests.conftest import REPO
 from tests.night_sites import SIX_PLANTS, shrink
 

@@ -10,12 +10,12 @@ from pathlib import Path
 
 import pytest
 
-from rig.sim.faults import Fault
+from bench.faults import Fault
+from bench.soak import DiskGauge, MisbehavingPolicy, faulty_rigs
 from scheduler.cli import main
 from scheduler.roster import load_roster
 from scheduler.runner import NightHooks, NightRequest, run_night
 from scheduler.site import load_site
-from scheduler.soak import DiskGauge, MisbehavingPolicy, faulty_rigs
 from tests.conftest import REPO
 from tests.night_sites import shrink
 

@@ -1,4 +1,5 @@
-"""Fault injection: camera and gimbal wrappers that fail the way real devices do.
+"""Fault injection: camera and gimbal wrappers that fail the way real devices do,
+for the fault tests and the soak (``bench.soak``); nothing shipped uses them.
 
 Each wraps any Camera or Gimbal (the simulated ones in the tests) and follows
 a plan of faults keyed by the wrapper's call count:

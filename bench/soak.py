@@ -5,7 +5,7 @@ power cut at a random write), each night rerun until complete as the service
 would after a restart, then audited: no image lost, duplicated or corrupt,
 and every failure recorded.
 
-    python -m scheduler.soak --nights 30 --seed 1      # prints the summary as JSON
+    python -m bench.soak --nights 30 --seed 1      # prints the summary as JSON
 """
 
 from __future__ import annotations
@@ -26,8 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
+from bench.faults import Fault, FaultPlan, FaultyCamera, FaultyGimbal
 from rig.rig import Rig
-from rig.sim.faults import Fault, FaultPlan, FaultyCamera, FaultyGimbal
 from scheduler.captures import CaptureStore
 from scheduler.journal import Journal, audit_night
 from scheduler.rigs import BuiltRig, build_rig
