@@ -31,4 +31,4 @@ for name in "${presets[@]}"; do
   echo "== $name"
   "$SELFCAM" train --config "configs/train/ablation/$name.toml" --labels "$LABELS" --out "$run" --quiet
 done
-"$PYTHON" bench/table61.py --labels "$LABELS" "${runs[@]}" | tee "$OUT/table61.md"
+"$PYTHON" -m bench.table61 --labels "$LABELS" "${runs[@]}" | tee "$OUT/table61.md"

@@ -1,6 +1,6 @@
 """Is the input pipeline fast enough to keep the train step fed?
 
-    python bench/input_pipeline.py --config configs/train/shipped.toml [--labels CSV] [--batches 20]
+    python -m bench.input_pipeline --config configs/train/shipped.toml [--labels CSV] [--batches 20]
 
 Measures, in the same run and on the same machine, images per second of
 (1) the input pipeline alone (read, zoom-crop, flip, resize, jitter, batch,
@@ -54,8 +54,17 @@ def main() -> None:
     from selfcam_jax.config import load_config
     from selfcam_jax.data import Batches
     from selfcam_jax.nets import SaliencyAugmentedNet, init_variables
-    from selfcam_jax.train import (Placement, action_steps, build_models, new_state, pipeline_for,
-                                   saliency_steps, sgd, split_data, RunOptions)
+    from selfcam_jax.train import (
+        Placement,
+        RunOptions,
+        action_steps,
+        build_models,
+        new_state,
+        pipeline_for,
+        saliency_steps,
+        sgd,
+        split_data,
+    )
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", type=Path, default=Path("configs/train/shipped.toml"))

@@ -1,4 +1,4 @@
-"""Time to label one 1920×1080 pair on one core (the issue's target: < 1 s;
+"""Time to label one 1920×1080 pair on one core (the project's target: < 1 s;
 the thesis allowed itself 20 s), against references measured in the same run:
 SIFT detection alone on both images, and the thesis's method (SIFT at full
 resolution, ratio test, plain mean of the displacements).

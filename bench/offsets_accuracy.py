@@ -169,7 +169,7 @@ def markdown(summaries: list[dict]) -> str:
 
 
 def target_verdict(summaries: list[dict]) -> str:
-    """The issue's target at 1280×720: median ≤ 0.5 px, worst ≤ 2 px, no failures on textured scenes."""
+    """The project's accuracy target at 1280×720: median ≤ 0.5 px, worst ≤ 2 px, no failures on textured scenes."""
     rows = [s for s in summaries if s["setup"] == "rig 1280×720" and s["scene"] == "cluttered"]
     if not rows:
         return "target (1280×720 cluttered): not measured in this run"

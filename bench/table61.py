@@ -1,6 +1,6 @@
 """Thesis Table 6.1 for trained run folders, beside the thesis's own rows.
 
-    python bench/table61.py --labels data/synth-heldout/labels.csv runs/shipped runs/cpu_class_nosal ...
+    python -m bench.table61 --labels data/synth-heldout/labels.csv runs/shipped runs/cpu_class_nosal ...
 
 Evaluates each run folder on the CSV's test rows (``selfcam eval`` does the
 same for one model and writes the full report) and prints one Markdown table:
