@@ -1,6 +1,10 @@
-"""Inference benchmark (SPEC §10, ``selfcam bench inference``): per-frame
-latency, batch 1, warm, of the JAX networks against the same architecture and
-the same weights in PyTorch on the CPU, measured in one run.
+"""Inference benchmark (``selfcam bench inference``): per-frame latency,
+batch 1, warm, of the JAX networks against the same architecture and the same
+weights in PyTorch on the CPU, measured in one run.
+
+It ships in the package, unlike the harnesses in ``bench/``, because users run
+the command on their own CPU to see what a policy step costs there; its
+PyTorch side needs the optional ``bench`` extra (torch).
 
 Each row times the whole step a policy runs on a BGR frame: preprocessing,
 (saliency net, sigmoid, 1 % threshold, concatenation), frame-to-action net and
@@ -14,15 +18,21 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from selfcam_jax.nets import (SaliencyAugmentedNet, build_frame_to_action, build_saliency,
-                              inference_compiler_options, init_variables)
+from selfcam_jax.nets import (
+    SaliencyAugmentedNet,
+    build_frame_to_action,
+    build_saliency,
+    inference_compiler_options,
+    init_variables,
+)
 from selfcam_jax.pretrained import export_state_dict
 
 
@@ -61,7 +71,7 @@ class Contenders:
     torch_step: Callable[[], dict[str, np.ndarray]]
     params: int
     flops: float
-    compiler_options: dict[str, str]
+    compiler_options: dict[str, str | bool]
 
 
 def _random_frame(size: int) -> np.ndarray:
@@ -90,18 +100,18 @@ def _torch_twin(model: BenchModel, settings: BenchSettings, augmented: SaliencyA
     from selfcam_jax.nets import torch_reference as reference
 
     sizes, width = dict(augmented.network.head_sizes), settings.width
+    network: torch.nn.Module
     if model.arch == "mobilenet_v2":
         network = reference.MobileNetV2(augmented.in_channels, sizes, width=width)
     else:
         network = reference.ResNet(model.arch, augmented.in_channels, sizes, width=width)
     reference.load_exported(network, export_state_dict(augmented.network, variables["network"]))
     saliency = None
-    if augmented.saliency is not None:
-        saliency = reference.load_exported(reference.PFA(model.saliency, width),
-                                           export_state_dict(augmented.saliency,
-                                                             variables["saliency"]))
+    if model.saliency is not None and augmented.saliency is not None:
+        saliency = reference.PFA(model.saliency, width)
+        reference.load_exported(saliency, export_state_dict(augmented.saliency, variables["saliency"]))
     twin = reference.SaliencyAugmented(network, saliency).eval()
-    return twin.to(memory_format=torch.channels_last)
+    return twin.to(memory_format=torch.channels_last)  # type: ignore[call-overload]  # torch's stubs omit it
 
 
 def build_contenders(model: BenchModel, settings: BenchSettings) -> Contenders:
@@ -112,9 +122,9 @@ def build_contenders(model: BenchModel, settings: BenchSettings) -> Contenders:
     twin = _torch_twin(model, settings, augmented, variables)
     frame = _random_frame(settings.size)
     jax_frame = jnp.asarray(frame)
-    options = inference_compiler_options() if settings.ynn else {}
+    options: dict[str, str | bool] = {**inference_compiler_options()} if settings.ynn else {}
     lowered = jax.jit(augmented.apply).lower(variables, jax_frame)
-    flops = float(lowered.cost_analysis().get("flops", float("nan")))
+    flops = float((lowered.cost_analysis() or {}).get("flops", float("nan")))
     jax_apply = lowered.compile(options or None)
     torch_frame = torch.from_numpy(frame.transpose(0, 3, 1, 2).copy()).contiguous(
         memory_format=torch.channels_last)

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+import sys
 
 import pytest
 
@@ -14,7 +15,7 @@ from selfcam_jax.bench_inference import MODELS, BenchModel
 TINY = ["--width", "0.0625", "--size", "32", "--frames", "1", "--rounds", "1"]
 
 
-def test_default_rows_are_the_issue_s_four_models():
+def test_default_rows_are_the_four_benchmarked_models():
     assert list(MODELS) == ["saliency+resnet101", "resnet101", "resnet50", "mobilenet_v2"]
     assert MODELS["saliency+resnet101"].saliency is not None
     assert all(MODELS[name].saliency is None for name in ("resnet101", "resnet50", "mobilenet_v2"))
@@ -48,6 +49,12 @@ def test_json_rows_on_a_tiny_saliency_model(monkeypatch, capsys):
 def test_bad_options_exit_2(argv, message, capsys):
     assert main(["bench", "inference", *argv]) == 2
     assert message in capsys.readouterr().err
+
+
+def test_without_torch_names_the_extra_and_exits_2(monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "torch", None)  # `import torch` now raises ImportError
+    assert main(["bench", "inference", "--models", "mobilenet_v2"]) == 2
+    assert "pip install -e '.[bench]'" in capsys.readouterr().err
 
 
 def test_help_answers(capsys):

@@ -1,4 +1,4 @@
-"""torchvision-format import (SPEC §5): numerical parity against PyTorch
+"""torchvision-format import: numerical parity against PyTorch
 forward passes of the same weights (max abs difference < 1e-4, float32), the
 4-channel stem, files (.pth, .safetensors) and bad input."""
 
@@ -11,11 +11,9 @@ import torch
 
 from rig.problems import BadInput
 from selfcam_jax.binning import BinSpec
-from selfcam_jax.nets import (SaliencyAugmentedNet, build_frame_to_action, build_saliency,
-                              init_variables)
+from selfcam_jax.nets import SaliencyAugmentedNet, build_frame_to_action, build_saliency, init_variables
 from selfcam_jax.nets import torch_reference as reference
-from selfcam_jax.pretrained import (export_state_dict, import_state_dict, load_pretrained,
-                                    load_state_dict_file)
+from selfcam_jax.pretrained import export_state_dict, import_state_dict, load_pretrained, load_state_dict_file
 
 TOLERANCE = 1e-4
 SIZE = 64

@@ -1,5 +1,7 @@
 """`selfcam bench inference`: per-frame CPU latency of the JAX networks
-against the same networks and weights in PyTorch (selfcam_jax.bench_inference)."""
+against the same networks and weights in PyTorch (selfcam_jax.bench_inference).
+PyTorch is the optional ``bench`` extra: without it the command says how to
+install it and exits 2, as for any other missing input."""
 
 from __future__ import annotations
 
@@ -7,8 +9,12 @@ import argparse
 import json
 import os
 import sys
+from typing import TYPE_CHECKING
 
-from rig.problems import ProblemList
+from rig.problems import ProblemList, bad_input
+
+if TYPE_CHECKING:  # imported where used, so that `--help` does not load JAX
+    from selfcam_jax.bench_inference import BenchSettings
 
 NAME = "inference"
 HELP = """JAX vs PyTorch per-frame CPU latency of the networks (batch 1, warm).
@@ -17,7 +23,7 @@ The JAX networks against the same architecture with the same (random) weights
 in PyTorch, timed in one run.
 Rows: saliency (PFA-ResNet-50) + ResNet-101, ResNet-101, ResNet-50, MobileNetV2
 at 224×224. ratio = JAX ms / PyTorch ms (below 1: JAX is faster). Needs torch
-(pip install 'selfcam[dev]').
+(pip install -e '.[bench]').
 
 examples:
   selfcam bench inference
@@ -45,7 +51,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="compile without the YNNPACK convolution option (XLA's own convolutions)")
 
 
-def _settings(args: argparse.Namespace):
+def _settings(args: argparse.Namespace) -> tuple[list[str], BenchSettings]:
     from selfcam_jax.bench_inference import MODELS, BenchSettings
 
     problems = ProblemList("command line")
@@ -77,8 +83,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         import torch  # noqa: F401  (the reference side of every row)
     except ImportError:
-        print("error: the PyTorch reference needs torch: pip install 'selfcam[dev]'", file=sys.stderr)
-        return 1
+        raise bad_input("python environment", "the PyTorch reference needs torch: "
+                        "pip install -e '.[bench]'", key="torch") from None
     from tqdm import tqdm
 
     from selfcam_jax.bench_inference import MODELS, benchmark_model, format_table

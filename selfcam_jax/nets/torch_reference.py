@@ -3,7 +3,7 @@
 the JAX-vs-PyTorch inference benchmark. torchvision itself is not used: it does
 not install beside the CPU torch wheel here.
 
-Needs torch (the ``dev`` extra); importing this module without it fails with
+Needs torch (the ``bench`` extra); importing this module without it fails with
 an ImportError that says so.
 """
 
@@ -14,14 +14,13 @@ try:
     import torch.nn.functional as F
     from torch import nn
 except ImportError as error:  # pragma: no cover - depends on the environment
-    raise ImportError("the PyTorch reference models need torch: pip install 'selfcam[dev]'") from error
+    raise ImportError("the PyTorch reference models need torch: pip install -e '.[bench]'") from error
 
 from selfcam_jax.binning import HEAD_NAMES, MAGNITUDE_HEADS
 from selfcam_jax.nets.layers import scaled_channels
 from selfcam_jax.nets.mobilenet import INVERTED_RESIDUAL_SETTING, make_divisible
 from selfcam_jax.nets.pfa import ATTENTION_KERNEL, CPFE_RATES
-from selfcam_jax.nets.pipeline import (CAFFE_BGR_MEAN, IMAGENET_RGB_MEAN, IMAGENET_RGB_STD,
-                                       SALIENCY_THRESHOLD)
+from selfcam_jax.nets.pipeline import CAFFE_BGR_MEAN, IMAGENET_RGB_MEAN, IMAGENET_RGB_STD, SALIENCY_THRESHOLD
 
 RESNET_LAYOUT = {"resnet18": ("basic", (2, 2, 2, 2)), "resnet34": ("basic", (3, 4, 6, 3)),
                  "resnet50": ("bottleneck", (3, 4, 6, 3)),
@@ -112,8 +111,8 @@ class ResNet(nn.Module):
         x = F.relu(self.bn1(self.conv1(x)))
         taps = [x]
         x = F.max_pool2d(x, 3, 2, 1)
-        for layer in (self.layer1, self.layer2, self.layer3, self.layer4):
-            x = layer(x)
+        for stage in range(1, 5):  # layer1..4, set by name in __init__ (torchvision's keys)
+            x = getattr(self, f"layer{stage}")(x)
             taps.append(x)
         return taps
 
@@ -177,7 +176,7 @@ class ConvBNReLU(nn.Module):
 
     def __init__(self, in_ch: int, out_ch: int, kernel: tuple[int, int], relu: bool = True):
         super().__init__()
-        padding = tuple((k - 1) // 2 for k in kernel)
+        padding = ((kernel[0] - 1) // 2, (kernel[1] - 1) // 2)
         self.conv = nn.Conv2d(in_ch, out_ch, kernel, padding=padding, bias=False)
         self.bn = nn.BatchNorm2d(out_ch)
         self.relu = relu
@@ -246,8 +245,8 @@ class PFADecoder(nn.Module):
         self.out = nn.Conv2d(2 * low, 1, 3, padding=1)
 
     def forward(self, c1, c2, c3, c4, c5) -> torch.Tensor:
-        high = [self.c3_cpfe(c3), self.c4_cpfe(c4), self.c5_cpfe(c5)]
-        high = self.channel_attention(torch.cat([upsample(h, c3) for h in high], dim=1))
+        levels = [getattr(self, f"c{level}_cpfe")(tap) for level, tap in zip((3, 4, 5), (c3, c4, c5))]
+        high = self.channel_attention(torch.cat([upsample(h, c3) for h in levels], dim=1))
         high = upsample(self.c345(high), c1)
         c1 = self.c1(c1)
         low = self.c12(torch.cat([c1, upsample(self.c2(c2), c1)], dim=1))
@@ -273,6 +272,10 @@ class PFA(nn.Module):
 
 class SaliencyAugmented(nn.Module):
     """Twin of ``SaliencyAugmentedNet.apply``: BGR frames (N, 3, H, W), 0..255."""
+
+    caffe_mean: torch.Tensor  # buffers, registered in __init__
+    rgb_mean: torch.Tensor
+    rgb_std: torch.Tensor
 
     def __init__(self, network: nn.Module, saliency: PFA | None):
         super().__init__()
