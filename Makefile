@@ -1,24 +1,38 @@
 # selfcam: two commands from a fresh clone (Python 3.11 + pip):
-#   make demo   install into .venv/ and image the demo roster on the simulated rig
-#   make test   install into .venv/ (and the Debian packages the firmware tests need) and run every test
+#   make demo   install the runtime into .venv/ and image the demo roster on the simulated rig
+#   make test   install the runtime and every tool (test, bench, lint) into .venv/, and the
+#               Debian packages the firmware tests need, then lint and run every test
 VENV := .venv
 PY := $(VENV)/bin/python
 PYTHON ?= python3
 
-.PHONY: install demo test test-fast clean-demo
+.PHONY: install install-runtime demo lint test test-fast
 
-$(VENV)/.installed: pyproject.toml
+# Each marker file records one install; editing pyproject.toml redoes it.
+$(PY):
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e ".[dev]"
+
+$(VENV)/.installed-runtime: pyproject.toml | $(PY)
+	$(PY) -m pip install --quiet -e .
 	touch $@
 
-install: $(VENV)/.installed
+$(VENV)/.installed-dev: pyproject.toml | $(PY)
+	$(PY) -m pip install --quiet -e ".[dev]"
+	touch $@ $(VENV)/.installed-runtime
 
-demo: install
+install-runtime: $(VENV)/.installed-runtime
+
+install: $(VENV)/.installed-dev
+
+demo: install-runtime
 	$(VENV)/bin/selfcam night --site configs/site.example.toml --day 7
 
-test: install
+lint: install
+	$(PY) -m ruff check .
+	$(PY) -m mypy
+
+test: lint
 	scripts/install-system-deps.sh
 	$(PY) -m pytest -q
 

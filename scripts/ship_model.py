@@ -16,14 +16,11 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
-import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from selfcam_jax.evaluate import evaluate_policy, write_report  # noqa: E402
-from selfcam_jax.learned import LearnedPolicy  # noqa: E402
-from selfcam_jax.policy import SHIPPED_MODEL_DIR  # noqa: E402
+from selfcam_jax.evaluate import evaluate_policy, write_report
+from selfcam_jax.learned import LearnedPolicy
+from selfcam_jax.policy import SHIPPED_MODEL_DIR
 
 RUN_FILES = ("model.json", "config.toml", "metrics.csv", "metrics.json", "curves.png")
 
