@@ -1,5 +1,6 @@
-"""The ``selfcam`` command line (SPEC §10). Exit codes: 0 success, 1 the work
-failed, 2 bad input or usage (every problem printed, one per line)."""
+"""The ``selfcam`` command line (docs/conventions.md, "Public contracts" and
+"Exit codes"): 0 success, 1 the work failed, 2 bad input or usage (every
+problem printed, one per line)."""
 
 from __future__ import annotations
 

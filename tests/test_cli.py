@@ -1,4 +1,4 @@
-"""Every command answers --help, as SPEC §10 promises."""
+"""Every command answers --help, as docs/conventions.md ("Public contracts") promises."""
 
 from __future__ import annotations
 
@@ -6,17 +6,17 @@ import pytest
 
 from scheduler.cli import COMMAND_MODULES, main
 
-SPEC_COMMANDS = {"night", "roster", "schedule", "rig", "calibrate", "collect", "label", "review", "synth",
+PUBLIC_COMMANDS = {"night", "roster", "schedule", "rig", "calibrate", "collect", "label", "review", "synth",
                  "train", "eval", "predict", "bench", "report"}
 
 
-def test_every_spec_command_is_registered_once():
+def test_every_public_command_is_registered_once():
     names = [module.rsplit(".", 1)[1] for module in COMMAND_MODULES]
     assert len(names) == len(set(names))
-    assert SPEC_COMMANDS <= set(names)
+    assert PUBLIC_COMMANDS <= set(names)
 
 
-@pytest.mark.parametrize("argv", [[]] + [[name] for name in sorted(SPEC_COMMANDS)])
+@pytest.mark.parametrize("argv", [[]] + [[name] for name in sorted(PUBLIC_COMMANDS)])
 def test_help_answers(argv, capsys):
     with pytest.raises(SystemExit) as done:
         main(argv + ["--help"])
