@@ -48,6 +48,7 @@ from rig.problems import BadInput
 from scheduler.journal import JOURNAL_FOLDER, Journal, Run
 from scheduler.locks import RIG_LOCK, SCHEDULER_LOCK, Busy, exclusive, holder
 from scheduler.night import NightWatcher, PlantResult
+from scheduler.notify import Notifier, settings_from_site, summary_of_outcome, summary_of_problem
 from scheduler.roster import load_roster
 from scheduler.runner import NightOutcome, NightRequest, run_night, sim_day, state_dir
 from scheduler.site import Site, load_site
@@ -152,9 +153,11 @@ def missed_night(site: Site, state: Path, now: dt.datetime) -> dt.datetime | Non
 
 def scheduled_night(site_path: str, state: str, fire_time: str | None = None) -> None:
     """The job: run (or finish) the night the schedule fired for. Re-reads the
-    site and roster, so their edits apply from the next night on."""
+    site and roster, so their edits apply from the next night on. The lab is
+    told how it went once the night's files are written."""
     started = dt.datetime.now(dt.timezone.utc)
     record: dict[str, Any] = {"started": started.isoformat(timespec="seconds"), "site": site_path}
+    site: Site | None = None
     try:
         site = load_site(site_path)
         fire = dt.datetime.fromisoformat(fire_time) if fire_time else (
@@ -166,18 +169,35 @@ def scheduled_night(site_path: str, state: str, fire_time: str | None = None) ->
         request = NightRequest(site, roster, night, sim_day(site, night), origin="schedule",
                                scheduled_for=fire.isoformat(),
                                lock_wait_s=float(site["schedule"]["lock_wait_minutes"]) * 60)
-        record.update(_outcome_record(run_night(request, should_stop=_Process.stop.is_set, watcher=LogWatcher())))
+        outcome = run_night(request, should_stop=_Process.stop.is_set, watcher=LogWatcher())
+        record.update(_outcome_record(outcome))
+        _notify(site, state, summary_of_outcome(site, outcome))
     except BadInput as error:
         record["result"] = "bad input: " + "; ".join(str(p) for p in error.problems)
         log.error("night not run: %s", record["result"])
+        _notify_problem(site, state, record, "not run")
     except Busy as error:
         record["result"] = f"rig busy: {error}"
         log.error("night not run: %s", record["result"])
+        _notify_problem(site, state, record, "not run")
     except Exception as error:  # recorded for --status, then APScheduler logs the traceback
         record["result"] = f"error: {type(error).__name__}: {error}"
         _write_last_job(Path(state), record)
+        _notify_problem(site, state, record, "crashed")
         raise
     _write_last_job(Path(state), record)
+
+
+def _notify(site: Site, state: str | Path, summary) -> None:
+    Notifier(settings_from_site(site), Path(state)).notify(summary)
+
+
+def _notify_problem(site: Site | None, state: str, record: dict[str, Any], status: str) -> None:
+    """Tell the lab about a night that did not run or crashed (a site that
+    cannot be read names no one to tell: its problem is in the log)."""
+    if site is not None:
+        night = record.get("night", dt.date.today().isoformat())
+        _notify(site, state, summary_of_problem(site, night, status, record["result"]))
 
 
 def _outcome_record(outcome: NightOutcome) -> dict[str, Any]:
@@ -242,6 +262,9 @@ def _add_catch_up(scheduler: BaseScheduler, site: Site, state: Path) -> None:
     if fire is None:
         return
     log.warning("the night scheduled for %s was not completed; running it now", fire.isoformat())
+    _notify(site, state, summary_of_problem(site, fire.date().isoformat(), "missed",
+                                            f"the night scheduled for {fire.isoformat()} was not completed "
+                                            "(the service was down or stopped mid-night); running it now"))
     scheduler.add_job(JOB_FUNC, "date", run_date=dt.datetime.now(site.timezone),
                       args=[*job_args(site, state), fire.isoformat()], id=CATCH_UP_JOB_ID,
                       name=f"catch-up of {fire.date()}", jobstore="volatile", replace_existing=True,

@@ -54,6 +54,15 @@ def _positive(value: float) -> str | None:
     return None if value > 0 else "must be greater than 0"
 
 
+def _addresses(value: list) -> str | None:
+    bad = [v for v in value if not isinstance(v, str) or "@" not in v]
+    return f"must be a list of e-mail addresses such as [\"lab@example.org\"]; not: {bad}" if bad else None
+
+
+def _web_address(value: str) -> str | None:
+    return None if not value or value.startswith(("http://", "https://")) else "must start with http:// or https://"
+
+
 SCHEMA: dict[str, dict[str, Field]] = {
     "site": {
         "name": Field((str,), required=True),
@@ -102,6 +111,20 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "conversion": Field((str,), default="ray", check=one_of("ray", "atan", "thesis")),
         "deadband_x": Field((int, float), default=1 / 60, check=in_range(0.0, 0.5)),
         "deadband_y": Field((int, float), default=1 / 30, check=in_range(0.0, 0.5)),
+    },
+    "notify": {
+        "email_to": Field((list,), default=[], check=_addresses),
+        "email_from": Field((str,), default=""),
+        "smtp_host": Field((str,), default=""),
+        "smtp_port": Field((int,), default=587, check=in_range(1, 65535)),
+        "smtp_user": Field((str,), default=""),
+        "smtp_password_env": Field((str,), default="", allowed="the name of an environment variable"),
+        "smtp_password_file": Field((str,), default="", allowed="a path to a file only the service user can read"),
+        "smtp_ca_file": Field((str,), default="", allowed="a path to a CA certificate (PEM), or \"\""),
+        "webhook_url": Field((str,), default="", check=_web_address),
+        "retries": Field((int,), default=3, check=in_range(0, 10)),
+        "backoff_s": Field((int, float), default=5.0, check=in_range(0.0, 3600.0)),
+        "timeout_s": Field((int, float), default=10.0, check=_positive),
     },
     "schedule": {
         "hour": Field((int, str), default=22, allowed="an hour 0..23 or a cron expression",
@@ -202,8 +225,21 @@ def _check_cross_fields(sections: dict[str, dict[str, Any]], problems: ProblemLi
     if g.get("backend") in ("grbl", "sketch") and not g.get("port"):
         problems.add(f"the {g['backend']} gimbal needs a serial port, e.g. port = \"/dev/ttyACM0\"",
                      line=lines.table_line("gimbal"), item="gimbal", key="port")
+    _check_notify(sections["notify"], problems, lines)
     backends = (g.get("backend"), sections["camera"].get("backend"))
     if None not in backends and (backends[0] == "sim") != (backends[1] == "sim"):
         problems.add("the simulated gimbal and the simulated camera go together: set both backends to \"sim\" "
                      "or neither", line=lines.key_line("camera", 0, "backend"), item="camera", key="backend",
                      value=sections["camera"].get("backend"))
+
+
+def _check_notify(notify: dict[str, Any], problems: ProblemList, lines: KeyLines) -> None:
+    """E-mail needs a server and a sender; a password file must be its owner's alone."""
+    if notify.get("email_to"):
+        for key in ("smtp_host", "email_from"):
+            if not notify.get(key):
+                problems.add(f"e-mail to {notify['email_to']} needs {key}", line=lines.table_line("notify"),
+                             item="notify", key=key)
+    if notify.get("smtp_password_env") and notify.get("smtp_password_file"):
+        problems.add("give the SMTP password by smtp_password_env or by smtp_password_file, not both",
+                     line=lines.key_line("notify", 0, "smtp_password_file"), item="notify", key="smtp_password_file")

@@ -16,7 +16,8 @@ from rig.problems import bad_input
 from scheduler.locks import Busy
 from scheduler.night import NightWatcher, PlantResult
 from scheduler.roster import load_roster
-from scheduler.runner import NightOutcome, NightRequest, run_night, sim_day
+from scheduler.notify import Notifier, settings_from_site, summary_of_outcome
+from scheduler.runner import NightOutcome, NightRequest, run_night, sim_day, state_dir
 from scheduler.site import load_site
 
 NAME = "night"
@@ -70,7 +71,8 @@ def run(args: argparse.Namespace) -> int:
     finally:
         signal.signal(signal.SIGTERM, previous)
         watcher.close()
-    print(night_summary(outcome))
+    print(night_summary(outcome), flush=True)
+    Notifier(settings_from_site(site), state_dir(site)).notify(summary_of_outcome(site, outcome))
     return 0 if outcome.complete else 1
 
 
