@@ -48,7 +48,7 @@ from rig.problems import BadInput
 from scheduler.journal import JOURNAL_FOLDER, Journal, Run
 from scheduler.locks import RIG_LOCK, SCHEDULER_LOCK, Busy, exclusive, holder
 from scheduler.night import NightWatcher, PlantResult
-from scheduler.notify import Notifier, settings_from_site, summary_of_outcome, summary_of_problem
+from scheduler.notify import NightSummary, Notifier, settings_from_site, summary_of_outcome, summary_of_problem
 from scheduler.roster import load_roster
 from scheduler.runner import NightOutcome, NightRequest, run_night, sim_day, state_dir
 from scheduler.site import Site, load_site
@@ -188,7 +188,7 @@ def scheduled_night(site_path: str, state: str, fire_time: str | None = None) ->
     _write_last_job(Path(state), record)
 
 
-def _notify(site: Site, state: str | Path, summary) -> None:
+def _notify(site: Site, state: str | Path, summary: NightSummary) -> None:
     Notifier(settings_from_site(site), Path(state)).notify(summary)
 
 
@@ -249,6 +249,8 @@ def serve(site: Site) -> int:
         scheduler = new_scheduler(site, state)
         register_night_job(scheduler, site, state)
         _add_catch_up(scheduler, site, state)
+        # messages a down mail server or webhook kept from earlier nights; a thread, so the schedule is not held up
+        threading.Thread(target=Notifier(settings_from_site(site), state).flush, name="outbox", daemon=True).start()
         _stop_on_signals(scheduler)
         log.info("serving %s (%s): %s in %s, grace %g h; state in %s, log %s", site.name, site.path,
                  night_trigger(site), site.timezone, grace_seconds(site) / 3600, state, log_path)
