@@ -15,6 +15,7 @@ COMMAND_MODULES = [
     "scheduler.commands.night",
     "scheduler.commands.schedule",
     "scheduler.commands.report",
+    "scheduler.commands.serve",
     "scheduler.commands.roster",
     "scheduler.commands.rig",
     "scheduler.commands.calibrate",
