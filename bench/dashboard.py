@@ -6,7 +6,9 @@ Images `--nights` real simulated nights of the 8-plant demo roster (at a small
 frame size, so it takes a couple of minutes), then times every page twice
 through a real HTTP server on 127.0.0.1: "cold" is the first request (it makes
 the thumbnails and the growth plot, which are then kept in the state folder),
-"warm" the median of five more. Prints a Markdown table; a page's HTML is
+"warm" the median of five more (with --warm, the growth plots are made first,
+as `selfcam serve` does in the background when it starts). Prints a Markdown
+table; a page's HTML is
 timed apart from its images, as a browser shows the page before they arrive.
 """
 
@@ -74,6 +76,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--nights", type=int, default=30)
     parser.add_argument("--width", type=int, default=320)
+    parser.add_argument("--warm", action="store_true", help="make the growth plots first, as `selfcam serve` "
+                                                            "does in the background when it starts")
     args = parser.parse_args()
     from werkzeug.serving import make_server
 
@@ -84,7 +88,12 @@ def main() -> None:
             with contextlib.redirect_stdout(io.StringIO()):  # each night's own table
                 selfcam(["night", "--site", str(site_path), "--day", str(day), "--quiet"])
         print(f"imaged {args.nights} nights × 8 plants in {time.perf_counter() - started:.0f} s")
-        http = make_server("127.0.0.1", 0, create_app(load_site(site_path), Access.make(None)), threaded=True)
+        app = create_app(load_site(site_path), Access.make(None))
+        if args.warm:
+            started = time.perf_counter()
+            app.config["warm_up"]()  # what `selfcam serve` does in the background as it starts
+            print(f"warm-up (every plant's growth plot): {time.perf_counter() - started:.1f} s")
+        http = make_server("127.0.0.1", 0, app, threaded=True)
         threading.Thread(target=http.serve_forever, daemon=True).start()
         base = f"http://127.0.0.1:{http.server_port}"
         print(f"\n{cpu_model()}, {os.cpu_count()} cores; {args.nights} nights × 8 plants at {args.width} px\n")

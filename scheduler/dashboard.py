@@ -24,6 +24,7 @@ import io
 import ipaddress
 import os
 import secrets
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -244,11 +245,22 @@ def create_app(site: Site, access: Access, grab: Callable[[Site], np.ndarray] = 
         rows = [row for row in store.rows() if row.get("plant_id") == plant_id]
         return render_template("plant.html", plant_id=plant_id, rows=rows)
 
-    @app.get("/plants/<plant_id>/growth.png")
-    def plant_growth(plant_id: str) -> Response:
+    def growth_plot(plant_id: str) -> bytes:
         series = [c for c in growth.load_series(store.root) if c.plant_id == plant_id]
         key = "growth|" + "|".join(file_key(c.image) for c in series)
-        return Response(cache.get(key, ".png", lambda: growth_png(series)), mimetype="image/png")
+        return cache.get(key, ".png", lambda: growth_png(series))
+
+    @app.get("/plants/<plant_id>/growth.png")
+    def plant_growth(plant_id: str) -> Response:
+        return Response(growth_plot(plant_id), mimetype="image/png")
+
+    def warm_up() -> None:
+        """Make every plant's growth plot before anyone asks: measuring a
+        season of images takes seconds, a cached plot milliseconds."""
+        for plant_id in sorted({c.plant_id for c in growth.load_series(store.root)}):
+            growth_plot(plant_id)
+
+    app.config["warm_up"] = warm_up
 
     @app.get("/thumbs/<path:image>")
     def thumb(image: str) -> Response:
@@ -297,7 +309,9 @@ def serve(site: Site, host: str, port: int, token: str | None) -> int:
                                         "SELFCAM_DASHBOARD_TOKEN or --token-file", key="--host", value=host)
     shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
     print(f"selfcam dashboard for {site.name}: http://{shown}:{port}/?token={access.token}", flush=True)
-    waitress.serve(create_app(site, access), host=host, port=port, threads=4, ident="selfcam")
+    app = create_app(site, access)
+    threading.Thread(target=app.config["warm_up"], name="warm-up", daemon=True).start()
+    waitress.serve(app, host=host, port=port, threads=4, ident="selfcam")
     return 0
 
 
