@@ -8,8 +8,8 @@ through a real HTTP server on 127.0.0.1: "cold" is the first request (it makes
 the thumbnails and the growth plot, which are then kept in the state folder),
 "warm" the median of five more (with --warm, the growth plots are made first,
 as `selfcam serve` does in the background when it starts). Prints a Markdown
-table; a page's HTML is
-timed apart from its images, as a browser shows the page before they arrive.
+table; a page's HTML is timed apart from its images, as a browser shows the
+page before they arrive.
 """
 
 from __future__ import annotations
