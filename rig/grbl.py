@@ -486,6 +486,7 @@ class GrblGimbal(Gimbal):
         self._idle_not_at_target = 0
         self._recovering = False
         self._needs_reset = False  # a recovery failed: reset and re-sync before anything else is sent
+        self.lamp_on = False  # what the flood coolant output (the lamp, where one is wired to it) should be
         self._connect(first=True)
 
     # -- the Gimbal interface ----------------------------------------------------------
@@ -554,6 +555,12 @@ class GrblGimbal(Gimbal):
     def status(self) -> GrblStatus:
         return self._query_status()
 
+    def switch_lamp(self, on: bool) -> None:
+        """The flood coolant output (CoolEn, A3 on the CNC Shield): M8 on, M9 off.
+        GRBL sets it once the moves before it have finished."""
+        self.lamp_on = on
+        self._with_reconnect(lambda: self._send_one("M8" if on else "M9"))
+
     def declare_position(self, pan: float, tilt: float) -> None:
         """Make GRBL report the head's current pose as (pan, tilt): sets the G54
         offset (``G10 L20 P1``), which GRBL keeps in EEPROM."""
@@ -596,6 +603,8 @@ class GrblGimbal(Gimbal):
     def _set_up_after_reset(self, rehome: bool = True, trust_grbl: bool = False) -> None:
         homed = self._leave_alarm(self._query_status(), rehome)
         self.stream(["G21 G90 G54 G94"])  # mm (= degrees), absolute, work coordinates, units per minute
+        if self.lamp_on:
+            self.stream(["M8"])  # every reset and alarm switches the coolant output off: the lamp comes back on
         if not homed:
             self._resync_position(trust_grbl)
 

@@ -233,6 +233,7 @@ class SketchGimbal(Gimbal):
         self._last_steps = (0, 0)
         self._target_steps = (0, 0)
         self._lost = False  # the link went and reconnecting failed: the next command tries again
+        self.lamp_on = False  # what the lamp output should be; a board reset switches it off
         self._link: SketchLink | None = self._connect()
 
     # -- Gimbal interface ------------------------------------------------------
@@ -286,6 +287,11 @@ class SketchGimbal(Gimbal):
     def stop(self) -> None:
         """Decelerate both motors to rest now (they keep their position)."""
         self._halt(self._connected_link())
+
+    def switch_lamp(self, on: bool) -> None:
+        """The lamp output (the shield's CoolEn pin, A3): ``O 1`` on, ``O 0`` off."""
+        self.lamp_on = on
+        self._request(f"O {int(on)}")
 
     def zero(self) -> None:
         """Declare the current physical position to be pan 0°, tilt 0° (the sketch saves it)."""
@@ -377,8 +383,9 @@ class SketchGimbal(Gimbal):
             self._halt(link)
         (pan_lo, pan_hi), (tilt_lo, tilt_hi) = self._limit_steps()
         p = self.profile
+        lamp = ["O 1"] if self.lamp_on else []  # back on after the reset that reconnecting brings
         for line in (f"L {pan_lo} {pan_hi} {tilt_lo} {tilt_hi}", f"V {p.pan_speed} {p.tilt_speed}",
-                     f"A {p.pan_accel} {p.tilt_accel}"):
+                     f"A {p.pan_accel} {p.tilt_accel}", *lamp):
             try:
                 link.request(line)
             except (SketchError, LimitError) as exc:

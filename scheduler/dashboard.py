@@ -190,7 +190,7 @@ def grab_frame(site: Site) -> np.ndarray:
     try:
         return built.rig.frame()
     finally:
-        built.rig.close()
+        built.close()
 
 
 def create_app(site: Site, access: Access, grab: Callable[[Site], np.ndarray] = grab_frame) -> Flask:

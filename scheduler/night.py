@@ -356,7 +356,7 @@ class NightWatcher:
 @dataclass
 class NightProgress:
     results: list[PlantResult] = field(default_factory=list)
-    stopped: str = ""  # why the night stopped before its last plant: "disk", "devices", "signal"
+    stopped: str = ""  # why the night stopped before its last plant: "disk", "devices", "lights", "signal"
     message: str = ""
 
 
@@ -389,6 +389,14 @@ def image_night(ctx: NightContext, plants: list[Plant], truth: Callable[[str], d
         _record_untried(ctx, plants[index + 1:], progress, watcher, message)
         return _stop(progress, "devices", message)
     return progress
+
+
+def stopped_before_start(ctx: NightContext, plants: list[Plant], watcher: NightWatcher, reason: str,
+                         message: str) -> NightProgress:
+    """A night that cannot begin (its lamp stays dark): every plant recorded as not tried."""
+    progress = NightProgress()
+    _record_untried(ctx, plants, progress, watcher, message)
+    return _stop(progress, reason, message)
 
 
 def _record_untried(ctx: NightContext, plants: list[Plant], progress: NightProgress, watcher: NightWatcher,

@@ -1,18 +1,22 @@
 """Building the rig a site config describes: its camera, gimbal and zoom, the
-clock they share, and the calibration that turns pixel offsets into degrees."""
+clock they share, the calibration that turns pixel offsets into degrees, and
+the lamp that lights the bench."""
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
-from dataclasses import dataclass
+from collections.abc import Iterator
+from dataclasses import dataclass, field
 
 from rig.calibration import Calibration
 from rig.camera import Camera
 from rig.clock import SimClock, WallClock
 from rig.gimbal import Gimbal
+from rig.lights import BoardLamp, Lights, NoLamp, SerialRelay, parse_hex_bytes
 from rig.problems import bad_input
 from rig.rig import Rig
-from rig.sim.devices import SimCamera, SimGimbal, SimZoom
+from rig.sim.devices import SimCamera, SimGimbal, SimLamp, SimZoom
 from rig.sim.world import World, WorldConfig
 from rig.zoom import DigitalZoom
 from scheduler.roster import Roster
@@ -24,6 +28,14 @@ class BuiltRig:
     rig: Rig
     calibration: Calibration | None  # None only when asked for a rig without one (to calibrate it)
     simulated: bool
+    lights: Lights = field(default_factory=NoLamp)
+
+    def close(self) -> None:
+        """The lamp's own port first: a board lamp goes with the gimbal."""
+        try:
+            self.lights.close()
+        finally:
+            self.rig.close()
 
 
 def build_rig(site: Site, roster: Roster, day: int, require_calibration: bool = True) -> BuiltRig:
@@ -33,9 +45,42 @@ def build_rig(site: Site, roster: Roster, day: int, require_calibration: bool = 
         built = _simulated(site, roster, day)
     else:
         built = _real(site, require_calibration)
-    if built.calibration is not None:
-        built.calibration.check_resolution(*built.rig.camera.resolution)
+    try:
+        if built.calibration is not None:
+            built.calibration.check_resolution(*built.rig.camera.resolution)
+        built.lights = build_lights(site, built.rig.gimbal)
+    except BaseException:
+        built.rig.close()
+        raise
     return built
+
+
+@contextlib.contextmanager
+def lamp_only(site: Site) -> Iterator[Lights]:
+    """The site's lamp without the camera (to switch it off after a crash, or
+    by hand): the gimbal is opened only when the lamp is on its board. A
+    simulated lamp lives as long as its night, so it has nothing to switch."""
+    gimbal = _real_gimbal(site) if site["lights"]["switch"] == "gimbal" and not site.is_simulated else None
+    try:
+        lights = build_lights(site, gimbal) if gimbal is not None or site["lights"]["switch"] == "relay" else NoLamp()
+        try:
+            yield lights
+        finally:
+            lights.close()
+    finally:
+        if gimbal is not None:
+            gimbal.close()
+
+
+def build_lights(site: Site, gimbal: Gimbal | None) -> Lights:
+    """The lamp the site's [lights] table describes."""
+    table = site["lights"]
+    if table["switch"] == "gimbal":
+        return BoardLamp(gimbal)
+    if table["switch"] == "relay":
+        return SerialRelay(table["relay_port"], parse_hex_bytes(table["relay_on"]),
+                           parse_hex_bytes(table["relay_off"]), baud=int(table["relay_baud"]))
+    return NoLamp()
 
 
 def _real(site: Site, require_calibration: bool) -> BuiltRig:
@@ -89,10 +134,13 @@ def _simulated(site: Site, roster: Roster, day: int) -> BuiltRig:
     camera_cfg = site["camera"]
     width, height = int(camera_cfg["width"]), int(camera_cfg["height"])
     clock = SimClock()
-    gimbal = SimGimbal(clock, site.limits, site.steps)
+    lamp = SimLamp()
+    gimbal = SimGimbal(clock, site.limits, site.steps, lamp=lamp)
     zoom = SimZoom()
+    # The simulated bench is dark at night only where selfcam switches its lamp.
+    seen_lamp = lamp if site["lights"]["switch"] == "gimbal" else None
     camera = SimCamera(sim_world(site, roster), gimbal, zoom, clock, width, height, day=day,
-                       seed=int(site["sim"]["seed"]) * 1000 + day)
+                       seed=int(site["sim"]["seed"]) * 1000 + day, lamp=seen_lamp)
     calibration = (Calibration.load(site.calibration_path) if site.calibration_path else
                    Calibration.ideal(width, height, float(site["sim"]["focal_px"]), rig_id=site.rig_id))
     return BuiltRig(Rig(camera, gimbal, zoom, clock), calibration, simulated=True)

@@ -23,8 +23,9 @@ from rig.problems import bad_input
 from scheduler.captures import CaptureStore
 from scheduler.journal import Journal, Recovery, Run, recover
 from scheduler.locks import RIG_LOCK, exclusive
+from scheduler.lighting import LightSettings, light_the_bench, switch_off
 from scheduler.night import (LoopSettings, NightContext, NightProgress, NightWatcher, PlantResult, RetrySettings,
-                             image_night)
+                             image_night, stopped_before_start)
 from scheduler.rigs import BuiltRig, build_rig, sim_start_time
 from scheduler.roster import Plant, Roster
 from scheduler.site import Site
@@ -158,9 +159,13 @@ def _image(request: NightRequest, policy: Policy, store: CaptureStore, journal: 
         return built
     try:
         ctx = _context(request, built, policy, store, journal, run, hooks)
+        dark = light_the_bench(built.lights, built.rig, LightSettings.of(request.site))
+        if dark:
+            return stopped_before_start(ctx, plants, watcher, "lights", dark)
         return image_night(ctx, plants, _truth(built) if built.simulated else None, should_stop, watcher)
     finally:
-        built.rig.close()
+        switch_off(built.lights)  # after the last plant, and on any stop
+        built.close()
 
 
 def _open_rig(request: NightRequest, hooks: NightHooks, journal: Journal, run: Run,

@@ -46,6 +46,7 @@ from sqlalchemy.exc import OperationalError
 from rig.files import atomic_write_text
 from rig.problems import BadInput
 from scheduler.journal import JOURNAL_FOLDER, Journal, Run
+from scheduler.lighting import lamp_off_at_start
 from scheduler.locks import RIG_LOCK, SCHEDULER_LOCK, Busy, exclusive, holder
 from scheduler.night import NightWatcher, PlantResult
 from scheduler.notify import NightSummary, Notifier, settings_from_site, summary_of_outcome, summary_of_problem
@@ -246,6 +247,7 @@ def serve(site: Site) -> int:
     state.mkdir(parents=True, exist_ok=True)
     with exclusive(state / SCHEDULER_LOCK, f"selfcam schedule --site {site.path}"):
         log_path = setup_logging(state)
+        lamp_off_at_start(site, state)
         scheduler = new_scheduler(site, state)
         register_night_job(scheduler, site, state)
         _add_catch_up(scheduler, site, state)

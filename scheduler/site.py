@@ -60,6 +60,13 @@ def _addresses(value: list) -> str | None:
     return f"must be a list of e-mail addresses such as [\"lab@example.org\"]; not: {bad}" if bad else None
 
 
+def _hex_bytes(value: str) -> str | None:
+    try:
+        return None if bytes.fromhex(value.replace(" ", "")) else "must name at least one byte"
+    except ValueError:
+        return "must be bytes in hexadecimal, such as \"A0 01 01 A2\""
+
+
 def _web_address(value: str) -> str | None:
     return None if not value or value.startswith(("http://", "https://")) else "must start with http:// or https://"
 
@@ -114,6 +121,17 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "conversion": Field((str,), default="ray", check=one_of("ray", "atan", "thesis")),
         "deadband_x": Field((int, float), default=1 / 60, check=in_range(0.0, 0.5)),
         "deadband_y": Field((int, float), default=1 / 30, check=in_range(0.0, 0.5)),
+    },
+    "lights": {
+        "switch": Field((str,), default="none", check=one_of("none", "gimbal", "relay"),
+                        allowed="\"none\", \"gimbal\" (the board's coolant/lamp output) or \"relay\""),
+        "settle_s": Field((int, float), default=2.0, check=in_range(0.0, 600.0)),
+        "dark_level": Field((int, float), default=20.0, check=in_range(0.0, 255.0)),
+        "retry_settle_s": Field((int, float), default=10.0, check=in_range(0.0, 3600.0)),
+        "relay_port": Field((str,), default=""),
+        "relay_baud": Field((int,), default=9600, check=one_of(1200, 2400, 4800, 9600, 19200, 38400, 57600, 115200)),
+        "relay_on": Field((str,), default="A0 01 01 A2", check=_hex_bytes),
+        "relay_off": Field((str,), default="A0 01 00 A1", check=_hex_bytes),
     },
     "notify": {
         "email_to": Field((list,), default=[], check=_addresses),
@@ -270,6 +288,9 @@ def _check_cross_fields(sections: dict[str, dict[str, Any]], problems: ProblemLi
         problems.add(f"the {g['backend']} gimbal needs a serial port, e.g. port = \"/dev/ttyACM0\"",
                      line=lines.table_line("gimbal"), item="gimbal", key="port")
     _check_notify(sections["notify"], problems, lines)
+    if sections["lights"].get("switch") == "relay" and not sections["lights"].get("relay_port"):
+        problems.add("a relay lamp needs its serial port, e.g. relay_port = \"/dev/ttyUSB0\"",
+                     line=lines.table_line("lights"), item="lights", key="relay_port")
     backends = (g.get("backend"), sections["camera"].get("backend"))
     if None not in backends and (backends[0] == "sim") != (backends[1] == "sim"):
         problems.add("the simulated gimbal and the simulated camera go together: set both backends to \"sim\" "

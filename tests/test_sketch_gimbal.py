@@ -280,6 +280,20 @@ def test_a_lost_link_is_recovered_and_the_position_reread(board, gimbal):
     assert gimbal.move_to(0.0, 0.0) == (0.0, 0.0)
 
 
+def test_the_lamp_output_follows_its_command_and_comes_back_after_a_replug(board, gimbal):
+    """CoolEn (A3) drives the lamp's relay: `O 1` / `O 0`, low after every reset;
+    the driver switches it back on when it reconnects to a lamp that was on."""
+    assert board.next_event("LAMP")["on"] == "0", "setup() drives it low at power-up"
+    gimbal.switch_lamp(True)
+    assert board.next_event("LAMP")["on"] == "1"
+    board.replug()
+    gimbal.position()  # reconnected under the hood: the board was reset
+    assert board.next_event("LAMP")["on"] == "0", "the reset switched the lamp off"
+    assert board.next_event("LAMP")["on"] == "1", "and the driver switched it back on"
+    gimbal.switch_lamp(False)
+    assert board.next_event("LAMP")["on"] == "0"
+
+
 def test_a_reset_in_mid_move_is_reported_and_leaves_the_motors_stopped(board, gimbal):
     gimbal._move_to(89.9, 0.0)
     time.sleep(0.2)

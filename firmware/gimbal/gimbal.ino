@@ -28,6 +28,9 @@ const uint8_t TILT_STEP_PIN = 3;
 const uint8_t PAN_DIR_PIN = 5;
 const uint8_t TILT_DIR_PIN = 6;
 const uint8_t ENABLE_PIN = 8;
+// The shield's CoolEn pin (A3): a lab wires a relay for its lamp to it.  Low
+// (lamp off) at power-up, so every reset switches the lamp off.
+const uint8_t LAMP_PIN = A3;
 
 const long HARD_LIMIT_STEPS = 100000;  // no soft limit may exceed this
 const long MIN_SPEED = 1, MAX_SPEED = 4000;        // steps/s
@@ -380,6 +383,17 @@ void commandInfo() {
   Serial.println(positionRestored ? F("restored") : F("power-on"));
 }
 
+// O 1 switches the lamp output on, O 0 off; allowed while moving (one pin write).
+void commandLamp(const char *args) {
+  long v[1];
+  if (!parseIntegers(args, v, 1) || (v[0] != 0 && v[0] != 1)) {
+    replyError(2, F("expected 'O 1' (lamp on) or 'O 0' (lamp off)"));
+    return;
+  }
+  digitalWrite(LAMP_PIN, v[0] ? HIGH : LOW);
+  replyOk();
+}
+
 // Commands without arguments must be just the letter.
 bool noArguments(const char *args) {
   if (*args == '\0') return true;
@@ -399,8 +413,9 @@ void handleLine(const char *text) {
     case 'L': commandLimits(args); break;
     case 'Z': if (noArguments(args)) commandZero(); break;
     case 'I': if (noArguments(args)) commandInfo(); break;
+    case 'O': commandLamp(args); break;
     case '\0': replyError(2, F("empty line")); break;
-    default: replyError(1, F("unknown command: use M P S X V A L Z I")); break;
+    default: replyError(1, F("unknown command: use M P S X V A L Z I O")); break;
   }
 }
 
@@ -441,6 +456,8 @@ void setup() {
   initAxis(tilt, TILT_STEP_PIN, TILT_DIR_PIN);
   pinMode(ENABLE_PIN, OUTPUT);
   digitalWrite(ENABLE_PIN, LOW);  // drivers on: the motors hold the camera
+  pinMode(LAMP_PIN, OUTPUT);
+  digitalWrite(LAMP_PIN, LOW);
   restorePosition();
   Serial.begin(115200);
   printBanner();

@@ -24,12 +24,14 @@
  *  - The stepper drivers: step/dir/enable pins of the CNC Shield V3 (X: step
  *    D2, dir D5; Y: step D3, dir D6; enable D8, active low) are watched and
  *    every finished motion is reported on stdout (see print_motion()).
+ *  - The lamp output: the shield's CoolEn pin (A3 = PC3), reported on change.
  *
  * stdout (line buffered), one event per line:
  *   PTY <slave path>                      ready, host may open the port
  *   RESET sim_us=<t>                      DTR reset on open
  *   REPLUG <slave path>                   after SIGUSR1
  *   MOTION t0_us=.. t1_us=.. ...          a motion ended (no step for 50 ms)
+ *   LAMP on=<0|1> sim_us=<t>              the lamp output changed
  */
 #define _GNU_SOURCE
 #include <errno.h>
@@ -133,6 +135,22 @@ static void on_enable(struct avr_irq_t *irq, uint32_t value, void *param)
 {
 	(void)irq; (void)param;
 	drivers_enabled = value ? 0 : 1;   /* active low */
+}
+
+static int lamp = -1;   /* the lamp output: unknown until the pin is first written */
+
+static void set_lamp(int on)
+{
+	if (on == lamp)
+		return;
+	lamp = on;
+	printf("LAMP on=%d sim_us=%llu\n", lamp, (unsigned long long)cycles_to_us(sim_cycles()));
+}
+
+static void on_lamp(struct avr_irq_t *irq, uint32_t value, void *param)
+{
+	(void)irq; (void)param;
+	set_lamp(value != 0);
 }
 
 static uint64_t first_interval_us(const axis_t *a)
@@ -258,6 +276,10 @@ static void start_boot(void)
 {
 	uint64_t before = sim_cycles();
 	avr_reset(avr);
+	/* A reset makes every pin an input: the lamp's relay drops.  simavr
+	 * raises no pin change for it, so say it here. */
+	if (lamp == 1)
+		set_lamp(0);
 	stop_extint_polling();
 	cycle_offset = before - avr->cycle;
 	rx_len = 0;
@@ -431,6 +453,7 @@ static void attach_drivers(void)
 	watch_pin('D', 5, on_dir, &axes[0]);
 	watch_pin('D', 6, on_dir, &axes[1]);
 	watch_pin('B', 0, on_enable, NULL);
+	watch_pin('C', 3, on_lamp, NULL);
 	stop_extint_polling();
 }
 

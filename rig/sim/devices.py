@@ -3,7 +3,9 @@
 SimGimbal quantises to motor steps, enforces limits (inherited) and moves with
 trapezoidal speed profiles, so a move takes a realistic time that the
 simulated clock advances instantly. SimCamera renders the World at the
-gimbal's current pose and zoom, never exposing before ``not_before``.
+gimbal's current pose and zoom, never exposing before ``not_before``. A
+SimLamp on the gimbal's board output lights the bench: a camera that is given
+one sees the bench as at night while it is off.
 """
 
 from __future__ import annotations
@@ -50,12 +52,30 @@ class AxisMotion:
         return math.copysign(covered, distance)
 
 
+DARK_GAIN = 0.03  # what is left of the bench's light with the lamp off (a dark room at night)
+
+
+@dataclass
+class SimLamp:
+    """The bench lamp. ``working=False`` is a lamp that does not light when
+    switched on (a blown bulb, a relay wired to nothing)."""
+
+    on: bool = False
+    working: bool = True
+
+    @property
+    def lit(self) -> bool:
+        return self.on and self.working
+
+
 class SimGimbal(Gimbal):
     def __init__(self, clock: SimClock, limits: GimbalLimits = GimbalLimits(),
                  steps: StepSize = StepSize(), pan: AxisMotion = AxisMotion(),
-                 tilt: AxisMotion = AxisMotion(), start: tuple[float, float] = (0.0, 0.0)):
+                 tilt: AxisMotion = AxisMotion(), start: tuple[float, float] = (0.0, 0.0),
+                 lamp: SimLamp | None = None):
         super().__init__(limits, steps)
         self.clock = clock
+        self.lamp = lamp if lamp is not None else SimLamp()  # on the board's output, as on the real boards
         self.motion = (pan, tilt)
         self._origin = steps.quantise(*start)
         self._target = self._origin
@@ -82,6 +102,9 @@ class SimGimbal(Gimbal):
         pan, tilt = (a + m.travelled(b - a, t) for m, a, b in zip(self.motion, self._origin, self._target))
         return self.steps.quantise(pan, tilt)
 
+    def switch_lamp(self, on: bool) -> None:
+        self.lamp.on = on
+
     def describe(self) -> dict[str, object]:
         return {**super().describe(), "firmware": "simulated", "state": "Run" if self.is_moving() else "Idle"}
 
@@ -102,8 +125,10 @@ class SimZoom:
 
 class SimCamera(Camera):
     def __init__(self, world: World, gimbal: SimGimbal, zoom: SimZoom, clock: SimClock,
-                 width: int = 1920, height: int = 1080, day: int = 0, seed: int = 0, fps: float = 30.0):
+                 width: int = 1920, height: int = 1080, day: int = 0, seed: int = 0, fps: float = 30.0,
+                 lamp: SimLamp | None = None):
         self.world, self.gimbal, self.zoom, self.clock = world, gimbal, zoom, clock
+        self.lamp = lamp  # None: the bench is lit whatever selfcam switches
         self.width, self.height = width, height
         self.day = day
         self.seed = seed
@@ -124,7 +149,10 @@ class SimCamera(Camera):
         self.clock.sleep(self.frame_period)  # the exposure and read-out
         rng = np.random.default_rng([self.seed, self.frames])
         self.frames += 1
-        return self.world.render(self.view(), self.day, rng)
+        frame = self.world.render(self.view(), self.day, rng)
+        if self.lamp is not None and not self.lamp.lit:
+            frame = (frame.astype(np.float32) * DARK_GAIN).astype(np.uint8)
+        return frame
 
     def truth(self, subject_id: str) -> SubjectTruth:
         """Where the subject is in the current view (simulation only)."""

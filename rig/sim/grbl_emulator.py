@@ -45,7 +45,9 @@ What it does as GRBL 1.1h documents (gnea/grbl doc/markdown, source 1.1h):
   G54-G59); a soft reset keeps the position.
 
 G-code subset: G0 G1 G4 G10 L2/L20 G17-G19 G20 G21 G53 G54-G59 G80 G90 G91 G92
-G92.1 G94, M5 M9, words F L N P X Y Z. Other G-codes (arcs, probing, G28...)
+G92.1 G94, M5 M8 M9 (the flood coolant output, which a lab wires to its lamp:
+set after a buffer sync, off after every reset and alarm as in mc_reset()),
+words F L N P X Y Z. Other G-codes (arcs, probing, G28...)
 answer error:20 where a real GRBL would run them; ``$C``, ``$J=``, ``$N``,
 ``$SLP``, ``$RST`` answer error:3; overrides are ignored.
 
@@ -189,6 +191,8 @@ class GrblEmulator:
         self.status_requests = 0  # every '?' that reached GRBL, answered or not
         self.ignored_resets = 0  # Ctrl-X that GRBL threw away (inside an alarm's delay)
         self.resets = 0
+        self.coolant = False  # the flood coolant output: the lamp, where a lab wires one to it
+        self.coolant_changes: list[tuple[float, bool]] = []  # (wall time, on) at each switch
         self._lock = threading.RLock()
         self._t0 = time.monotonic()
         self._wake_r, self._wake_w = os.pipe()
@@ -401,6 +405,7 @@ class GrblEmulator:
         self._power_on(now)
 
     def _reset_volatile(self, now: float) -> None:
+        self._set_coolant(False)  # mc_reset() stops spindle and coolant
         self._rx = bytearray()
         self._line = bytearray()
         self._line_flags: set[str] = set()
@@ -460,6 +465,7 @@ class GrblEmulator:
         """protocol_exec_rt_system(): ALARM:N, report_alarm_message's delay, then a
         hard or soft limit locks GRBL until a reset; the others end in a reset."""
         self._freeze_motion()
+        self._set_coolant(False)  # the alarm comes through mc_reset(), which stops the coolant
         self._pending = None
         self._state = "Alarm"
         self._say(f"ALARM:{code}")
@@ -737,10 +743,16 @@ class GrblEmulator:
             self._wco_counter = 0
             return True
         if block.spindle_or_coolant:
-            return self._sync(lambda: None)
+            return self._sync(lambda: self._set_coolant(block.coolant) if block.coolant is not None else None)
         if axes:
             return self._motion(axes, block.non_modal == 53, now)
         return True
+
+    def _set_coolant(self, on: bool) -> None:
+        """coolant_set_state(): the CNC Shield's CoolEn pin (A3)."""
+        if on != self.coolant:
+            self.coolant = on
+            self.coolant_changes.append((time.monotonic(), on))
 
     def _work_offset(self) -> list[float]:
         return [c + g for c, g in zip(self.coordinate_systems[self._coordinate_index], self._g92)]
@@ -881,7 +893,7 @@ class GrblEmulator:
     def _parser_state(self) -> str:
         motion = {0: "G0", 1: "G1", MOTION_NONE: "G80"}[self._motion_mode]
         return (f"[GC:{motion} G{54 + self._coordinate_index} G17 {'G20' if self._inches else 'G21'} "
-                f"{'G90' if self._absolute else 'G91'} G94 M5 M9 T0 F{self._feed:g} S0]")
+                f"{'G90' if self._absolute else 'G91'} G94 M5 {'M8' if self.coolant else 'M9'} T0 F{self._feed:g} S0]")
 
     # -- homing ----------------------------------------------------------------------------------
 
@@ -982,6 +994,8 @@ class GrblEmulator:
         else:
             self._ovr_counter = REPORT_OVR_REFRESH[busy] - 1
             fields.append("Ov:100,100,100")
+            if self.coolant:
+                fields.append("A:F")  # accessory states ride with the overrides
         return fields
 
 
@@ -1019,7 +1033,7 @@ G_GROUPS = {0: "motion", 1: "motion", 80: "motion", 4: "non_modal", 10: "non_mod
             92: "non_modal", 92.1: "non_modal", 17: "plane", 18: "plane", 19: "plane", 20: "units",
             21: "units", 90: "distance", 91: "distance", 94: "feed_mode",
             **{54 + i: "coordinates" for i in range(6)}}
-M_GROUPS = {5: "spindle", 9: "coolant"}
+M_GROUPS = {5: "spindle", 8: "coolant", 9: "coolant"}
 VALUE_LETTERS = frozenset("FLNPXYZ")
 NON_NEGATIVE = frozenset("FNP")
 
@@ -1038,6 +1052,7 @@ class GcodeBlock:
     l: float | None = None
     axes: dict[str, float] | None = None
     spindle_or_coolant: bool = False
+    coolant: bool | None = None  # M8 flood on, M9 off
 
     @classmethod
     def from_words(cls, words: list[tuple[str, float, str]]) -> "GcodeBlock":
@@ -1063,6 +1078,8 @@ class GcodeBlock:
         groups.add(table[code])
         if letter == "M":
             self.spindle_or_coolant = True
+            if code in (8, 9):
+                self.coolant = code == 8
         elif table[code] == "motion":
             self.motion = code
         elif table[code] == "non_modal":

@@ -115,7 +115,7 @@ def _calibrate_site(site: Site, pattern: cal.Pattern, args: argparse.Namespace, 
         dataclasses.replace(calibration, extra=extra).save(out)
         print(f"added the recentring measurements to {out}")
     finally:
-        built.rig.close()
+        built.close()
 
 
 def _parse_centre(text: str | None) -> tuple[float, float] | None:

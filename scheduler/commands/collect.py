@@ -78,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"stopped: {error}; nothing was added to {layout.csv}", file=sys.stderr)
         return 1
     finally:
-        built.rig.close()
+        built.close()
     if result.rows:
         append_labels(layout.csv, result.rows)
     for problem in result.problems:

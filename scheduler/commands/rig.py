@@ -3,15 +3,19 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from typing import Any
 
 from rig.camera import CameraError
 from rig.gimbal import GimbalError
+from rig.lights import LightsError
 from rig.problems import BadInput, Problem
-from scheduler.rigs import BuiltRig, build_rig
+from scheduler.locks import RIG_LOCK, Busy, exclusive
+from scheduler.rigs import BuiltRig, build_rig, lamp_only
 from scheduler.roster import Roster
+from scheduler.runner import state_dir
 from scheduler.site import Site, load_site
 from scheduler.tomlcheck import KeyLines
 
@@ -26,9 +30,13 @@ HELP = """Talk to the rig a site config describes.
           wrong and the fix). Exit code 0: all well; 1: the rig has problems;
           2: the site config (or the port it names) is wrong
 
+  lights  switch the lamp of the site's [lights] table on or off by hand
+          (to check its wiring); refused while a night holds the rig
+
 examples:
   selfcam rig check --site configs/site.toml
-  selfcam rig check --site configs/site.toml --frame /tmp/test-frame.png"""
+  selfcam rig check --site configs/site.toml --frame /tmp/test-frame.png
+  selfcam rig lights on --site configs/site.toml"""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -36,9 +44,35 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     check = actions.add_parser("check", help="connect and report on camera, gimbal and calibration")
     check.add_argument("--site", type=Path, help="site config (default: as for `night`)")
     check.add_argument("--frame", type=Path, help="also save the test frame here")
+    lights = actions.add_parser("lights", help="switch the lamp on or off by hand")
+    lights.add_argument("state", choices=("on", "off"))
+    lights.add_argument("--site", type=Path, help="site config (default: as for `night`)")
 
 
 def run(args: argparse.Namespace) -> int:
+    return switch_lights(args) if args.action == "lights" else check(args)
+
+
+def switch_lights(args: argparse.Namespace) -> int:
+    site = load_site(args.site)
+    if site["lights"]["switch"] == "none":
+        raise BadInput([Problem(str(site.path), "selfcam does not switch this site's lamp; set switch = "
+                                                "\"gimbal\" or \"relay\"", item="lights", key="switch",
+                                value="none")])
+    try:
+        with exclusive(state_dir(site) / RIG_LOCK, f"selfcam rig lights {args.state}"), lamp_only(site) as lamp:
+            lamp.switch(args.state == "on")
+    except Busy as error:
+        print(f"error: the rig is busy: {error}", file=sys.stderr)
+        return 1
+    except (GimbalError, LightsError) as error:
+        print(f"error: the lamp could not be switched {args.state}: {error}", file=sys.stderr)
+        return 1
+    print(f"lamp {args.state} ({site['lights']['switch']})")
+    return 0
+
+
+def check(args: argparse.Namespace) -> int:
     site = load_site(args.site)
     print(f"site {site.name} ({site.path}), rig {site.rig_id}: gimbal {site['gimbal']['backend']}, "
           f"camera {site['camera']['backend']}")
@@ -52,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
         except (GimbalError, CameraError) as error:
             problems.append(at.device_fault(error))
         finally:
-            built.rig.close()
+            built.close()
         _report_calibration(site, built, at, problems)
     for problem in problems:
         print(f"PROBLEM: {problem}")
