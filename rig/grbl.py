@@ -567,7 +567,7 @@ class GrblGimbal(Gimbal):
         self._send_one(f"G10 L20 P1 X{pan:.3f} Y{tilt:.3f}")
         self._last_known = (pan, tilt)
 
-    def check_settings(self) -> list["Disagreement"]:
+    def check_settings(self) -> list[Disagreement]:
         """Read ``$$`` and the work offset afresh and compare GRBL's step, travel,
         soft-limit and homing settings with the limits and steps this driver was given."""
         self.grbl_settings = self._with_reconnect(self._read_settings)

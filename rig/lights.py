@@ -45,14 +45,18 @@ class Lights(abc.ABC):
     @abc.abstractmethod
     def _switch(self, on: bool) -> None: ...
 
+    @abc.abstractmethod
     def close(self) -> None:
-        """Release the lamp's port, if it has one of its own."""
+        """Release the lamp's port, where it has one of its own."""
 
 
 class NoLamp(Lights):
     name = "none"
 
     def _switch(self, on: bool) -> None:
+        pass
+
+    def close(self) -> None:
         pass
 
 
@@ -75,6 +79,9 @@ class BoardLamp(Lights):
 
     def _switch(self, on: bool) -> None:
         self.board.switch_lamp(on)
+
+    def close(self) -> None:
+        pass  # the port is the gimbal's, closed with it
 
 
 def parse_hex_bytes(text: str) -> bytes:

@@ -65,7 +65,7 @@ class Access:
     from_lab: bool
 
     @classmethod
-    def make(cls, token: str | None) -> "Access":
+    def make(cls, token: str | None) -> Access:
         return cls(token, True) if token else cls(secrets.token_urlsafe(24), False)
 
     def granted(self, offered: str | None) -> bool:

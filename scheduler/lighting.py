@@ -34,7 +34,7 @@ class LightSettings:
     dark_level: float  # mean brightness (0..255) below which a frame is too dark to image
 
     @classmethod
-    def of(cls, site: Site) -> "LightSettings":
+    def of(cls, site: Site) -> LightSettings:
         table = site["lights"]
         return cls(switched=table["switch"] != "none", settle_s=float(table["settle_s"]),
                    retry_settle_s=float(table["retry_settle_s"]), dark_level=float(table["dark_level"]))

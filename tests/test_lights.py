@@ -29,9 +29,8 @@ from scheduler.rigs import build_rig
 from scheduler.roster import load_roster
 from scheduler.runner import NightHooks, NightRequest, run_night, state_dir
 from scheduler.site import load_site
-from tests.conftest import REPO
+from tests.conftest import REPO  # real_site (conftest): the GRBL emulator and an OpenCV video camera
 from tests.night_sites import shrink
-from tests.test_real_rig import real_site  # noqa: F401  (the GRBL emulator + OpenCV video site)
 
 pytestmark = pytest.mark.timeout(120)
 

@@ -15,8 +15,8 @@ from tqdm import tqdm
 from rig.problems import bad_input
 from scheduler.locks import Busy
 from scheduler.night import NightWatcher, PlantResult
-from scheduler.roster import load_roster
 from scheduler.notify import Notifier, settings_from_site, summary_of_outcome
+from scheduler.roster import load_roster
 from scheduler.runner import NightOutcome, NightRequest, run_night, sim_day, state_dir
 from scheduler.site import load_site
 
