@@ -54,6 +54,7 @@ from selfcam_jax.policy import Policy
 DEVICE_ERRORS = (CameraError, GimbalError)
 NO_SPACE_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
 STORED_POSITION = "stored_position"
+BEST_FRAME = "best_frame"  # a run that did not converge saved the view its policy scored best
 GONE_PLANTS_TO_STOP = 2  # a gimbal gone on this many plants in a row is dead: its reconnects failed twice
 
 
@@ -91,13 +92,14 @@ class PlantResult:
     rig_seconds: float = 0.0
     image: str = ""
     error: str = ""
-    fallback: str = ""  # "", the fallback policy's name, or "stored_position"
+    fallback: str = ""  # "", the fallback policy's name, "stored_position"; "+best_frame" when the best view was saved
     attempts: int = 1
     device_failure: bool = False  # failed because the camera or gimbal did
     device_gone: bool = False  # failed because the gimbal's port went away for good
     truth: dict | None = None  # the simulator's truth for the final view
     trace: list[dict] = field(default_factory=list)
     policy_runs: list[dict] = field(default_factory=list)  # each policy tried: name, outcome, steps
+    best_step: int | None = None  # not converged: the move whose view was saved, when not the last
 
     @property
     def converged(self) -> bool:
@@ -136,6 +138,15 @@ class PolicyRun:
     action: Action | None = None
     steps: int = 0
     trace: list[dict] = field(default_factory=list)
+    best: tuple[float, int, Pose, Action] | None = None  # (score, step, pose, action) of the best view so far
+    best_step: int | None = None  # the step whose view the run ended on, when not its last
+
+    def consider(self, step: int, pose: Pose, action: Action) -> None:
+        """Keep the view the policy itself judged nearest done: the smallest
+        offset, a zoom step counting as a twentieth of the frame per level."""
+        score = math.hypot(action.dx, action.dy) + 0.05 * abs(action.dz)
+        if self.best is None or score < self.best[0]:
+            self.best = (score, step, pose, action)
 
 
 def centre_plant(ctx: NightContext, plant: Plant, on_step: Callable[[int, Action], None] | None = None
@@ -173,9 +184,11 @@ def _centre_with_fallbacks(ctx: NightContext, plant: Plant, on_step) -> tuple[np
 
 
 def _result(plant: Plant, run: PolicyRun, fallback: str, error: str = "") -> PlantResult:
+    if run.best_step is not None:  # said in the manifest's fallback column as in the sidecar
+        fallback = "+".join(part for part in (fallback, BEST_FRAME) if part)
     return PlantResult(plant, status="converged" if run.outcome == "converged" else "not_converged",
                        steps=run.steps, pose=run.pose, action=run.action, fallback=fallback, error=error,
-                       trace=list(run.trace))
+                       trace=list(run.trace), best_step=run.best_step)
 
 
 def drive(ctx: NightContext, plant: Plant, policy: Policy, on_step: Callable[[int, Action], None] | None,
@@ -194,6 +207,7 @@ def drive(ctx: NightContext, plant: Plant, policy: Policy, on_step: Callable[[in
         run.trace.append({"step": step, "policy": policy.name, "pan": pose.pan, "tilt": pose.tilt,
                           "zoom": pose.zoom, **action.as_dict()})
         run.action, run.steps = action, step
+        run.consider(step, pose, action)
         if on_step:
             on_step(step, action)
         if action.converged:
@@ -204,12 +218,25 @@ def drive(ctx: NightContext, plant: Plant, policy: Policy, on_step: Callable[[in
             return _misbehaved(run, problem)
         if step == ctx.settings.max_steps:
             run.reason = f"not converged in {ctx.settings.max_steps} moves"
-            return run
+            return _back_to_best(ctx, run)
         target = next_pose(ctx, run.frame, pose, action)
         problem = wander(plant, target, ctx.settings.max_wander_deg) if checked else None
         if problem:
             return _misbehaved(run, f"at move {step}: {problem}")
         pose = run.pose = rig.move_to(*target)
+    return run
+
+
+def _back_to_best(ctx: NightContext, run: PolicyRun) -> PolicyRun:
+    """A run that did not converge ends on the view its policy scored best:
+    the rig goes back there, so the saved image, its pose and (on the
+    simulator) its truth all belong to that view."""
+    _, step, pose, action = run.best
+    if step == run.steps:
+        return run
+    run.pose = ctx.rig.move_to(pose.pan, pose.tilt, pose.zoom)
+    run.frame, run.action, run.best_step = ctx.rig.frame(), action, step
+    run.reason += f"; saved the best view it saw (move {step})"
     return run
 
 
@@ -445,6 +472,6 @@ def _sidecar(ctx: NightContext, result: PlantResult, taken: dt.datetime, image_n
         "treatment": plant.treatment, "timezone": str(taken.tzinfo),
         "stored_position": {"pan": plant.pan, "tilt": plant.tilt, "zoom": plant.zoom},
         "conversion": ctx.settings.conversion, "rig_id": ctx.rig_id, "attempts": result.attempts,
-        "final_action": result.action.as_dict() if result.action else None,
+        "final_action": result.action.as_dict() if result.action else None, "best_view_step": result.best_step,
         "policy_runs": result.policy_runs, "truth": result.truth, "trace": result.trace, **ctx.extra_sidecar,
     }

@@ -1,0 +1,71 @@
+"""A plant whose policy never converges: the night goes back to the view the
+policy itself scored best and saves that one, marked ``best_frame`` in the
+sidecar and the manifest, with the pose (and, simulated, the truth) of that
+view; a run whose last view is its best saves it as it stands."""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+
+import pytest
+
+from scheduler.captures import CaptureStore
+from scheduler.night import BEST_FRAME, LoopSettings, NightContext, image_plant
+from scheduler.rigs import build_rig
+from scheduler.roster import load_roster
+from scheduler.site import load_site
+from selfcam_jax.action import Action
+from tests.night_sites import shrink
+
+
+class Scripted:
+    """A policy that answers a fixed sequence of pan offsets, never "centred"."""
+
+    name, model_id = "scripted", "scripted-v1"
+
+    def __init__(self, offsets: list[float]):
+        self.offsets, self.calls = offsets, 0
+
+    def __call__(self, frame, zoom_level=None) -> Action:
+        dx = self.offsets[min(self.calls, len(self.offsets) - 1)]
+        self.calls += 1
+        return Action.from_offsets(dx, 0.0, 0)
+
+
+def one_plant(sim_site, policy, tmp_path):
+    site = load_site(shrink(sim_site))
+    roster = load_roster(site.roster_path, site.limits)
+    built = build_rig(site, roster, 3)
+    store = CaptureStore(tmp_path / "captures")
+    start = dt.datetime(2026, 12, 4, 22, tzinfo=dt.timezone.utc)
+    ctx = NightContext(built.rig, built.calibration, policy, store, dt.date(2026, 12, 4),
+                       clock_to_time=lambda t: start + dt.timedelta(seconds=t),
+                       settings=LoopSettings(max_steps=4))
+    try:
+        camera = built.rig.camera
+        result = image_plant(ctx, roster.plants[0], lambda pid: {"dx": camera.truth(pid).dx})
+    finally:
+        built.close()
+    return result, store
+
+
+def test_the_best_view_is_saved_when_the_policy_never_converges(sim_site, tmp_path):
+    result, store = one_plant(sim_site, Scripted([0.30, -0.20, 0.04, -0.15, 0.25]), tmp_path)
+    assert result.status == "not_converged" and result.fallback == BEST_FRAME
+    best = result.trace[2]
+    assert (result.pose.pan, result.pose.tilt, result.pose.zoom) == pytest.approx(
+        (best["pan"], best["tilt"], best["zoom"]))
+    assert result.action.dx == pytest.approx(0.04), "the action recorded is the best view's"
+    row = store.rows()[0]
+    assert row["fallback"] == BEST_FRAME and float(row["pan"]) == pytest.approx(best["pan"])
+    sidecar = json.loads((store.root / row["sidecar"]).read_text())
+    assert sidecar["fallback"] == BEST_FRAME and len(sidecar["trace"]) == 5, "every step stays in the trace"
+    assert sidecar["best_view_step"] == 2
+
+
+def test_a_run_that_ends_on_its_best_view_saves_it_as_it_is(sim_site, tmp_path):
+    result, _ = one_plant(sim_site, Scripted([0.30, 0.20, 0.15, 0.10, 0.05]), tmp_path)
+    assert result.status == "not_converged" and result.fallback == "" and result.best_step is None
+    last = result.trace[-1]
+    assert (result.pose.pan, result.pose.tilt) == pytest.approx((last["pan"], last["tilt"]))
