@@ -17,8 +17,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
-import os
-import platform
 import statistics
 import tempfile
 import threading
@@ -32,6 +30,7 @@ from scheduler.captures import CaptureStore
 from scheduler.cli import main as selfcam
 from scheduler.dashboard import Access, create_app
 from scheduler.site import load_site
+from selfcam_jax import machine
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -53,13 +52,6 @@ def timed_get(url: str) -> float:
     with urllib.request.urlopen(url) as response:
         response.read()
     return time.perf_counter() - started
-
-
-def cpu_model() -> str:
-    for line in Path("/proc/cpuinfo").read_text().splitlines() if Path("/proc/cpuinfo").exists() else []:
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return platform.processor() or platform.machine()
 
 
 def pages(site_path: Path) -> list[str]:
@@ -96,7 +88,7 @@ def main() -> None:
         http = make_server("127.0.0.1", 0, app, threaded=True)
         threading.Thread(target=http.serve_forever, daemon=True).start()
         base = f"http://127.0.0.1:{http.server_port}"
-        print(f"\n{cpu_model()}, {os.cpu_count()} cores; {args.nights} nights × 8 plants at {args.width} px\n")
+        print(f"\n{machine.summary(machine.describe())}; {args.nights} nights × 8 plants at {args.width} px\n")
         print("| page | cold s | warm s (median of 5) |\n|---|---:|---:|")
         for page in pages(site_path):
             cold = timed_get(base + page)

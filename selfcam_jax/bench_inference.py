@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from selfcam_jax import machine
 from selfcam_jax.nets import (
     SaliencyAugmentedNet,
     build_frame_to_action,
@@ -200,13 +201,7 @@ def benchmark_model(model: BenchModel, settings: BenchSettings) -> dict[str, Any
             "max_rel_diff": relative,
             "size": settings.size, "width": settings.width, "frames_timed":
                 settings.frames * settings.rounds, "xla_options": contenders.compiler_options,
-            **_torch_settings(), "load_avg_1min": round(os.getloadavg()[0], 2)}
-
-
-def _torch_settings() -> dict[str, Any]:
-    import torch
-    return {"torch_threads": torch.get_num_threads(),
-            "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "default")}
+            "machine": machine.describe(with_torch=True), "load_avg_1min": round(os.getloadavg()[0], 2)}
 
 
 def format_table(rows: list[dict[str, Any]]) -> str:
@@ -219,4 +214,6 @@ def format_table(rows: list[dict[str, Any]]) -> str:
                      f"{row['gflops']:>7.2f}")
     loads = ", ".join(f"{row['load_avg_1min']:.1f}" for row in rows)
     lines.append(f"(medians per frame; ratio = JAX / PyTorch; load average during the rows: {loads})")
+    if rows:
+        lines.append(f"machine: {machine.summary(rows[0]['machine'])}")
     return "\n".join(lines)

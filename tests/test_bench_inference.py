@@ -39,6 +39,21 @@ def test_json_rows_on_a_tiny_saliency_model(monkeypatch, capsys):
     assert "xla_cpu_experimental_ynn_fusion_type" in row["xla_options"]
     # Both sides ran the same weights: the outputs agree.
     assert row["max_rel_diff"] < 1e-4
+    # The machine the numbers belong to.
+    machine = row["machine"]
+    assert machine["cpu"] and machine["cores"] >= 1 and isinstance(machine["isa"], list)
+    assert machine["jax"] and machine["torch"] and machine["torch_threads"] >= 1
+
+
+def test_the_table_names_its_machine():
+    from selfcam_jax import machine
+
+    info = machine.describe(with_torch=True)
+    row = {"model": "m", "jax_ms": 1.0, "torch_ms": 2.0, "ratio": 0.5, "cpu_ratio": 0.5, "params": 1,
+           "gflops": 0.1, "load_avg_1min": 0.5, "machine": info}
+    table = bench_inference.format_table([row])
+    assert table.splitlines()[-1] == f"machine: {machine.summary(info)}"
+    assert info["cpu"] in table and f"JAX {info['jax']}" in table and "PyTorch" in table
 
 
 @pytest.mark.parametrize("argv, message", [
