@@ -20,8 +20,11 @@ from rig.gimbal import Gimbal
 class Zoom(Protocol):
     level: int
 
+    pixels: str  # what ``crop`` keeps: "native-crop" (digital zoom) or "optical" (the camera's full frame)
+
     def set_level(self, level: int) -> None: ...
     def apply(self, frame: np.ndarray) -> np.ndarray: ...
+    def crop(self, frame: np.ndarray) -> np.ndarray: ...
 
 
 @dataclass(frozen=True)
@@ -35,6 +38,7 @@ class Rig:
     def __init__(self, camera: Camera, gimbal: Gimbal, zoom: Zoom, clock: Clock):
         self.camera, self.gimbal, self.zoom, self.clock = camera, gimbal, zoom, clock
         self._settled_at = clock.now()
+        self._last_raw: np.ndarray | None = None
 
     def pose(self) -> Pose:
         pan, tilt = self.gimbal.position()
@@ -47,8 +51,17 @@ class Rig:
         return self.pose()
 
     def frame(self) -> np.ndarray:
-        raw = self.camera.grab(not_before=self._settled_at)
-        return check_frame(self.zoom.apply(raw), type(self.camera).__name__)
+        """What the policy sees: the zoom level's view at the sensor's size."""
+        raw = check_frame(self.camera.grab(not_before=self._settled_at), type(self.camera).__name__)
+        self._last_raw = raw
+        return self.zoom.apply(raw)
+
+    def last_view_pixels(self) -> np.ndarray:
+        """The last frame's view at the camera's own pixels (no upsampling):
+        what a saved image holds by default."""
+        if self._last_raw is None:
+            raise RuntimeError("no frame taken yet")
+        return self.zoom.crop(self._last_raw)
 
     def close(self) -> None:
         try:

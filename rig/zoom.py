@@ -1,8 +1,10 @@
-"""Zoom levels (SPEC §2): level n = 0..16 keeps the centred window of
-(1 − n/20) of the width and height. Digital zoom crops that window and scales
-it back to the sensor size, so every frame has the same size and a level-n
-frame is exactly what a lens of focal length f₀ / (1 − n/20) would see; an
-optical-zoom backend maps level n to that focal length instead."""
+"""Zoom levels (docs/conventions.md, Zoom levels): level n = 0..16 keeps the
+centred window of (1 − n/20) of the width and height. Digital zoom crops that
+window and scales it back to the sensor size for the policy, so every frame it
+sees has the same size and a level-n frame is what a lens of focal length
+f₀ / (1 − n/20) would see; an optical-zoom backend maps level n to that focal
+length instead. The night saves the window's own pixels (``crop``), not the
+scaled copy, unless the site asks for the scaled one."""
 
 from __future__ import annotations
 
@@ -43,15 +45,24 @@ class DigitalZoom:
     def set_level(self, level: int) -> None:
         self.level = check_level(level)
 
-    def apply(self, frame: np.ndarray) -> np.ndarray:
+    pixels = "native-crop"  # what a saved image holds: the sensor's own pixels of the window
+
+    def crop(self, frame: np.ndarray) -> np.ndarray:
+        """The level's centred window, at the sensor's own pixels."""
         if self.level == 0:
             return frame
         height, width = frame.shape[:2]
         keep = window_fraction(self.level)
         crop_w, crop_h = round(width * keep), round(height * keep)
         x0, y0 = (width - crop_w) // 2, (height - crop_h) // 2
-        crop = frame[y0:y0 + crop_h, x0:x0 + crop_w]
-        return cv2.resize(crop, (width, height), interpolation=cv2.INTER_LINEAR)
+        return frame[y0:y0 + crop_h, x0:x0 + crop_w]
+
+    def apply(self, frame: np.ndarray) -> np.ndarray:
+        """The window scaled back to the sensor's size: what a policy is shown."""
+        if self.level == 0:
+            return frame
+        height, width = frame.shape[:2]
+        return cv2.resize(self.crop(frame), (width, height), interpolation=cv2.INTER_LINEAR)
 
 
 def framing_level(extent_w: float, extent_h: float, level: int, fill: float = 0.8) -> int:

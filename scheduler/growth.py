@@ -17,14 +17,18 @@ and is left out; a green rim that the leaves have grown over joins the plant,
 so image plants in pots that are not green (or use a PlantCV workflow with a
 region of interest) when the area must be exact. Area is given in pixels of the image and in
 pixels at zoom level 0 (``area_px0``): a level-n image shows (1 − n/20) of the
-width and height, so its pixels cover (1 − n/20)² of the area a level-0 pixel
-does. Nights imaged at different zoom levels can then be compared.
+width and height of the level-0 view. Saved at the camera's own pixels (the
+default: the crop itself), a pixel of it is a level-0 pixel; saved scaled back
+to the sensor's size (or through an optical zoom), it covers (1 − n/20)² of
+one. The sidecar's ``sensor_size`` says which. Nights imaged at different zoom
+levels can then be compared.
 """
 
 from __future__ import annotations
 
 import datetime as dt
 import html
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -48,6 +52,7 @@ class Capture:
     time: dt.datetime
     zoom: int
     image: Path
+    sensor_width: int | None = None  # the camera's frame width at zoom 0; None: the image is that wide
 
 
 @dataclass(frozen=True)
@@ -69,8 +74,18 @@ def load_series(captures: str | Path) -> list[Capture]:
             continue
         latest[(row["plant_id"], row["night"])] = Capture(
             row["plant_id"], dt.date.fromisoformat(row["night"]), dt.datetime.fromisoformat(row["time"]),
-            int(row["zoom"]) if row.get("zoom") else 0, captures / row["image"])
+            int(row["zoom"]) if row.get("zoom") else 0, captures / row["image"],
+            _sensor_width(captures / row["sidecar"]) if row.get("sidecar") else None)
     return sorted(latest.values(), key=lambda c: (c.plant_id, c.night))
+
+
+def _sensor_width(sidecar: Path) -> int | None:
+    """From the sidecar; captures made before it was recorded were saved at the sensor's size."""
+    try:
+        size = json.loads(sidecar.read_text()).get("sensor_size")
+    except (OSError, ValueError):
+        return None
+    return int(size[0]) if size else None
 
 
 def plant_mask(image_bgr: np.ndarray, min_exg: float = MIN_EXG) -> np.ndarray:
@@ -135,10 +150,13 @@ def _rings_the_centre(component: np.ndarray) -> bool:
     return bool(holes[centre]) and np.count_nonzero(holes) > np.count_nonzero(component)
 
 
-def projected_area(image_bgr: np.ndarray, zoom: int = 0) -> tuple[int, float]:
-    """(pixels of plant, the same in pixels at zoom level 0)."""
+def projected_area(image_bgr: np.ndarray, zoom: int = 0, sensor_width: int | None = None) -> tuple[int, float]:
+    """(pixels of plant, the same in pixels at zoom level 0). ``sensor_width``:
+    the camera's width at zoom 0 (None: the image is that wide, as a scaled or
+    optically zoomed view is)."""
     pixels = int(np.count_nonzero(plant_mask(image_bgr)))
-    return pixels, pixels * window_fraction(zoom) ** 2
+    level0_pixels_per_pixel = window_fraction(zoom) * (sensor_width or image_bgr.shape[1]) / image_bgr.shape[1]
+    return pixels, pixels * level0_pixels_per_pixel ** 2
 
 
 def measure(series: list[Capture]) -> list[Area]:
@@ -147,7 +165,7 @@ def measure(series: list[Capture]) -> list[Area]:
         image = cv2.imread(str(capture.image))
         if image is None:
             raise ValueError(f"{capture.image}: cannot be read as an image")
-        pixels, at_zoom0 = projected_area(image, capture.zoom)
+        pixels, at_zoom0 = projected_area(image, capture.zoom, capture.sensor_width)
         areas.append(Area(capture.plant_id, capture.night, capture.zoom, pixels, at_zoom0))
     return areas
 

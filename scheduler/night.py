@@ -124,6 +124,7 @@ class NightContext:
     min_free_bytes: int = 0
     free_bytes: Callable[[], int] | None = None  # default: the captures folder's file system
     on_event: Callable[..., None] = lambda event, **fields: None  # retries and results, for the journal
+    save_upsampled: bool = False  # save the policy's scaled view instead of the camera's own pixels of it
 
 
 @dataclass
@@ -336,7 +337,7 @@ def image_plant(ctx: NightContext, plant: Plant, truth: Callable[[str], dict] | 
     result.attempts = attempt
     if truth is not None:
         result.truth = truth(plant.id)
-    _save(ctx, frame, result)
+    _save(ctx, frame if ctx.save_upsampled else ctx.rig.last_view_pixels(), result)
     return result
 
 
@@ -473,5 +474,7 @@ def _sidecar(ctx: NightContext, result: PlantResult, taken: dt.datetime, image_n
         "stored_position": {"pan": plant.pan, "tilt": plant.tilt, "zoom": plant.zoom},
         "conversion": ctx.settings.conversion, "rig_id": ctx.rig_id, "attempts": result.attempts,
         "final_action": result.action.as_dict() if result.action else None, "best_view_step": result.best_step,
+        "saved_pixels": "upsampled" if ctx.save_upsampled else ctx.rig.zoom.pixels,
+        "sensor_size": list(ctx.rig.camera.resolution),
         "policy_runs": result.policy_runs, "truth": result.truth, "trace": result.trace, **ctx.extra_sidecar,
     }

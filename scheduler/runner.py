@@ -216,6 +216,7 @@ def _context(request: NightRequest, built: BuiltRig, policy: Policy, store: Capt
                         rig_id=site.rig_id, extra_sidecar=extra,
                         fallback_policy=hooks.wrap_fallback(classical_policy(site)),
                         retry=retry, min_free_bytes=int(site["site"]["min_free_mb"]) * 1_000_000,
+                        save_upsampled=bool(site["camera"]["save_upsampled"]),
                         free_bytes=hooks.free_bytes, on_event=on_event)
 
 

@@ -106,6 +106,7 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "height": Field((int,), default=1080, check=in_range(16, 20000)),
         "source": Field((str, int), default=0, allowed="a device index, a file path or a URL"),
         "exposure": Field((int, float), default=0.0, allowed="a number (0 = automatic)"),
+        "save_upsampled": Field((bool,), default=False),
     },
     "sim": {
         "seed": Field((int,), default=7),

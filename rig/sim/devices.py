@@ -111,7 +111,9 @@ class SimGimbal(Gimbal):
 
 class SimZoom:
     """The simulated camera renders each level exactly, as an optical zoom would;
-    ``apply`` therefore leaves frames as they are."""
+    ``apply`` and ``crop`` therefore leave frames as they are."""
+
+    pixels = "optical"
 
     def __init__(self, level: int = 0):
         self.level = check_level(level)
@@ -120,6 +122,9 @@ class SimZoom:
         self.level = check_level(level)
 
     def apply(self, frame: np.ndarray) -> np.ndarray:
+        return frame
+
+    def crop(self, frame: np.ndarray) -> np.ndarray:
         return frame
 
 
