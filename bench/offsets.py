@@ -23,7 +23,7 @@ from collections.abc import Callable
 import cv2
 import numpy as np
 
-from rig import rotation_pairs as rp
+from bench import rotation_pairs as rp
 from rig.offsets import OffsetSettings, estimate_offset
 
 TARGET_S = 1.0

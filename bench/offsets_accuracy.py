@@ -2,7 +2,7 @@
 pairs of views at random pan/tilt, for the table in docs/labels.md.
 
 Pairs come from two sources with an exact answer: views of a rotating pinhole
-camera rendered from real photographs (rig/rotation_pairs.py) and the
+camera rendered from real photographs (bench/rotation_pairs.py) and the
 project's simulated world (rig/sim/world.py). Each pair is labelled by the
 homography fit and, where both images have one size, by the thesis's plain
 mean of match displacements, from the same matches.
@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from rig import rotation_pairs as rp
+from bench import rotation_pairs as rp
 from rig.offsets import OffsetSettings, detect_features, estimate_from_matches, match_features
 
 # (source, setup, scene, pairs): the target is the first two rows.

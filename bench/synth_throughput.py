@@ -21,7 +21,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from rig.synth import SynthRecipe, synthesise
+from selfcam_data.synth import synthesise
+from selfcam_data.synth_recipe import SynthRecipe
 
 
 def measure(recipe: SynthRecipe, workers: int) -> dict[str, float]:

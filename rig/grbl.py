@@ -37,7 +37,7 @@ import serial
 import serial.tools.list_ports
 
 from rig.gimbal import Gimbal, GimbalError, GimbalLimits, StepSize
-from rig.problems import BadInput, Problem
+from validation.problems import BadInput, Problem
 from rig.sketch_gimbal import BANNER_PREFIX as SKETCH_BANNER_PREFIX
 
 log = logging.getLogger(__name__)

@@ -12,7 +12,7 @@ from typing import Protocol
 
 import numpy as np
 
-from rig.camera import Camera, check_frame
+from rig.cameras import Camera, check_frame
 from rig.clock import Clock
 from rig.gimbal import Gimbal
 

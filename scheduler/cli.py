@@ -8,7 +8,7 @@ import importlib
 import sys
 from collections.abc import Sequence
 
-from rig.problems import BadInput
+from validation.problems import BadInput
 
 # One module per subcommand, in the order `selfcam --help` lists them.
 COMMAND_MODULES = [

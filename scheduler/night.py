@@ -36,8 +36,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from rig.calibration import Calibration
-from rig.camera import CameraError
+from rig.calibration.model import Calibration
+from rig.cameras import CameraError
 from rig.gimbal import GimbalError, LimitError
 from rig.rig import Pose, Rig
 from rig.zoom import clamp_level

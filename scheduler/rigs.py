@@ -6,11 +6,11 @@ from __future__ import annotations
 import datetime as dt
 from dataclasses import dataclass
 
-from rig.calibration import Calibration
-from rig.camera import Camera
+from rig.calibration.model import Calibration
+from rig.cameras import Camera
 from rig.clock import SimClock, WallClock
 from rig.gimbal import Gimbal
-from rig.problems import bad_input
+from validation.problems import bad_input
 from rig.rig import Rig
 from rig.sim.devices import SimCamera, SimGimbal, SimZoom
 from rig.sim.world import World, WorldConfig
@@ -68,9 +68,9 @@ def _real_camera(site: Site, clock: WallClock) -> Camera:
     c = site["camera"]
     exposure = float(c["exposure"]) or None
     if c["backend"] == "opencv":
-        from rig.opencv_camera import OpenCVCamera
+        from rig.cameras.opencv import OpenCVCamera
         return OpenCVCamera(c["source"], width=c["width"], height=c["height"], exposure=exposure, clock=clock)
-    from rig.spinnaker_camera import SpinnakerCamera
+    from rig.cameras.spinnaker import SpinnakerCamera
     serial = str(c["source"]) if c["source"] not in (0, "", "0") else None
     return SpinnakerCamera(serial, width=c["width"], height=c["height"], exposure_us=exposure, clock=clock)
 

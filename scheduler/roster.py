@@ -16,9 +16,9 @@ import tomlkit
 
 from rig.files import atomic_write_text
 from rig.gimbal import GimbalLimits
-from rig.problems import ProblemList, bad_input
+from validation.problems import ProblemList, bad_input
 from rig.zoom import Z_MAX
-from scheduler.tomlcheck import Field, KeyLines, check_table, in_range, parse_toml, read_toml
+from validation.toml import Field, KeyLines, check_table, in_range, parse_toml, read_toml
 
 ID_PATTERN = re.compile(r"^[A-Za-z0-9-]+$")
 

@@ -17,9 +17,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from rig.camera import CameraError
+from rig.cameras import CameraError
 from rig.gimbal import GimbalError
-from rig.problems import bad_input
+from validation.problems import bad_input
 from scheduler.captures import CaptureStore
 from scheduler.journal import Journal, Recovery, Run, recover
 from scheduler.locks import RIG_LOCK, exclusive
@@ -28,7 +28,7 @@ from scheduler.night import (LoopSettings, NightContext, NightProgress, NightWat
 from scheduler.rigs import BuiltRig, build_rig, sim_start_time
 from scheduler.roster import Plant, Roster
 from scheduler.site import Site
-from scheduler.tomlcheck import resolve
+from validation.toml import resolve
 from selfcam_jax.action import DeadBands
 from selfcam_jax.classical import ClassicalPolicy
 from selfcam_jax.policy import Policy, load_policy

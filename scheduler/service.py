@@ -44,7 +44,7 @@ from apscheduler.triggers.cron import CronTrigger
 from sqlalchemy.exc import OperationalError
 
 from rig.files import atomic_write_text
-from rig.problems import BadInput
+from validation.problems import BadInput
 from scheduler.journal import JOURNAL_FOLDER, Journal, Run
 from scheduler.locks import RIG_LOCK, SCHEDULER_LOCK, Busy, exclusive, holder
 from scheduler.night import NightWatcher, PlantResult

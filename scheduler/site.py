@@ -16,8 +16,8 @@ from typing import Any
 from apscheduler.triggers.cron import CronTrigger
 
 from rig.gimbal import GimbalLimits, StepSize
-from rig.problems import ProblemList
-from scheduler.tomlcheck import Field, KeyLines, check_table, in_range, one_of, read_toml, resolve
+from validation.problems import ProblemList
+from validation.toml import Field, KeyLines, check_table, in_range, one_of, read_toml, resolve
 
 DEFAULT_SITE = Path("configs/site.toml")
 EXAMPLE_SITE = Path("configs/site.example.toml")

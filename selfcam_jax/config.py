@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from rig.problems import ProblemList, bad_input
+from validation.problems import ProblemList, bad_input
 from selfcam_jax.data import AugmentConfig
 from selfcam_jax.nets import ARCHITECTURES, HEAD_KINDS, SALIENCY_BACKBONES
 

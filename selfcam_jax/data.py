@@ -1,4 +1,5 @@
-"""Input pipeline (SPEC §6, thesis 4.4–4.5.1): labels CSV -> augmented batches.
+"""Input pipeline (thesis 4.4–4.5.1): labels CSV -> augmented batches. Where a
+data set's images and masks are is selfcam_data/layout.py.
 
 One example is read from disk, augmented and resized in NumPy/OpenCV:
 
@@ -43,12 +44,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from rig.labels import LabelRow, read_labels, resolve_image
-from rig.problems import BadInput, bad_input
 from rig.zoom import Z_MAX, window_fraction
+from selfcam_data.labels import LabelRow, read_labels
+from selfcam_data.layout import RECIPE_JSON, mask_name, resolve_image
 from selfcam_jax.binning import BinSpec
-
-MASKS_FOLDER, IMAGES_FOLDER = "masks", "images"
+from validation.problems import BadInput, bad_input
 
 
 @dataclass(frozen=True)
@@ -93,22 +93,13 @@ class Example:
     @classmethod
     def from_row(cls, csv_path: Path, row: LabelRow) -> "Example":
         image = resolve_image(csv_path, row.image)
-        return cls(image=image, mask=mask_path(csv_path, row.image), object_id=row.object_id,
+        return cls(image=image, mask=resolve_image(csv_path, mask_name(row.image)), object_id=row.object_id,
                    scene_id=row.scene_id, subset=row.subset, is_plant=row.is_plant,
                    dx=row.dx, dy=row.dy, zoom=row.zoom, width=row.width)
 
 
-def mask_path(csv_path: Path, image: str) -> Path:
-    """The subject mask of an image: ``masks/`` mirrors ``images/`` beside the CSV."""
-    parts = Path(image).parts
-    if IMAGES_FOLDER in parts:
-        index = parts.index(IMAGES_FOLDER)
-        parts = parts[:index] + (MASKS_FOLDER,) + parts[index + 1:]
-    return resolve_image(csv_path, str(Path(*parts)))
-
-
 def load_examples(csv_path: str | Path) -> list[Example]:
-    """Every row of a labels CSV (checked by ``rig.labels.read_labels``)."""
+    """Every row of a labels CSV (checked by ``selfcam_data.labels.read_labels``)."""
     csv_path = Path(csv_path)
     rows = read_labels(csv_path)
     if not rows:
@@ -150,7 +141,7 @@ def scene_kinds(dataset_dir: Path) -> dict[str, str]:
     """scene id -> "cluttered" / "uncluttered" from the data set's
     recipe.json: a ``scenes`` list of ``{"id", "cluttered"}``, or a
     ``selfcam synth`` recipe, whose scene plan is rebuilt from its seed."""
-    recipe = dataset_dir / "recipe.json"
+    recipe = dataset_dir / RECIPE_JSON
     if not recipe.is_file():
         return {}
     data = json.loads(recipe.read_text())
@@ -158,7 +149,7 @@ def scene_kinds(dataset_dir: Path) -> dict[str, str]:
         return {str(s["id"]): "cluttered" if s.get("cluttered", True) else "uncluttered"
                 for s in data["scenes"] if isinstance(s, dict) and "id" in s}
     try:
-        from rig.synth import SynthRecipe, plan_scenes
+        from selfcam_data.synth_recipe import SynthRecipe, plan_scenes
         plans = plan_scenes(SynthRecipe.from_json(data, str(recipe)))
     except (ImportError, BadInput):
         return {}

@@ -179,7 +179,7 @@ def evaluate_policy(policy, labels: str | Path, subset_name: str = "test", batch
     zoom crop seeded per image, as for validation)."""
     from tqdm import tqdm
 
-    from rig.problems import bad_input
+    from validation.problems import bad_input
     from selfcam_jax.data import AugmentConfig, Batches, PipelineConfig, load_examples, read_image, subset
 
     examples = subset(load_examples(labels), subset_name)

@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rig.problems import bad_input
+from validation.problems import bad_input
 from rig.zoom import clamp_level, window_fraction
 from selfcam_jax.action import Action, DeadBands
 from selfcam_jax.binning import MAGNITUDE_HEADS, BinSpec, actions_from_outputs

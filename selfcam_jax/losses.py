@@ -28,8 +28,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from rig.labels import read_labels
-from rig.problems import bad_input
+from selfcam_data.labels import read_labels
+from validation.problems import bad_input
 from selfcam_jax.binning import DIRECTION_HEADS, HEAD_NAMES, MAGNITUDE_HEADS, BinSpec, encode
 
 REGRESSION_L2_WEIGHT = 0.125  # thesis eq. 4.2
@@ -71,7 +71,7 @@ def class_weights(dx: np.ndarray, dy: np.ndarray, dz: np.ndarray,
 def class_weights_from_csv(path: str | Path, spec: BinSpec = BinSpec(),
                            subset: str = "train") -> dict[str, np.ndarray]:
     """Class weights from a labels CSV (SPEC §7, read and checked by
-    ``rig.labels.read_labels``): the rows of ``subset``, their ``dx``, ``dy``
+    ``selfcam_data.labels.read_labels``): the rows of ``subset``, their ``dx``, ``dy``
     and ``zoom`` (the optimal view's level, i.e. the zoom step from the image
     as stored, at level 0)."""
     rows = [row for row in read_labels(path) if row.subset == subset]

@@ -28,7 +28,7 @@ import jax
 import numpy as np
 from flax.core import unfreeze
 
-from rig.problems import ProblemList, bad_input
+from validation.problems import ProblemList, bad_input
 from selfcam_jax.nets.mobilenet import MobileNetV2
 from selfcam_jax.nets.pfa import PFA
 from selfcam_jax.nets.resnet import MultiHeadResNet

@@ -49,7 +49,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm import tqdm
 
 from rig.files import atomic_write_bytes, atomic_write_text
-from rig.problems import bad_input
+from validation.problems import bad_input
 from selfcam_jax import losses
 from selfcam_jax.binning import BinSpec, encode, regression_targets
 from selfcam_jax.config import TrainConfig, config_from_toml_text, config_to_toml

@@ -12,11 +12,10 @@ import cv2
 import numpy as np
 import pytest
 
-from rig import geometry
-from rig import calibrate as cal
-from rig.calibration import Calibration, CalibrationMismatch
+from rig.calibration import fit, geometry, recentring, sweep
+from rig.calibration.model import Calibration, CalibrationMismatch
 from rig.gimbal import StepSize
-from rig.problems import BadInput
+from validation.problems import BadInput
 from scheduler.cli import main
 
 REPO = Path(__file__).resolve().parents[1]
@@ -24,7 +23,7 @@ CHESSBOARDS = REPO / ".." / "shared" / "data" / "opencv-chessboard-left"
 needs_chessboards = pytest.mark.skipif(not CHESSBOARDS.is_dir(),
                                        reason=f"the shared chessboard photos are not at {CHESSBOARDS}")
 STEPS = StepSize()  # the thesis rig: 0.107° pan, 0.057° tilt
-PATTERN = cal.Pattern(9, 6, 24.5)
+PATTERN = fit.Pattern(9, 6, 24.5)
 
 
 def plain_opencv(folder: Path) -> tuple[np.ndarray, float]:
@@ -167,8 +166,8 @@ def test_calibration_at_another_resolution_is_refused(tmp_path):
 def test_ray_is_exact_across_the_field(tilt, zoom_level):
     calibration = Calibration.ideal(1920, 1080, 4800.0)
     true_K = calibration.camera_matrix(1920, 1080, zoom_level)
-    for _, dx, dy in cal.FIELD_POINTS:
-        exact = cal.exact_centring_pose(true_K, 1920, 1080, 10.0, tilt, dx, dy)
+    for _, dx, dy in recentring.FIELD_POINTS:
+        exact = recentring.exact_centring_pose(true_K, 1920, 1080, 10.0, tilt, dx, dy)
         pan, tilt_to = calibration.offset_to_target(dx, dy, width=1920, height=1080, zoom_level=zoom_level,
                                                     pan=10.0, tilt=tilt)
         assert abs(pan - exact[0]) < 1e-6 and abs(tilt_to - exact[1]) < 1e-6
@@ -184,9 +183,9 @@ def test_atan_and_thesis_follow_their_formulas_and_err_where_expected():
                                           method="thesis")
     # 240 px of a half-size frame at zoom 4 are 240·2·0.8 px of the calibrated frame.
     assert pan == pytest.approx(240 * 2 * 0.8 * calibration.degrees_per_pixel[0])
-    level = {(e.point, e.method): e for e in cal.recentring_errors(calibration, calibration.K, 1920, 1080,
+    level = {(e.point, e.method): e for e in recentring.recentring_errors(calibration, calibration.K, 1920, 1080,
                                                                      0.0, 0.0, STEPS)}
-    tilted = {(e.point, e.method): e for e in cal.recentring_errors(calibration, calibration.K, 1920, 1080,
+    tilted = {(e.point, e.method): e for e in recentring.recentring_errors(calibration, calibration.K, 1920, 1080,
                                                                       0.0, -35.0, STEPS)}
     assert level[("right edge", "atan")].worst_steps < 0.01  # exact on the axes when level
     assert level[("top-right corner", "atan")].worst_steps > 1  # not off the axes
@@ -214,7 +213,7 @@ def test_ray_undoes_lens_distortion():
 def test_euler_zyx_inverts_its_composition():
     roll, yaw, pitch = 7.0, -12.0, 25.0
     R = (_rotation("z", roll) @ _rotation("y", yaw) @ _rotation("x", pitch))
-    assert cal.euler_zyx(R) == pytest.approx((roll, yaw, pitch))
+    assert fit.euler_zyx(R) == pytest.approx((roll, yaw, pitch))
 
 
 def _rotation(axis: str, degrees: float) -> np.ndarray:
@@ -226,14 +225,14 @@ def _rotation(axis: str, degrees: float) -> np.ndarray:
 
 def synthetic_sweep(K: np.ndarray, size: tuple[int, int], centre: tuple[float, float],
                     origin: np.ndarray, axis_u: np.ndarray, axis_v: np.ndarray,
-                    reach: tuple[float, float] = (4.0, 2.5)) -> list[cal.View]:
+                    reach: tuple[float, float] = (4.0, 2.5)) -> list[fit.View]:
     """Exact corner positions of a board seen from a grid of gimbal poses."""
     board = origin + PATTERN.object_points()[:, :1] * axis_u + PATTERN.object_points()[:, 1:2] * axis_v
     views = []
-    for index, pose in enumerate(cal.grid_poses(centre, *reach, 30)):
+    for index, pose in enumerate(sweep.grid_poses(centre, *reach, 30)):
         uv = geometry.project(K, *pose, np.zeros(3), board / 1000.0)
         assert (uv > 0).all() and (uv < size).all()
-        views.append(cal.View(f"pose{index:02d}", uv.astype(np.float32).reshape(-1, 1, 2), pose))
+        views.append(fit.View(f"pose{index:02d}", uv.astype(np.float32).reshape(-1, 1, 2), pose))
     return views
 
 
@@ -247,7 +246,7 @@ def test_thesis_degrees_per_pixel_on_a_rotation_sweep(tilt):
     axis_v = np.array([0, 0, -24.5]) if tilt == 0 else np.array([0, -24.5, 0])
     origin = forward - 4 * axis_u - 2.5 * axis_v
     views = synthetic_sweep(K, (960, 540), (0.0, tilt), origin, axis_u / 24.5, axis_v / 24.5)
-    calibration = cal.build_calibration(views, PATTERN, (960, 540), rig_id="t", source="synthetic")
+    calibration = fit.build_calibration(views, PATTERN, (960, 540), rig_id="t", source="synthetic")
     assert calibration.K[0, 0] == pytest.approx(2400, rel=1e-3)
     per_pixel = math.degrees(1 / 2400)
     # The board's rotation per pixel is 1/f whatever the tilt ...
@@ -265,7 +264,7 @@ def test_a_board_that_hardly_moves_leaves_the_thesis_figure_out():
     axis_u, axis_v = np.array([1.0, 0, 0]), np.array([0, -1.0, 0])
     views = synthetic_sweep(K, (960, 540), (0.0, -35.0), forward - 98 * axis_u - 61 * axis_v, axis_u, axis_v,
                             reach=(0.3, 0.2))
-    calibration = cal.build_calibration(views, PATTERN, (960, 540), rig_id="t", source="synthetic")
+    calibration = fit.build_calibration(views, PATTERN, (960, 540), rig_id="t", source="synthetic")
     assert calibration.degrees_per_pixel is None and calibration.K[0, 0] == pytest.approx(2400, rel=1e-3)
     with pytest.raises(BadInput, match="ray"):
         calibration.offset_to_target(0.1, 0.0, width=960, height=540, zoom_level=0, pan=0, tilt=-35,
@@ -273,7 +272,7 @@ def test_a_board_that_hardly_moves_leaves_the_thesis_figure_out():
 
 
 def test_grid_poses_start_at_the_centre_and_snake():
-    poses = cal.grid_poses((1.0, -30.0), 5.0, 2.0, 54)
+    poses = sweep.grid_poses((1.0, -30.0), 5.0, 2.0, 54)
     assert poses[0] == (1.0, -30.0) and len(poses) >= 55
     pans = [p for p, _ in poses[1:]]
     assert min(pans) == pytest.approx(-4.0) and max(pans) == pytest.approx(6.0)
@@ -306,7 +305,7 @@ def test_on_rig_calibration_recovers_focal_and_recentres(tmp_path):
     assert abs(fx / 2400 - 1) < 0.01 and abs(fy / 2400 - 1) < 0.01
     for table in data["recentring_truth"].values():
         ray = [e for e in table if e["method"] == "ray"]
-        assert len(ray) == len(cal.FIELD_POINTS)
+        assert len(ray) == len(recentring.FIELD_POINTS)
         assert all(abs(e["pan_steps"]) <= 1 and abs(e["tilt_steps"]) <= 1 for e in ray)
     measured = [e for e in data["recentring_measured"] if e["method"] == "ray"]
     assert all(abs(e["pan_steps"]) <= 1 and abs(e["tilt_steps"]) <= 1 for e in measured)
@@ -327,7 +326,7 @@ def test_no_board_in_view_is_bad_input():
     gimbal, zoom = SimGimbal(clock), SimZoom()
     rig = Rig(SimCamera(world, gimbal, zoom, clock, 320, 180), gimbal, zoom, clock)
     with pytest.raises(BadInput) as error:
-        cal.calibrate_on_rig(rig, PATTERN, centre=(0.0, -30.0))
+        sweep.calibrate_on_rig(rig, PATTERN, centre=(0.0, -30.0))
     assert "point the camera at the board" in str(error.value)
 
 

@@ -14,10 +14,10 @@ import cv2
 import numpy as np
 import pytest
 
-from rig.camera import CameraError
+from rig.cameras import CameraError
 from rig.clock import SimClock, WallClock
-from rig.opencv_camera import OpenCVCamera
-from rig.problems import BadInput
+from rig.cameras.opencv import OpenCVCamera
+from validation.problems import BadInput
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -215,7 +215,7 @@ def test_a_live_stream_that_goes_away_fails_clearly_and_reconnects(live):
 # -- FLIR Spinnaker ----------------------------------------------------------------------------------
 
 def test_spinnaker_backend_imports_without_pyspin_and_says_how_to_install():
-    import rig.spinnaker_camera as spinnaker  # must import with no PySpin anywhere
+    import rig.cameras.spinnaker as spinnaker  # must import with no PySpin anywhere
 
     if importlib.util.find_spec("PySpin") is not None:
         pytest.skip("PySpin is installed here: the import guard cannot be exercised")

@@ -1,4 +1,4 @@
-"""The capture program (rig/collect.py, `selfcam collect`) on the simulated rig:
+"""The capture program (selfcam_data/collect.py, `selfcam collect`) on the simulated rig:
 the truth operator and the jog-key operator, labels against the truth, retries
 when a label cannot be measured, and the data set checks."""
 
@@ -15,11 +15,13 @@ import cv2
 import numpy as np
 import pytest
 
-from rig.collect import (CollectionAborted, CollectSettings, Layout, LineKeys, ObjectInfo, OffsetBounds,
-                         SiftLabeller, TerminalKeys, TerminalOperator, check_dataset, collect_object, keys_from)
-from rig.labels import read_labels, write_labels
+from selfcam_data.check import check_dataset
+from selfcam_data.collect import CollectionAborted, CollectSettings, ObjectInfo, OffsetBounds, SiftLabeller, collect_object
+from selfcam_data.collect_ui import LineKeys, TerminalKeys, TerminalOperator, keys_from
+from selfcam_data.layout import Layout, mask_name
+from selfcam_data.labels import read_labels, write_labels
 from rig.offsets import estimate_offset
-from rig.synth import SimOperator, SimWitness
+from selfcam_data.synth import SimOperator, SimWitness
 from scheduler.cli import main
 from scheduler.rigs import build_rig
 from scheduler.roster import load_roster
@@ -64,7 +66,7 @@ def test_truth_operator_collects_labels_that_agree_with_the_simulator(built, tmp
         assert row.x_px == pytest.approx(row.dx * 160) and row.inliers >= 12
     assert max(max(abs(r.dx), abs(r.dy)) for r in offsets) > 0.2  # the offsets really move
     image = cv2.imread(str(tmp_path / offsets[0].image))
-    mask = cv2.imread(str(tmp_path / Layout.mask_name(offsets[0].image)), cv2.IMREAD_UNCHANGED)
+    mask = cv2.imread(str(tmp_path / mask_name(offsets[0].image)), cv2.IMREAD_UNCHANGED)
     assert image.shape == (180, 320, 3) and mask.shape == (180, 320)
     assert set(np.unique(mask)) <= {0, 255} and mask.any()
 
@@ -208,7 +210,7 @@ def test_collect_command_on_a_real_rig_grbl_and_a_camera(tmp_path, monkeypatch, 
     camera reading a video of a textured scene that drifts; keys from a script."""
     from skimage.data import astronaut
 
-    from rig.calibration import Calibration
+    from rig.calibration.model import Calibration
     from rig.sim.grbl_emulator import GrblEmulator
     from test_real_rig import ROSTER, SITE
 

@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from rig.problems import BadInput
+from validation.problems import BadInput
 from rig.zoom import window_fraction
 from selfcam_jax.binning import BinSpec
 from selfcam_jax.data import (EVAL_AUGMENT, AugmentConfig, Batches, PipelineConfig, colour_jitter,

@@ -22,7 +22,7 @@ from pathlib import Path
 import cv2
 import pytest
 
-from rig.camera import CameraError
+from rig.cameras import CameraError
 from rig.sim.faults import Fault, FaultPlan
 from scheduler.captures import CaptureStore
 from scheduler.cli import main

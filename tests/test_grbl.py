@@ -15,7 +15,7 @@ import serial
 
 from rig.gimbal import GimbalError, GimbalLimits, LimitError, StepSize
 from rig.grbl import GRBL_ALARMS, GRBL_ERRORS, GrblAlarm, GrblError, GrblGimbal, parse_status
-from rig.problems import BadInput
+from validation.problems import BadInput
 from rig.sim.grbl_emulator import GrblEmulator
 
 pytestmark = pytest.mark.timeout(60)

@@ -11,10 +11,10 @@ import cv2
 import numpy as np
 import pytest
 
-from rig import rotation_pairs as rp
-from rig.labels import (COLUMNS, LabelRow, append_labels, format_labels, read_labels, rebase,
-                        resolve_image, write_labels)
-from rig.problems import BadInput
+from bench import rotation_pairs as rp
+from selfcam_data.labels import COLUMNS, LabelRow, append_labels, format_labels, read_labels, rebase, write_labels
+from selfcam_data.layout import resolve_image
+from validation.problems import BadInput
 from scheduler.cli import main
 
 
@@ -145,7 +145,7 @@ def test_rebase_keeps_rows_pointing_at_the_same_files(tmp_path):
                                                            ("/data/b.jpg", "")]
 
 
-# -- `selfcam label`: photos paired by file name (rig/autolabel.py) -------------------------
+# -- `selfcam label`: photos paired by file name (selfcam_data/autolabel.py) -------------------------
 
 PHONE = rp.phone_view(640, 480, 52.0)  # a 2× phone lens
 

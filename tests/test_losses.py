@@ -10,8 +10,8 @@ import numpy as np
 import optax
 import pytest
 
-from rig.labels import LabelRow, write_labels
-from rig.problems import BadInput
+from selfcam_data.labels import LabelRow, write_labels
+from validation.problems import BadInput
 from selfcam_jax.binning import HEAD_NAMES, BinSpec, encode, regression_targets
 from selfcam_jax.losses import (class_weights, class_weights_from_csv, classification_loss,
                                 edge_hold_loss, inverse_support_weights, regression_loss,

@@ -1,6 +1,6 @@
 """Offset labels from image pairs (rig/offsets.py) against exactly known answers:
 crops of one photo (a pure shift, independent of any camera model) and views
-of a rotating pinhole camera (rig/rotation_pairs.py)."""
+of a rotating pinhole camera (bench/rotation_pairs.py)."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 import pytest
 
-from rig import rotation_pairs as rp
+from bench import rotation_pairs as rp
 from rig.offsets import OffsetSettings, estimate_offset, local_distortion
 
 RIG_720 = rp.rig_view(1280, 720)  # f = 3200 px

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from rig.problems import BadInput
+from validation.problems import BadInput
 from selfcam_jax.binning import BinSpec
 from selfcam_jax.nets import (SaliencyAugmentedNet, build_frame_to_action, build_saliency,
                               init_variables)

@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from rig.calibration import Calibration
+from rig.calibration.model import Calibration
 from rig.sim.grbl_emulator import GrblEmulator
 from scheduler.cli import main
 

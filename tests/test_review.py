@@ -1,4 +1,4 @@
-"""`selfcam review` and rig/review.py: contact sheets, dropping rows by id on the
+"""`selfcam review` and selfcam_data/review.py: contact sheets, dropping rows by id on the
 command line or at a prompt, the cleaned copy and its log; the original CSV
 is never touched."""
 
@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from rig import review
-from rig.labels import LabelRow, read_labels, write_labels
-from rig.problems import BadInput
+from selfcam_data import review
+from selfcam_data.labels import LabelRow, read_labels, write_labels
+from validation.problems import BadInput
 from scheduler.cli import main
 
 

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from rig.gimbal import GimbalLimits
-from rig.problems import BadInput
+from validation.problems import BadInput
 from scheduler import roster as roster_file
 from scheduler.cli import main
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from rig.problems import BadInput
+from validation.problems import BadInput
 from scheduler.site import load_site
 from tests.conftest import SITE_TEMPLATE
 

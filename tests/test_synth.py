@@ -1,4 +1,4 @@
-"""Synthetic data sets (rig/synth.py, `selfcam synth`): the plan and its split,
+"""Synthetic data sets (selfcam_data/synth.py, `selfcam synth`): the plan and its split,
 the lens that sets the zoom level, and a tiny set made end to end — its layout,
 masks and labels, resuming, and an exact rebuild from its recipe in parallel."""
 
@@ -13,11 +13,12 @@ import cv2
 import numpy as np
 import pytest
 
-from rig.collect import check_dataset
-from rig.labels import read_labels
-from rig.problems import BadInput
+from selfcam_data.check import check_dataset
+from selfcam_data.labels import read_labels
+from validation.problems import BadInput
 from rig.sim.world import View, World
-from rig.synth import SynthRecipe, build_world, choose_lens, plan_scenes, synthesise
+from selfcam_data.synth import build_world, choose_lens, synthesise
+from selfcam_data.synth_recipe import SynthRecipe, plan_scenes
 from scheduler.cli import main
 
 # Two one-subject scenes, rendered and labelled at 640×360 and stored at 160×90.
@@ -55,9 +56,9 @@ def test_bad_recipes_are_named_setting_by_setting():
         SynthRecipe(images=0, reach=1.5, width=640, height=480).check()
     text = str(caught.value)
     assert "--images = 0" in text and "--reach = 1.5" in text and "aspect ratio" in text
-    with pytest.raises(BadInput, match="unknown setting"):
+    with pytest.raises(BadInput, match="unknown key in \\[recipe\\]"):
         SynthRecipe.from_json({"imags": 5}, "r.json")
-    with pytest.raises(BadInput, match="offsets = 'x': must be a int"):
+    with pytest.raises(BadInput, match="offsets = 'x': must be an integer, not str"):
         SynthRecipe.from_json({"offsets": "x"}, "r.json")
 
 

@@ -15,7 +15,7 @@ import jax
 import numpy as np
 import pytest
 
-from rig.problems import BadInput
+from validation.problems import BadInput
 from selfcam_jax.config import config_to_toml, config_from_toml_text, load_config
 from selfcam_jax.train import RunOptions, lr_schedule, train
 from tiny_dataset import make_dataset

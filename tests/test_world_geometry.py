@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rig import geometry
-from rig.calibration import Calibration
+from rig.calibration import geometry
+from rig.calibration.model import Calibration
 from rig.clock import SimClock
 from rig.gimbal import GimbalLimits, LimitError, StepSize
 from rig.sim.devices import AxisMotion, SimGimbal

@@ -11,7 +11,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from rig.labels import LabelRow, write_labels
+from selfcam_data.labels import LabelRow, write_labels
 from rig.zoom import framing_level
 
 

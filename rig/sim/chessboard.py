@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rig import geometry
+from rig.calibration import geometry
 from rig.sim.world import Lighting, Placed, World
 
 # Few texels, so the board is always magnified on screen, never minified: the

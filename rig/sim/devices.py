@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rig.camera import Camera
+from rig.cameras import Camera
 from rig.clock import SimClock
 from rig.gimbal import Gimbal, GimbalLimits, StepSize
 from rig.sim.world import SubjectTruth, View, World

@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from rig.camera import Camera, CameraError
+from rig.cameras import Camera, CameraError
 from rig.clock import Clock
 from rig.gimbal import Gimbal, GimbalError
 

@@ -2,7 +2,7 @@
 wall, seen by a pinhole camera on a pan-tilt head (SPEC §8 defaults).
 
 Every surface is a textured plane, and each view is rendered with the exact
-homography of the rotated pinhole camera for that plane (rig/geometry.py), so
+homography of the rotated pinhole camera for that plane (rig/calibration/geometry.py), so
 panning behaves as a rotation (straight lines bend into perspective), not as a
 shifted crop. The world knows the truth for any view: where each subject's
 centre and extent project, the zoom level that frames it, and a saliency mask.
@@ -20,7 +20,8 @@ from typing import Protocol
 import cv2
 import numpy as np
 
-from rig import geometry, zoom
+from rig import zoom
+from rig.calibration import geometry
 from rig.sim import textures
 from rig.sim.plants import Genome, Plant
 from rig.sim.props import EverydayObject, Prop

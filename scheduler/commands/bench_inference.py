@@ -8,7 +8,7 @@ import json
 import os
 import sys
 
-from rig.problems import ProblemList
+from validation.problems import ProblemList
 
 NAME = "inference"
 HELP = """JAX vs PyTorch per-frame CPU latency of the networks (batch 1, warm).

@@ -10,9 +10,9 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from rig import calibrate as cal
-from rig.calibration import Calibration
-from rig.problems import bad_input
+from rig.calibration import fit, recentring, sweep
+from rig.calibration.model import Calibration
+from validation.problems import bad_input
 from rig.sim.chessboard import Chessboard, board_in_front
 from rig.sim.world import View
 from scheduler.rigs import BuiltRig, build_rig
@@ -54,8 +54,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, help="calibration JSON to write (default: the site's "
                                                  f"`calibration` path, else {DEFAULT_OUT})")
     parser.add_argument("--rig-id", help="rig id to record (default: the site's, or the photo folder's name)")
-    parser.add_argument("--poses", type=int, default=cal.DEFAULT_POSES,
-                        help=f"rig: at least this many poses to visit (default: {cal.DEFAULT_POSES})")
+    parser.add_argument("--poses", type=int, default=sweep.DEFAULT_POSES,
+                        help=f"rig: at least this many poses to visit (default: {sweep.DEFAULT_POSES})")
     parser.add_argument("--centre", metavar="PAN,TILT",
                         help="rig: pose that centres the board (default: where the head stands; "
                              f"simulated rig: {SIM_BOARD_POSE[0]:g},{SIM_BOARD_POSE[1]:g})")
@@ -65,10 +65,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    pattern = cal.Pattern.parse(args.pattern, args.square)
+    pattern = fit.Pattern.parse(args.pattern, args.square)
     progress = _progress(args.quiet)
     if args.images is not None:
-        calibration = cal.calibrate_images(args.images, pattern, rig_id=args.rig_id or args.images.resolve().name,
+        calibration = fit.calibrate_images(args.images, pattern, rig_id=args.rig_id or args.images.resolve().name,
                                            progress=progress)
         _save(calibration, args.out or DEFAULT_OUT)
     else:
@@ -89,7 +89,7 @@ def _progress(quiet: bool):
     return wrap
 
 
-def _calibrate_site(site: Site, pattern: cal.Pattern, args: argparse.Namespace, out: Path, progress) -> None:
+def _calibrate_site(site: Site, pattern: fit.Pattern, args: argparse.Namespace, out: Path, progress) -> None:
     """Sweep, save the calibration, then (unless --no-check) measure how well
     each conversion recentres and save again with the measurements."""
     if args.poses < 9:
@@ -100,16 +100,16 @@ def _calibrate_site(site: Site, pattern: cal.Pattern, args: argparse.Namespace, 
         if built.simulated:
             centre = centre or SIM_BOARD_POSE
             _lay_board(built, pattern, centre)
-        calibration, views = cal.calibrate_on_rig(
+        calibration, views = sweep.calibrate_on_rig(
             built.rig, pattern, centre=centre, count=args.poses, rig_id=args.rig_id or site.rig_id,
             source=f"site:{site.path.resolve()}", frames_dir=args.frames, progress=progress)
         _save(calibration, out)
         if args.no_check:
             return
-        measured = cal.measure_recentring(built.rig, calibration, pattern, views, progress=progress)
+        measured = recentring.measure_recentring(built.rig, calibration, pattern, views, progress=progress)
         print("recentring measured on the rig (motor steps left to go; conversions: ray, atan, thesis):")
-        print(cal.recentring_table(measured))
-        extra = {**calibration.extra, "recentring_measured": cal.recentring_json(measured)}
+        print(recentring.recentring_table(measured))
+        extra = {**calibration.extra, "recentring_measured": recentring.recentring_json(measured)}
         if built.simulated:
             extra["recentring_truth"] = _print_truth(built, calibration)
         dataclasses.replace(calibration, extra=extra).save(out)
@@ -130,7 +130,7 @@ def _parse_centre(text: str | None) -> tuple[float, float] | None:
     return pan, tilt
 
 
-def _lay_board(built: BuiltRig, pattern: cal.Pattern, centre: tuple[float, float]) -> None:
+def _lay_board(built: BuiltRig, pattern: fit.Pattern, centre: tuple[float, float]) -> None:
     """Simulated rig: print the board and lay it on the bench where the head looks at ``centre``."""
     camera = built.rig.camera  # a SimCamera: the rig is simulated
     board = Chessboard(pattern.columns, pattern.rows, square_m=pattern.square / 1000.0)
@@ -151,10 +151,10 @@ def _print_truth(built: BuiltRig, calibration: Calibration) -> dict[str, list[di
           f"fy {calibration.K[1, 1] / f - 1:+.3%}")
     tables = {}
     for tilt in (0.0, SIM_BOARD_POSE[1]):
-        errors = cal.recentring_errors(calibration, true_K, width, height, 0.0, tilt, built.rig.gimbal.steps)
+        errors = recentring.recentring_errors(calibration, true_K, width, height, 0.0, tilt, built.rig.gimbal.steps)
         print(f"conversion error against the truth at pan 0°, tilt {tilt:g}° (motor steps):")
-        print(cal.recentring_table(errors))
-        tables[f"tilt {tilt:g}"] = cal.recentring_json(errors)
+        print(recentring.recentring_table(errors))
+        tables[f"tilt {tilt:g}"] = recentring.recentring_json(errors)
     return tables
 
 
@@ -183,7 +183,7 @@ def _dpp_lines(calibration: Calibration) -> list[str]:
     reference = f"; from K at the centre: x {from_K[0]:.5f}, y {from_K[1]:.5f}" if from_K else ""
     if thesis is None:
         return [f"  degrees per pixel (thesis method): not measured, the board moved less than "
-                f"{cal.MIN_SHIFT_FRACTION:.0%} of the image along an axis{reference}"]
+                f"{fit.MIN_SHIFT_FRACTION:.0%} of the image along an axis{reference}"]
     lines = [f"  degrees per pixel (thesis method): x {thesis[0]:.5f}, y {thesis[1]:.5f}{reference}"]
     if "degrees_per_pixel_gimbal" in calibration.extra:
         gimbal = calibration.extra["degrees_per_pixel_gimbal"]

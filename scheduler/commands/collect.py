@@ -8,14 +8,16 @@ from pathlib import Path
 
 import numpy as np
 
-from rig.collect import (CollectionAborted, CollectSettings, Layout, ObjectInfo, ObjectResult, OffsetBounds,
-                         TerminalOperator, collect_object, keys_from)
-from rig.labels import ID_PATTERN, SUBSETS, append_labels, read_labels
-from rig.problems import BadInput, Problem, bad_input
-from rig.synth import SimOperator, SimWitness
 from scheduler.rigs import BuiltRig, build_rig
 from scheduler.roster import load_roster
 from scheduler.site import load_site
+from selfcam_data.collect import (CollectionAborted, CollectSettings, ObjectInfo, ObjectResult, OffsetBounds,
+                                  collect_object)
+from selfcam_data.collect_ui import TerminalOperator, keys_from
+from selfcam_data.labels import ID_PATTERN, SUBSETS, append_labels, read_labels
+from selfcam_data.layout import Layout
+from selfcam_data.synth import SimOperator, SimWitness
+from validation.problems import BadInput, Problem, bad_input
 
 NAME = "collect"
 HELP = """Collect labelled images of one object (thesis 3.1). You centre the object with

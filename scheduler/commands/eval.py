@@ -30,7 +30,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rig.problems import bad_input
+    from validation.problems import bad_input
     from selfcam_jax.evaluate import evaluate_policy, markdown, write_report
     from selfcam_jax.policy import SHIPPED_MODEL_DIR
     from selfcam_jax.learned import LearnedPolicy

@@ -7,9 +7,9 @@ import argparse
 import sys
 from pathlib import Path
 
-from rig.autolabel import RowInfo, label_folders, plan_pairs
-from rig.labels import ID_PATTERN, SOURCES, SUBSETS, append_labels, write_labels
-from rig.problems import BadInput, Problem
+from selfcam_data.autolabel import RowInfo, label_folders, plan_pairs
+from selfcam_data.labels import ID_PATTERN, SOURCES, SUBSETS, append_labels, write_labels
+from validation.problems import BadInput, Problem
 from rig.zoom import Z_MAX
 
 NAME = "label"

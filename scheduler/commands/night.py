@@ -12,7 +12,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from rig.problems import bad_input
+from validation.problems import bad_input
 from scheduler.locks import Busy
 from scheduler.night import NightWatcher, PlantResult
 from scheduler.roster import load_roster

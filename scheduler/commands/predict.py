@@ -27,7 +27,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from rig.files import atomic_write_image
-    from rig.problems import bad_input
+    from validation.problems import bad_input
     from selfcam_jax.data import read_image
     from selfcam_jax.policy import load_policy
     from selfcam_jax.learned import LearnedPolicy

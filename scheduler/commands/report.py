@@ -6,7 +6,7 @@ import argparse
 import datetime as dt
 from pathlib import Path
 
-from rig.problems import bad_input
+from validation.problems import bad_input
 from scheduler.report import default_report_path, gather, nights_on_record, write_report
 from scheduler.site import load_site
 

@@ -8,9 +8,10 @@ import datetime as dt
 import sys
 from pathlib import Path
 
-from rig import review
-from rig.labels import LabelRow, read_labels
-from rig.problems import BadInput, Problem
+from selfcam_data import review
+from selfcam_data.labels import LabelRow, read_labels
+from selfcam_data.layout import review_outputs
+from validation.problems import BadInput, Problem
 
 NAME = "review"
 HELP = """Draw contact sheets (PNG pages: each image with its label as an arrow from the
@@ -44,7 +45,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     rows = read_labels(args.labels)
-    out_csv, log_path, sheets_dir = review.default_outputs(args.labels)
+    out_csv, log_path, sheets_dir = review_outputs(args.labels)
     outputs = {"--out": args.out or out_csv, "--log": args.log or log_path}
     review.check_outputs(args.labels, outputs)
     drops = _command_line_drops(args, len(rows))

@@ -5,9 +5,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from rig.camera import CameraError
+from rig.cameras import CameraError
 from rig.gimbal import GimbalError
-from rig.problems import BadInput
+from validation.problems import BadInput
 from scheduler.rigs import build_rig
 from scheduler.roster import Roster
 from scheduler.site import load_site

@@ -1,5 +1,5 @@
 """`selfcam synth`: a synthetic data set from the simulated rig, made through
-the capture program's own code path (rig/synth.py, docs/datasets.md)."""
+the capture program's own code path (selfcam_data/synth.py, docs/datasets.md)."""
 
 from __future__ import annotations
 
@@ -12,9 +12,10 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from rig.collect import check_dataset
-from rig.problems import BadInput, bad_input
-from rig.synth import SynthRecipe, SynthReport, synthesise
+from selfcam_data.check import check_dataset
+from validation.problems import BadInput, bad_input
+from selfcam_data.synth import SynthReport, synthesise
+from selfcam_data.synth_recipe import SynthRecipe
 
 NAME = "synth"
 HELP = """Make a labelled data set with the simulated rig: random scenes of plants and

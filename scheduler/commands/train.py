@@ -31,7 +31,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rig.problems import bad_input
+    from validation.problems import bad_input
     from selfcam_jax.config import load_config
     from selfcam_jax.train import RunOptions, initialize_distributed, train
 

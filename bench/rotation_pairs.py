@@ -31,7 +31,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from rig import geometry
+from rig.calibration import geometry
 
 SCENES = ("cluttered", "plain", "blank")
 SHARED_PLANTS = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "arabidopsis-topview"

@@ -17,7 +17,6 @@ still written.
 
 from __future__ import annotations
 
-import os
 from collections import defaultdict
 from collections.abc import Iterable
 from dataclasses import dataclass, field, replace
@@ -28,9 +27,10 @@ import numpy as np
 from PIL import Image
 from tqdm import tqdm
 
-from rig.labels import ID_PATTERN, LabelRow
+from selfcam_data.labels import ID_PATTERN, LabelRow
+from selfcam_data.layout import stored_name
 from rig.offsets import Features, OffsetSettings, detect_features, estimate_from_matches, match_features
-from rig.problems import Problem
+from validation.problems import Problem
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp")
 
@@ -216,17 +216,12 @@ def _label_offset(path: Path, centred: Features, centred_path: Path, object_id: 
         sizes = f"{centred.size[0]}×{centred.size[1]} against {offset.size[0]}×{offset.size[1]}"
         return Problem(str(path), f"no label against {centred_path.name} ({sizes}): {estimate.reason}")
     return _row(path, object_id, estimate.x_px, estimate.y_px, offset.size, out_csv, info,
-                centred_image=_relative(centred_path, out_csv), matches=estimate.matches,
+                centred_image=stored_name(centred_path, out_csv), matches=estimate.matches,
                 inliers=estimate.inliers)
 
 
 def _row(path: Path, object_id: str, x_px: float, y_px: float, size: tuple[int, int], out_csv: Path,
          info: RowInfo, **extra) -> LabelRow:
-    return LabelRow.from_pixels(image=_relative(path, out_csv), object_id=object_id, scene_id=info.scene_id,
+    return LabelRow.from_pixels(image=stored_name(path, out_csv), object_id=object_id, scene_id=info.scene_id,
                                 subset=info.subset, is_plant=info.is_plant, x_px=x_px, y_px=y_px,
                                 width=size[0], height=size[1], zoom=info.zoom, source=info.source, **extra)
-
-
-def _relative(path: Path, out_csv: Path) -> str:
-    """The image path as the CSV stores it: relative to the CSV's folder."""
-    return Path(os.path.relpath(path.resolve(), out_csv.resolve().parent)).as_posix()

@@ -1,10 +1,11 @@
-"""Making a calibration (thesis 5.1, SPEC §8): find a chessboard in views,
-fit K and distortion with OpenCV, measure each view's residual, and derive the
-thesis's degrees-per-pixel from the views' rotations.
+"""Making a calibration (thesis 5.1): find a chessboard in views, fit K and
+distortion with OpenCV, measure each view's residual, and derive the thesis's
+degrees-per-pixel from the views' rotations.
 
-Views come either from photos in a folder or from an on-rig sweep: the gimbal
-visits a grid of poses around a board it was pointed at, and each pose's frame
-is searched for the board. The result is a ``rig.calibration.Calibration``.
+Views come either from photos in a folder (here) or from an on-rig sweep
+(``rig.calibration.sweep``: the gimbal visits a grid of poses around a board it
+was pointed at). The result is a ``rig.calibration.model.Calibration``; how well
+its conversions recentre is measured by ``rig.calibration.recentring``.
 """
 
 from __future__ import annotations
@@ -19,12 +20,8 @@ from typing import TypeVar
 import cv2
 import numpy as np
 
-from rig import geometry
-from rig.calibration import METHODS, Calibration
-from rig.files import atomic_write_image
-from rig.gimbal import StepSize
-from rig.problems import ProblemList, bad_input
-from rig.rig import Rig
+from rig.calibration.model import Calibration
+from validation.problems import ProblemList, bad_input
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff")
 # The corner refinement window and stop rule of OpenCV's own calibration sample.
@@ -40,7 +37,7 @@ T = TypeVar("T")
 Progress = Callable[[Iterable[T]], Iterable[T]]
 
 
-def _no_progress(items: Iterable[T]) -> Iterable[T]:
+def no_progress(items: Iterable[T]) -> Iterable[T]:
     return items
 
 
@@ -132,7 +129,7 @@ def image_files(folder: str | Path) -> list[Path]:
     return files
 
 
-def read_images(files: Sequence[Path], progress: Progress = _no_progress) -> list[tuple[str, np.ndarray]]:
+def read_images(files: Sequence[Path], progress: Progress = no_progress) -> list[tuple[str, np.ndarray]]:
     """Every file decoded; all must decode and share one size."""
     problems = ProblemList(str(Path(files[0]).parent))
     frames = []
@@ -159,7 +156,7 @@ def _check_one_size(frames: Sequence[tuple[str, np.ndarray]], problems: ProblemL
 
 
 def detect_views(frames: Sequence[tuple[str, np.ndarray]], pattern: Pattern, source: str,
-                 progress: Progress = _no_progress) -> tuple[list[View], list[str]]:
+                 progress: Progress = no_progress) -> tuple[list[View], list[str]]:
     """The views in which the board is found, and the names where it is not.
     Raises BadInput when it is missing from most of them."""
     views, missing = [], []
@@ -356,251 +353,10 @@ def _per_view_table(views: Sequence[View], fit: Fit, rotations: np.ndarray,
 
 
 def calibrate_images(folder: str | Path, pattern: Pattern, *, rig_id: str = "unknown",
-                     progress: Progress = _no_progress) -> Calibration:
+                     progress: Progress = no_progress) -> Calibration:
     """The calibration from a folder of chessboard photos."""
     frames = read_images(image_files(folder), progress)
     views, missing = detect_views(frames, pattern, str(folder), progress)
     height, width = frames[0][1].shape[:2]
     return build_calibration(views, pattern, (width, height), rig_id=rig_id,
                              source=f"images:{Path(folder).resolve()}", skipped=missing)
-
-
-# ----------------------------------------------------------------- on the rig
-
-DEFAULT_POSES = 54  # the thesis used more than 50 views
-PROBE_DEG = 1.0  # a first small move on each axis tells how far the board moves per degree
-MARGIN_FRACTION = 0.04  # the board keeps this share of the frame clear of the edges
-
-
-def capture_view(rig: Rig, pattern: Pattern, pan: float, tilt: float,
-                 name: str) -> tuple[View | None, np.ndarray]:
-    """Move, grab a frame exposed after the move, and look for the board."""
-    pose = rig.move_to(pan, tilt, 0)
-    frame = rig.frame()
-    corners = find_corners(frame, pattern)
-    view = None if corners is None else View(name, corners, (pose.pan, pose.tilt))
-    return view, frame
-
-
-def sweep_range(rig: Rig, pattern: Pattern, centre: View, image_size: tuple[int, int]) -> tuple[float, float]:
-    """How far (degrees) the head can pan and tilt either way from ``centre``
-    with the whole board staying in view: a probe move on each axis measures
-    the board's pixels per degree, and the free room around it in the centred
-    view divides by that."""
-    corners = centre.corners.reshape(-1, 2)
-    span = corners.max(axis=0) - corners.min(axis=0)
-    square = span / (np.array(pattern.size) - 1)  # the outer squares reach one more square out
-    board_half = span / 2 + square
-    room = np.array(image_size) / 2 - np.abs(centre.centroid - np.array(image_size) / 2)
-    free = room - board_half - MARGIN_FRACTION * np.array(image_size)
-    if np.any(free < 0.1 * np.array(image_size)):
-        raise bad_input("calibration target", "the chessboard fills too much of the frame for the head to move "
-                                              "it around: put it further from the camera or use a smaller board")
-    pixels_per_degree = [_probe(rig, pattern, centre, axis) for axis in (0, 1)]
-    return free[0] / pixels_per_degree[0], free[1] / pixels_per_degree[1]
-
-
-def _probe(rig: Rig, pattern: Pattern, centre: View, axis: int) -> float:
-    """Pixels the board moves per degree along one axis (0 pan, 1 tilt)."""
-    step = PROBE_DEG
-    while step >= PROBE_DEG / 8:
-        pan, tilt = centre.pose[0] + step * (axis == 0), centre.pose[1] + step * (axis == 1)
-        view, _ = capture_view(rig, pattern, pan, tilt, "probe")
-        if view is not None:
-            moved = abs(view.centroid[axis] - centre.centroid[axis])
-            return moved / abs(view.pose[axis] - centre.pose[axis])
-        step /= 2
-    raise bad_input("calibration target", f"the chessboard is lost when the head moves {PROBE_DEG / 8:.3f}° "
-                                          "from where it was found: check the gimbal moves the camera")
-
-
-def grid_poses(centre: tuple[float, float], pan_half: float, tilt_half: float,
-               count: int = DEFAULT_POSES) -> list[tuple[float, float]]:
-    """``centre`` first (the thesis's reference view), then at least ``count``
-    poses on a grid over ±pan_half × ±tilt_half, row by row, alternating
-    direction so the head never swings back across the whole range."""
-    columns = max(2, round(math.sqrt(count * pan_half / tilt_half)))
-    rows = max(2, math.ceil(count / columns))
-    pans = np.linspace(centre[0] - pan_half, centre[0] + pan_half, columns)
-    tilts = np.linspace(centre[1] + tilt_half, centre[1] - tilt_half, rows)
-    poses = [centre]
-    for row, tilt in enumerate(tilts):
-        for pan in (pans if row % 2 == 0 else pans[::-1]):
-            poses.append((float(pan), float(tilt)))
-    return poses
-
-
-def calibrate_on_rig(rig: Rig, pattern: Pattern, *, centre: tuple[float, float] | None = None,
-                     count: int = DEFAULT_POSES, rig_id: str = "unknown", source: str = "rig",
-                     frames_dir: str | Path | None = None,
-                     progress: Progress = _no_progress) -> tuple[Calibration, list[View]]:
-    """Sweep the head over poses around a chessboard it was pointed at (at
-    ``centre``, else where it stands), find the board in each frame and
-    calibrate. Returns the calibration and the views it was made from; the
-    head is left back at the centre pose."""
-    start = centre if centre is not None else rig.gimbal.position()
-    image_size = rig.camera.resolution
-    first, frame = capture_view(rig, pattern, *start, "pose00")
-    if first is None:
-        raise bad_input(source, f"no {pattern} chessboard is in view at pan {start[0]:.2f}°, tilt {start[1]:.2f}°: "
-                                "point the camera at the board (or give --centre PAN,TILT) and run again")
-    _save_frame(frames_dir, first.name, frame)
-    pan_half, tilt_half = sweep_range(rig, pattern, first, image_size)
-    poses = [pose for pose in grid_poses(first.pose, pan_half, tilt_half, count)[1:]
-             if rig.gimbal.limits.contains(*pose)]
-    views, missing = [first], []
-    for index, (pan, tilt) in enumerate(progress(poses), start=1):
-        view, frame = capture_view(rig, pattern, pan, tilt, f"pose{index:02d}")
-        _save_frame(frames_dir, f"pose{index:02d}", frame)
-        if view is None:
-            missing.append(f"pose{index:02d}")
-        else:
-            views.append(view)
-    rig.move_to(*first.pose, 0)
-    if len(views) < views_needed(len(poses) + 1):
-        raise bad_input(source, f"the chessboard was found at only {len(views)} of {len(poses) + 1} poses: "
-                                "check the board lies flat, evenly lit, and is not covered")
-    calibration = build_calibration(views, pattern, image_size, rig_id=rig_id, source=source, skipped=missing)
-    return calibration, views
-
-
-def _save_frame(frames_dir: str | Path | None, name: str, frame: np.ndarray) -> None:
-    if frames_dir is not None:
-        atomic_write_image(Path(frames_dir) / f"{name}.png", frame)
-
-
-# ----------------------------------------------------------------- recentring errors
-
-# Where in the frame conversions are judged, as normalised offsets (SPEC §2).
-FIELD_POINTS: tuple[tuple[str, float, float], ...] = (
-    ("centre", 0.0, 0.0), ("half right", 0.5, 0.0), ("half up", 0.0, 0.5),
-    ("left edge", -1.0, 0.0), ("right edge", 1.0, 0.0), ("top edge", 0.0, 1.0), ("bottom edge", 0.0, -1.0),
-    ("top-left corner", -1.0, 1.0), ("top-right corner", 1.0, 1.0),
-    ("bottom-left corner", -1.0, -1.0), ("bottom-right corner", 1.0, -1.0),
-)
-
-
-@dataclass(frozen=True)
-class RecentringError:
-    """How far (in motor steps) a conversion's target misses the pose that
-    truly centres the subject; None where it could not be measured."""
-
-    point: str
-    method: str
-    dx: float
-    dy: float
-    pan_steps: float | None
-    tilt_steps: float | None
-
-    @property
-    def worst_steps(self) -> float | None:
-        if self.pan_steps is None or self.tilt_steps is None:
-            return None
-        return max(abs(self.pan_steps), abs(self.tilt_steps))
-
-
-def exact_centring_pose(K: np.ndarray, width: int, height: int, pan: float, tilt: float,
-                        dx: float, dy: float) -> tuple[float, float]:
-    """Ground truth for a distortion-free camera with matrix K turning about its
-    centre: the pose that puts the scene point seen at (dx, dy) from (pan,
-    tilt) on the image centre, solved by Newton's method on the projection."""
-    u, v = width / 2 * (1 + dx), height / 2 * (1 - dy)
-    point = geometry.camera_to_world(pan, tilt) @ np.linalg.solve(K, [u, v, 1.0])
-    goal = np.array([width / 2, height / 2])
-    pose = np.array(geometry.pan_tilt_of_direction(point))
-    for _ in range(8):
-        seen = geometry.project(K, *pose, np.zeros(3), point[None])[0]
-        if np.abs(seen - goal).max() < 1e-9:
-            break
-        jacobian = np.stack([(geometry.project(K, *(pose + h), np.zeros(3), point[None])[0] - seen) / 1e-6
-                             for h in np.eye(2) * 1e-6], axis=1)
-        pose -= np.linalg.solve(jacobian, seen - goal)
-    return float(pose[0]), float(pose[1])
-
-
-def recentring_errors(calibration: Calibration, true_K: np.ndarray, width: int, height: int,
-                      pan: float, tilt: float, steps: StepSize, methods: Sequence[str] = METHODS,
-                      points: Sequence[tuple[str, float, float]] = FIELD_POINTS) -> list[RecentringError]:
-    """Each method's target against the exact centring pose of a camera with
-    matrix ``true_K`` (the simulator's truth), at each field point."""
-    errors = []
-    for name, dx, dy in points:
-        exact = exact_centring_pose(true_K, width, height, pan, tilt, dx, dy)
-        for method in methods:
-            target = calibration.offset_to_target(dx, dy, width=width, height=height, zoom_level=0,
-                                                  pan=pan, tilt=tilt, method=method)
-            errors.append(RecentringError(name, method, dx, dy, (target[0] - exact[0]) / steps.pan,
-                                          (target[1] - exact[1]) / steps.tilt))
-    return errors
-
-
-def measure_recentring(rig: Rig, calibration: Calibration, pattern: Pattern, views: Sequence[View],
-                       methods: Sequence[str] = METHODS,
-                       points: Sequence[tuple[str, float, float]] = FIELD_POINTS,
-                       progress: Progress = _no_progress) -> list[RecentringError]:
-    """Recentring measured on the rig, needing no ground truth: for each field
-    point take the sweep view whose board corner lies nearest it, convert that
-    corner's offset by each method, move there, find the board again and see
-    how far from the centre the corner landed, in motor steps."""
-    width, height = rig.camera.resolution
-    errors = []
-    for (name, _, _), (view, corner) in progress(list(zip(points, _nearest_corners(views, points, width, height)))):
-        dx, dy = _offset_of(view.corners[corner, 0], width, height)
-        for method in methods:
-            errors.append(_recentre_once(rig, calibration, pattern, view, corner, method, name, dx, dy))
-    return errors
-
-
-def _nearest_corners(views: Sequence[View], points: Sequence[tuple[str, float, float]],
-                     width: int, height: int) -> list[tuple[View, int]]:
-    """For each field point, the (view, corner index) whose offset is nearest."""
-    candidates = [(view, index, _offset_of(uv, width, height))
-                  for view in views for index, uv in enumerate(view.corners[:, 0])]
-    return [min(candidates, key=lambda c: math.dist(c[2], (dx, dy)))[:2] for _, dx, dy in points]
-
-
-def _offset_of(uv: np.ndarray, width: int, height: int) -> tuple[float, float]:
-    """A pixel position as a normalised offset from the image centre (SPEC §2)."""
-    return float((uv[0] - width / 2) / (width / 2)), float(-(uv[1] - height / 2) / (height / 2))
-
-
-def _recentre_once(rig: Rig, calibration: Calibration, pattern: Pattern, view: View, corner: int,
-                   method: str, name: str, dx: float, dy: float) -> RecentringError:
-    width, height = rig.camera.resolution
-    target = calibration.offset_to_target(dx, dy, width=width, height=height, zoom_level=0,
-                                          pan=view.pose[0], tilt=view.pose[1], method=method)
-    if not rig.gimbal.limits.contains(*target):
-        return RecentringError(name, method, dx, dy, None, None)
-    landed, _ = capture_view(rig, pattern, *target, f"recentre-{name}-{method}")
-    if landed is None:
-        return RecentringError(name, method, dx, dy, None, None)
-    left_dx, left_dy = _offset_of(landed.corners[corner, 0], width, height)
-    # What is left is small, so the exact conversion measures it in degrees.
-    fix = calibration.offset_to_target(left_dx, left_dy, width=width, height=height, zoom_level=0,
-                                       pan=landed.pose[0], tilt=landed.pose[1], method="ray")
-    steps = rig.gimbal.steps
-    return RecentringError(name, method, dx, dy, (landed.pose[0] - fix[0]) / steps.pan,
-                           (landed.pose[1] - fix[1]) / steps.tilt)
-
-
-def recentring_table(errors: Sequence[RecentringError]) -> str:
-    """Errors as a text table: one row per field point, pan and tilt steps per method."""
-    methods = list(dict.fromkeys(e.method for e in errors))
-    rows = list(dict.fromkeys((e.point, e.dx, e.dy) for e in errors))
-    by_key = {(e.point, e.method): e for e in errors}
-    header = f"{'where':20s} {'dx':>6s} {'dy':>6s}" + "".join(f" | {m + ' pan':>11s} {'tilt':>6s}" for m in methods)
-    lines = [header, "-" * len(header)]
-    for point, dx, dy in rows:
-        cells = []
-        for method in methods:
-            error = by_key[(point, method)]
-            cells.append(" | " + ("   not measured   " if error.pan_steps is None else
-                                  f"{error.pan_steps:+11.2f} {error.tilt_steps:+6.2f}"))
-        lines.append(f"{point:20s} {dx:+6.2f} {dy:+6.2f}" + "".join(cells))
-    return "\n".join(lines)
-
-
-def recentring_json(errors: Sequence[RecentringError]) -> list[dict]:
-    return [{"where": e.point, "method": e.method, "dx": round(e.dx, 4), "dy": round(e.dy, 4),
-             "pan_steps": None if e.pan_steps is None else round(e.pan_steps, 3),
-             "tilt_steps": None if e.tilt_steps is None else round(e.tilt_steps, 3)} for e in errors]

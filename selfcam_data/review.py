@@ -7,9 +7,10 @@ Rows are named by their id: the row's number in the CSV, 1 for the first
 data row (so id = line number − 1), as printed on the sheets.
 
 On each tile: an arrow from the image centre to where the label puts the
-subject, the zoom window of the optimal view (SPEC §2: (1 − n/20) of the
-width and height) centred on the subject, and for simulated rows a cross
-where the simulator knows the subject is.
+subject, the zoom window of the optimal view ((1 − n/20) of the width and
+height; docs/conventions.md, Zoom levels) centred on the subject, and for
+simulated rows a cross where the simulator knows the subject is. The cleaned
+copy, the log and the sheets go beside the CSV (``selfcam_data.layout.review_outputs``).
 """
 
 from __future__ import annotations
@@ -29,8 +30,9 @@ from PIL import Image, ImageOps
 from tqdm import tqdm
 
 from rig.files import atomic_write_image, atomic_write_text
-from rig.labels import LabelRow, format_labels, rebase, resolve_image
-from rig.problems import Problem, ProblemList
+from selfcam_data.labels import LabelRow, format_labels, rebase
+from selfcam_data.layout import resolve_image
+from validation.problems import Problem, ProblemList
 from rig.zoom import window_fraction
 
 ARROW, WINDOW, TRUTH, TEXT, BAD = (0, 230, 255), (255, 200, 0), (255, 0, 255), (20, 20, 20), (0, 0, 200)
@@ -280,13 +282,6 @@ def removal_log(cleaned: Cleaned, when: dt.datetime) -> str:
     for id_, row, reason in cleaned.removed:
         writer.writerow([id_, row.image, row.object_id, f"{row.dx:.6f}", f"{row.dy:.6f}", reason, stamp])
     return buffer.getvalue()
-
-
-def default_outputs(csv_path: Path) -> tuple[Path, Path, Path]:
-    """(cleaned CSV, removal log, sheets folder) beside the original."""
-    stem = csv_path.with_suffix("")
-    return (stem.with_name(stem.name + ".clean.csv"), stem.with_name(stem.name + ".removed.csv"),
-            stem.with_name(stem.name + "_review"))
 
 
 def check_outputs(csv_path: Path, outputs: dict[str, Path]) -> None:

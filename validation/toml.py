@@ -1,4 +1,4 @@
-"""Reading and checking the lab's TOML files (the roster, the site config).
+"""Reading and checking TOML files (the roster, the site config, the training presets).
 
 Checks follow PlantCV's config checks: every problem is collected, each naming
 the file, the line, the table, the key and the value, and what is allowed.
@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from rig.problems import ProblemList, bad_input
+from validation.problems import ProblemList, bad_input
 
 _HEADER = re.compile(r"^\s*(\[\[?)\s*([A-Za-z0-9_.-]+)\s*\]\]?\s*(#.*)?$")
 _KEY = re.compile(r"^\s*([A-Za-z0-9_-]+)\s*=")
@@ -97,12 +97,13 @@ def _type_names(types: tuple[type, ...]) -> str:
     return " or ".join(names.get(t, t.__name__) for t in types)
 
 
-def check_table(table: dict[str, Any], schema: dict[str, Field], problems: ProblemList, lines: KeyLines,
+def check_table(table: dict[str, Any], schema: dict[str, Field], problems: ProblemList, lines: KeyLines | None,
                 table_name: str, index: int = 0, item: str | None = None) -> dict[str, Any]:
-    """Check one table against its schema; return it with defaults filled in."""
+    """Check one table against its schema; return it with defaults filled in.
+    ``lines`` is None for a table that is not from a TOML text (a JSON object)."""
     checked: dict[str, Any] = {}
     for key, value in table.items():
-        line = lines.key_line(table_name, index, key)
+        line = lines.key_line(table_name, index, key) if lines else None
         if key not in schema:
             problems.add(f"unknown key in [{table_name}]; allowed: {', '.join(schema)}",
                          line=line, item=item, key=key, value=value)
@@ -117,7 +118,7 @@ def check_table(table: dict[str, Any], schema: dict[str, Field], problems: Probl
             continue
         if field.required:
             problems.add(f"missing required key {key!r} in [{table_name}]",
-                         line=lines.table_line(table_name, index), item=item, key=key)
+                         line=lines.table_line(table_name, index) if lines else None, item=item, key=key)
         else:
             checked[key] = field.default
     return checked

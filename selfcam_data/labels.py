@@ -1,9 +1,10 @@
-"""The labels CSV (SPEC §7): one row per image, the one place its columns are
-defined, read (every problem named by file, line, column and value) and
-written (atomically: a crash never leaves half a file).
+"""The labels CSV (docs/conventions.md, Labels CSV): one row per image, the one
+place its columns are defined, read (every problem named by file, line, column
+and value) and written (atomically: a crash never leaves half a file).
 
 Image paths are stored as written; a relative path is relative to the folder
-the CSV is in (``resolve_image``), so a data set folder can be moved whole.
+the CSV is in (``selfcam_data.layout.resolve_image``), so a data set folder
+can be moved whole.
 """
 
 from __future__ import annotations
@@ -11,7 +12,6 @@ from __future__ import annotations
 import csv
 import io
 import math
-import os
 import re
 from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, fields, replace
@@ -19,14 +19,15 @@ from pathlib import Path
 from typing import Any
 
 from rig.files import atomic_write_text
-from rig.problems import ProblemList, bad_input
 from rig.zoom import Z_MAX
+from selfcam_data.layout import moved_name
+from validation.problems import ProblemList, bad_input
 
 SUBSETS = ("train", "val", "test")
 SOURCES = ("rig", "phone", "sim")
 ID_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
 
-# The columns in file order. The first group is SPEC §7; the last five may be
+# The columns in file order. The first group is required; the last five may be
 # missing from a file's header (they are then blank for every row).
 REQUIRED_COLUMNS = ("image", "object_id", "scene_id", "subset", "is_plant", "x_px", "y_px",
                     "dx", "dy", "zoom", "width", "height", "source")
@@ -200,22 +201,11 @@ def _row_problems(row: LabelRow) -> list[tuple[str, Any, str]]:
     return found
 
 
-def resolve_image(csv_path: str | Path, image: str) -> Path:
-    """Where a row's image is: relative paths are relative to the CSV's folder."""
-    path = Path(image)
-    return path if path.is_absolute() else Path(csv_path).parent / path
-
-
 def rebase(rows: Iterable[LabelRow], from_csv: str | Path, to_csv: str | Path) -> list[LabelRow]:
     """The rows as a CSV in another folder must store them: relative image
     paths rewritten so that they still name the same files."""
-    def moved(image: str) -> str:
-        if not image or Path(image).is_absolute():
-            return image
-        target = os.path.abspath(resolve_image(from_csv, image))
-        return Path(os.path.relpath(target, os.path.abspath(Path(to_csv).parent))).as_posix()
-
-    return [replace(row, image=moved(row.image), centred_image=moved(row.centred_image)) for row in rows]
+    return [replace(row, image=moved_name(row.image, from_csv, to_csv),
+                    centred_image=moved_name(row.centred_image, from_csv, to_csv)) for row in rows]
 
 
 def read_labels(path: str | Path) -> list[LabelRow]:

@@ -29,9 +29,10 @@ import numpy as np
 
 import cv2
 
-from rig import geometry, zoom
+from rig import zoom
+from rig.calibration import geometry
 from rig.files import atomic_write_text
-from rig.problems import BadInput, Problem, ProblemList, bad_input
+from validation.problems import BadInput, Problem, ProblemList, bad_input
 
 METHODS = ("ray", "atan", "thesis")
 

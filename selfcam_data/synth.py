@@ -1,23 +1,14 @@
-"""Synthetic data sets from the simulated rig, made by the capture program itself
-(rig/collect.py): in each random scene the world's truth plays the operator,
-centring every subject and picking its zoom, and the offset images are
-labelled by SIFT against the centred image exactly as on a real rig. The true
-offsets sit beside the SIFT labels, and the subject's saliency mask beside
-each image.
+"""Synthetic data sets from the simulated rig, made by the capture protocol
+itself (selfcam_data/collect.py): in each random scene the world's truth plays
+the operator, centring every subject and picking its zoom, and the offset
+images are labelled by SIFT against the centred image exactly as on a real
+rig. The true offsets sit beside the SIFT labels, and the subject's saliency
+mask beside each image. What is drawn, and from which seed, is the recipe
+(selfcam_data/synth_recipe.py).
 
-Randomised so that a model trained here has a chance on real photographs
-(SPEC §8): plants and everyday objects, cluttered and plain scenes, camera
-height, lens (chosen per object so the optimal zoom levels cover 0..16),
-growth day, lighting, white balance, vignetting, blur, sensor noise and JPEG
-artefacts. Every draw comes from the recipe's seed, so a recipe rebuilds its
-set exactly.
-
-The split is at object level (SPEC §6): whole scenes are held out as test,
-the other scenes' objects are split train/val 75:25.
-
-Folder (docs/datasets.md): ``recipe.json``, ``labels.csv``, ``images/``,
-``masks/``, ``report.json``, and ``parts/`` (one CSV per finished scene, so an
-interrupted run resumes where it stopped).
+Folder (selfcam_data/layout.py, docs/datasets.md): ``recipe.json``,
+``labels.csv``, ``images/``, ``masks/``, ``report.json``, and ``parts/`` (one
+CSV per finished scene, so an interrupted run resumes where it stopped).
 """
 
 from __future__ import annotations
@@ -36,166 +27,26 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from rig import geometry
+from rig.calibration import geometry
 from rig.clock import SimClock
-from rig.collect import (Centring, CollectSettings, Layout, ObjectInfo, ObjectUnusable, OffsetBounds,
-                         check_dataset, collect_object)
 from rig.files import atomic_write_text
 from rig.gimbal import GimbalLimits, StepSize
-from rig.labels import LabelRow, read_labels, rebase, write_labels
-from rig.problems import BadInput, Problem, ProblemList, bad_input
 from rig.rig import Rig
-from rig.sim.devices import SimCamera, SimGimbal, SimZoom
 from rig.sim import textures
-from rig.sim.world import Lighting, View, World, WorldConfig
-from rig.zoom import Z_MAX
+from rig.sim.devices import SimCamera, SimGimbal, SimZoom
+from rig.sim.world import View, World, WorldConfig
+from selfcam_data.check import check_dataset
+from selfcam_data.collect import Centring, CollectSettings, ObjectInfo, ObjectUnusable, OffsetBounds, collect_object
+from selfcam_data.labels import LabelRow, read_labels, rebase, write_labels
+from selfcam_data.layout import LABELS_CSV, RECIPE_JSON, REPORT_JSON, Layout, part_paths
+from selfcam_data.synth_recipe import ScenePlan, SynthRecipe, plan_scenes
+from validation.problems import BadInput, Problem, bad_input
 
-GENERATOR_VERSION = 2  # bump when a change below makes a recipe give other images or labels
-# 1: OpenCV's RNG was not reseeded per scene (sets rebuild exactly only with --workers 1).
 # A geared, micro-stepped head: centring is exact to a fraction of a pixel even
 # with the longest lens, so the labels measure the labeller, not the motor steps.
 FINE_STEPS = StepSize(0.001, 0.001)
 LENS_RANGE = (0.4, 40.0)  # focal length in units of the image width (fisheye-ish .. telephoto)
 MAX_EXTENT = 0.95  # a subject wider than this share of the frame at zoom 0 cannot be framed
-
-
-@dataclass(frozen=True)
-class SynthRecipe:
-    """Every setting that changes the data set (recipe.json)."""
-
-    images: int = 1000  # at least this many images are planned (whole scenes)
-    seed: int = 0
-    width: int = 640  # images are stored at this size ...
-    height: int = 360
-    capture_width: int = 640  # ... after being rendered and labelled at this one
-    capture_height: int = 360
-    offsets: int = 12  # offset images per object and angle
-    angles: int = 2
-    attempts: int = 5
-    reach: float = 0.9  # offsets put the centred point at most this far from the centre
-    plain_share: float = 0.3  # uncluttered scenes (thesis 3.1.4.1)
-    plant_share: float = 0.5
-    test_share: float = 0.1  # of the scenes; 1 makes a held-out test set
-    val_share: float = 0.25  # of the other scenes' objects
-    max_subjects: int = 3
-    max_day: int = 20
-    generator: int = GENERATOR_VERSION
-
-    @property
-    def per_object(self) -> int:
-        return self.angles * (self.offsets + 1)
-
-    def to_json(self) -> dict:
-        return asdict(self)
-
-    @classmethod
-    def from_json(cls, data: object, source: str) -> "SynthRecipe":
-        if not isinstance(data, dict):
-            raise bad_input(source, "a recipe is a JSON object of settings")
-        known = {f.name for f in fields(cls)}
-        problems = ProblemList(source)
-        for key in sorted(set(data) - known):
-            problems.add(f"unknown setting; allowed: {', '.join(sorted(known))}", key=key)
-        for f in fields(cls):
-            if f.name in data and type(data[f.name]) is not type(f.default) and \
-                    not (isinstance(f.default, float) and type(data[f.name]) is int):
-                problems.add(f"must be a {type(f.default).__name__}", key=f.name, value=data[f.name])
-        problems.raise_if_any()
-        recipe = cls(**{key: (float(v) if isinstance(getattr(cls, key), float) else v) for key, v in data.items()})
-        recipe.check(source)
-        return recipe
-
-    def check(self, source: str = "command line") -> None:
-        """Raise BadInput naming every setting out of range."""
-        problems = ProblemList(source)
-        key = (lambda name: "--" + name.replace("_", "-")) if source == "command line" else (lambda name: name)
-        for name, low, high in (("images", 1, 10**7), ("width", 16, 8192), ("height", 16, 8192),
-                                ("capture_width", 64, 8192), ("capture_height", 64, 8192), ("offsets", 0, 1000),
-                                ("angles", 1, 36), ("attempts", 1, 100), ("max_subjects", 1, 8),
-                                ("max_day", 0, 365)):
-            if not low <= getattr(self, name) <= high:
-                problems.add(f"must be {low}..{high}", key=key(name), value=getattr(self, name))
-        for name, low, high in (("reach", 0.05, 1.0), ("plain_share", 0, 1), ("plant_share", 0, 1),
-                                ("test_share", 0, 1), ("val_share", 0, 1)):
-            if not low <= getattr(self, name) <= high:
-                problems.add(f"must be in [{low:g}, {high:g}]", key=key(name), value=getattr(self, name))
-        if min(self.width, self.height, self.capture_width, self.capture_height) > 0 and \
-                abs(self.width / self.height - self.capture_width / self.capture_height) > 0.01:
-            problems.add(f"the stored size must keep the capture's aspect ratio "
-                         f"({self.capture_width}×{self.capture_height}); images are resized, not cropped",
-                         key=key("width"), value=f"{self.width}×{self.height}")
-        if self.generator != GENERATOR_VERSION:
-            problems.add(f"this selfcam makes sets with generator {GENERATOR_VERSION}; an older recipe cannot be "
-                         f"rebuilt exactly by it", key=key("generator"), value=self.generator)
-        problems.raise_if_any()
-
-
-@dataclass(frozen=True)
-class ScenePlan:
-    """One scene's draws: everything but what the world draws from its own seed."""
-
-    index: int
-    world_seed: int
-    cluttered: bool
-    clutter: int
-    rig_height_m: float
-    day: int
-    lighting: Lighting
-    jpeg_quality: int  # 0 = stored without JPEG artefacts
-    zoom_targets: tuple[int, ...]  # per subject: the zoom level its lens is chosen for
-    subsets: tuple[str, ...] = ()
-
-    @property
-    def scene_id(self) -> str:
-        return f"w{self.world_seed}"
-
-
-def plan_scenes(recipe: SynthRecipe) -> list[ScenePlan]:
-    """Scenes until the planned images reach ``recipe.images``; scene i's draws
-    depend only on (seed, i), so a larger set starts with the smaller one's scenes."""
-    scenes: list[ScenePlan] = []
-    planned = 0
-    while planned < recipe.images:
-        scenes.append(_draw_scene(recipe, len(scenes)))
-        planned += recipe.per_object * len(scenes[-1].zoom_targets)
-    return _assign_subsets(recipe, scenes)
-
-
-def _draw_scene(recipe: SynthRecipe, index: int) -> ScenePlan:
-    rng = np.random.default_rng([recipe.seed, index, 7])
-    cluttered = bool(rng.random() >= recipe.plain_share)
-    return ScenePlan(
-        index=index, world_seed=recipe.seed * 1_000_000 + index, cluttered=cluttered,
-        clutter=int(rng.integers(10, 71)) if cluttered else 0, rig_height_m=float(rng.uniform(0.35, 1.1)),
-        day=int(rng.integers(0, recipe.max_day + 1)), lighting=_lighting(rng, cluttered),
-        jpeg_quality=int(rng.integers(55, 96)) if rng.random() < 0.5 else 0,
-        zoom_targets=tuple(int(z) for z in rng.integers(0, Z_MAX + 1, size=int(rng.integers(1, recipe.max_subjects + 1)))))
-
-
-def _lighting(rng: np.random.Generator, cluttered: bool) -> Lighting:
-    """Wide for cluttered scenes; the plain ones had 'a strong overhead lamp' (thesis 3.1.4.1)."""
-    if not cluttered:
-        return Lighting(gain=float(rng.uniform(0.9, 1.2)), white_balance=tuple(float(v) for v in rng.uniform(0.95, 1.05, 3)),
-                        vignette=float(rng.uniform(0.0, 0.15)), blur_sigma=float(rng.choice([0.0, 0.0, 1.0])),
-                        noise_sigma=float(rng.uniform(0.5, 3.0)))
-    return Lighting(gain=float(rng.uniform(0.45, 1.5)), white_balance=tuple(float(v) for v in rng.uniform(0.7, 1.3, 3)),
-                    vignette=float(rng.uniform(0.0, 0.5)), blur_sigma=float(rng.choice([0.0, 0.0, 0.0, 1.0, 2.0, 3.5])),
-                    noise_sigma=float(rng.uniform(0.5, 8.0)))
-
-
-def _assign_subsets(recipe: SynthRecipe, scenes: list[ScenePlan]) -> list[ScenePlan]:
-    """Whole scenes to test (so test objects sit in scenes training never saw),
-    then the other scenes' objects to train/val by object."""
-    rng = np.random.default_rng([recipe.seed, 2])
-    test_count = round(recipe.test_share * len(scenes))
-    if recipe.test_share > 0 and len(scenes) > 1:
-        test_count = max(1, test_count)
-    test = set(rng.permutation(len(scenes))[:test_count].tolist())
-    objects = [(s.index, k) for s in scenes if s.index not in test for k in range(len(s.zoom_targets))]
-    val_count = round(recipe.val_share * len(objects))
-    val = {objects[i] for i in rng.permutation(len(objects))[:val_count].tolist()}
-    return [replace(s, subsets=tuple("test" if s.index in test else "val" if (s.index, k) in val else "train"
-                                     for k in range(len(s.zoom_targets)))) for s in scenes]
 
 
 def build_world(plan: ScenePlan, recipe: SynthRecipe) -> World:
@@ -308,11 +159,6 @@ class SceneSummary:
     error: str = ""  # a crash making the scene (a bug): its traceback
 
 
-def part_paths(root: Path, scene_id: str) -> tuple[Path, Path]:
-    """The finished scene's rows (written last: its presence marks the scene done) and summary."""
-    return root / "parts" / f"{scene_id}.csv", root / "parts" / f"{scene_id}.json"
-
-
 def make_scene(plan: ScenePlan, recipe: SynthRecipe, root: Path,
                on_image: Callable[[], None] = lambda: None) -> SceneSummary:
     """Capture every subject of one scene and write its part files."""
@@ -351,7 +197,7 @@ def make_scene(plan: ScenePlan, recipe: SynthRecipe, root: Path,
 def _write_part(root: Path, summary: SceneSummary, rows: list[LabelRow]) -> None:
     csv_path, json_path = part_paths(root, summary.scene_id)
     atomic_write_text(json_path, json.dumps(asdict(summary), indent=1, ensure_ascii=False))
-    write_labels(csv_path, rebase(rows, root / "labels.csv", csv_path))
+    write_labels(csv_path, rebase(rows, root / LABELS_CSV, csv_path))
 
 
 def _read_summary(root: Path, scene_id: str) -> SceneSummary:
@@ -360,7 +206,7 @@ def _read_summary(root: Path, scene_id: str) -> SceneSummary:
 
 def _read_rows(root: Path, scene_id: str) -> list[LabelRow]:
     csv_path = part_paths(root, scene_id)[0]
-    return rebase(read_labels(csv_path), csv_path, root / "labels.csv")
+    return rebase(read_labels(csv_path), csv_path, root / LABELS_CSV)
 
 
 def _scene_job(job: tuple[ScenePlan, SynthRecipe, Path]) -> SceneSummary:
@@ -443,7 +289,7 @@ def synthesise(recipe: SynthRecipe, root: Path, workers: int = 2,
 
 def _claim_folder(recipe: SynthRecipe, root: Path) -> None:
     """Write recipe.json, or check that the folder was started with the same recipe."""
-    recipe_path = root / "recipe.json"
+    recipe_path = root / RECIPE_JSON
     if recipe_path.exists():
         try:
             existing = SynthRecipe.from_json(json.loads(recipe_path.read_text()), str(recipe_path))
@@ -476,12 +322,12 @@ def _assemble(root: Path, report: SynthReport) -> None:
     for summary in report.scenes:
         if not summary.error:
             rows += _read_rows(root, summary.scene_id)
-    write_labels(root / "labels.csv", rows)
+    write_labels(root / LABELS_CSV, rows)
     try:
         report.problems = check_dataset(root)
     except BadInput as error:
         report.problems = error.problems
-    atomic_write_text(root / "report.json", json.dumps(report_json(report, rows), indent=1, ensure_ascii=False) + "\n")
+    atomic_write_text(root / REPORT_JSON, json.dumps(report_json(report, rows), indent=1, ensure_ascii=False) + "\n")
 
 
 def report_json(report: SynthReport, rows: list[LabelRow]) -> dict:

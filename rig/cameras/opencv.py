@@ -27,75 +27,21 @@ import glob
 import logging
 import math
 import re
-from collections.abc import Callable
 from pathlib import Path
-from typing import TypeVar
 
 import cv2
 import numpy as np
 
-from rig.camera import Camera, CameraError, check_frame
+from rig.cameras.base import Camera, CameraError, NoFrame, camera_problem, check_frame, read_fresh, with_retries
 from rig.clock import Clock, SimClock, WallClock
-from rig.problems import BadInput, Problem
+from validation.problems import BadInput, Problem
 
 log = logging.getLogger(__name__)
 
-T = TypeVar("T")
 URL_RE = re.compile(r"^[a-z][a-z0-9+.-]*://", re.IGNORECASE)
 SEQUENCE_RE = re.compile(r"%0?\d*d")
 DEFAULT_LIVE_FPS = 30.0
 DEFAULT_SEQUENCE_FPS = 10.0
-
-
-class NoFrame(Exception):
-    """One attempt to read a frame failed; retried before it becomes a CameraError."""
-
-
-def camera_problem(source: object, message: str, key: str = "source") -> BadInput:
-    return BadInput([Problem("camera", message, key=key, value=source)])
-
-
-def read_fresh(read: Callable[[], T], discard: Callable[[T], None], clock: Clock, not_before: float | None,
-               frame_period: float, drain_limit: float = 10.0) -> T:
-    """Read from a buffered live source until a frame exposed at or after ``not_before``.
-
-    A read that returns in under half a frame period came out of a buffer: its
-    exposure time is unknown, so it is dropped. A read that had to wait, and
-    began at ``s``, delivers a frame whose exposure began after ``s - frame_period``:
-    kept if that is no earlier than ``not_before``, else the next one is taken.
-    After ``drain_limit`` seconds of reading, every buffer has been emptied and
-    the next frame is kept whatever its timing.
-    """
-    if not_before is None:
-        return read()
-    clock.sleep(not_before - clock.now())
-    give_up = clock.now() + drain_limit
-    while True:
-        started = clock.now()
-        frame = read()
-        waited = clock.now() - started >= 0.5 * frame_period
-        if (waited and started - frame_period >= not_before) or clock.now() >= give_up:
-            return frame
-        discard(frame)
-
-
-def with_retries(attempt: Callable[[], T], reconnect: Callable[[], None], *, retries: int, wait: float,
-                 clock: Clock, what: str, advice: str) -> T:
-    """``attempt()``; on NoFrame reconnect and try again, ``retries`` times at most."""
-    failures: list[str] = []
-    for attempt_number in range(retries + 1):
-        try:
-            return attempt()
-        except NoFrame as error:
-            failures.append(str(error))
-        if attempt_number < retries:
-            clock.sleep(wait)
-            try:
-                reconnect()
-            except NoFrame as error:
-                failures.append(str(error))
-    raise CameraError(f"{what} delivered no frame in {retries + 1} attempts, reopening it between them "
-                      f"({'; '.join(dict.fromkeys(failures))}). {advice}")
 
 
 def _is_device_index(source: int | str) -> bool:

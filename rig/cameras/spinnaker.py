@@ -8,9 +8,9 @@ without it raises BadInput saying how to install it.
 
 The stream is set to NewestOnly buffer handling, so at most one frame waits in
 the host buffer; after a move ``grab(not_before=t)`` still drops that one (and,
-if need be, the frame that was exposing at ``t``), as rig.opencv_camera's
-``read_fresh`` explains. Each image's pixels are converted to BGR8 and copied
-into a numpy array before the image is released back to the SDK.
+if need be, the frame that was exposing at ``t``), as ``rig.cameras.base.read_fresh``
+explains. Each image's pixels are converted to BGR8 and copied into a numpy
+array before the image is released back to the SDK.
 """
 
 from __future__ import annotations
@@ -21,10 +21,9 @@ from types import ModuleType
 
 import numpy as np
 
-from rig.camera import Camera, check_frame
+from rig.cameras.base import Camera, NoFrame, camera_problem, check_frame, read_fresh, with_retries
 from rig.clock import Clock, WallClock
-from rig.opencv_camera import NoFrame, camera_problem, read_fresh, with_retries
-from rig.problems import BadInput
+from validation.problems import BadInput
 
 log = logging.getLogger(__name__)
 
