@@ -16,21 +16,15 @@ import tomlkit
 
 from rig.files import atomic_write_text
 from rig.gimbal import GimbalLimits
-from validation.problems import ProblemList, bad_input
 from rig.zoom import Z_MAX
-from validation.toml import Field, KeyLines, check_table, in_range, parse_toml, read_toml
+from validation.problems import ProblemList, bad_input
+from validation.toml import Field, KeyLines, check_table, in_range, matches, parse_toml, read_toml
 
 ID_PATTERN = re.compile(r"^[A-Za-z0-9-]+$")
 
-
-def _id_problem(value: str) -> str | None:
-    if ID_PATTERN.match(value):
-        return None
-    return "must be letters, digits and '-' only ([A-Za-z0-9-]+): it becomes part of file names"
-
-
 PLANT_FIELDS: dict[str, Field] = {
-    "id": Field((str,), required=True, check=_id_problem),
+    "id": Field((str,), required=True, check=matches(ID_PATTERN, "letters, digits and '-' only ([A-Za-z0-9-]+): "
+                                                                  "it becomes part of file names")),
     "name": Field((str,), required=True),
     "pan": Field((int, float), required=True, allowed="a number of degrees"),
     "tilt": Field((int, float), required=True, allowed="a number of degrees"),

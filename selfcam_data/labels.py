@@ -22,6 +22,7 @@ from rig.files import atomic_write_text
 from rig.zoom import Z_MAX
 from selfcam_data.layout import moved_name
 from validation.problems import ProblemList, bad_input
+from validation.toml import Field, at_least, in_range, matches, one_of, optional
 
 SUBSETS = ("train", "val", "test")
 SOURCES = ("rig", "phone", "sim")
@@ -84,11 +85,16 @@ class LabelRow:
 
 @dataclass(frozen=True)
 class _Rule:
-    """How one column is parsed from text, checked and written back."""
+    """How one column is parsed from text, checked (``validation``'s Field:
+    its type and what is allowed) and written back."""
 
     parse: Callable[[str], Any]
-    check: Callable[[Any], str]  # "" when the value is allowed, else what is allowed
+    field: Field
     format: Callable[[Any], str]
+
+    def check(self, value: Any) -> str:
+        """"" when the value is allowed, else what is allowed."""
+        return self.field.problem(value) or ""
 
 
 def _parse_float(text: str) -> float:
@@ -96,10 +102,6 @@ def _parse_float(text: str) -> float:
     if not math.isfinite(value):
         raise ValueError
     return value
-
-
-def _parse_int(text: str) -> int:
-    return int(text)
 
 
 def _parse_bool(text: str) -> bool:
@@ -112,43 +114,12 @@ def _optional(parse: Callable[[str], Any]) -> Callable[[str], Any]:
     return lambda text: None if text == "" else parse(text)
 
 
-def _identifier(value: Any) -> str:
-    return "" if isinstance(value, str) and ID_PATTERN.fullmatch(value) else \
-        "must be letters, digits, '.', '_' or '-', starting with a letter or digit"
+def _path_text(value: str) -> str | None:
+    return None if value.strip() == value and value else "must be a non-empty path without leading or trailing spaces"
 
 
-def _one_of(allowed: tuple[str, ...]) -> Callable[[Any], str]:
-    return lambda value: "" if value in allowed else f"must be one of {', '.join(allowed)}"
-
-
-def _number_in(low: float, high: float, *, optional: bool = False) -> Callable[[Any], str]:
-    def check(value: Any) -> str:
-        if value is None and optional:
-            return ""
-        ok = isinstance(value, (int, float)) and not isinstance(value, bool) \
-            and math.isfinite(value) and low <= value <= high
-        return "" if ok else f"must be a number in [{low:g}, {high:g}]"
-    return check
-
-
-def _count(*, minimum: int, maximum: int | None = None, optional: bool = False) -> Callable[[Any], str]:
-    def check(value: Any) -> str:
-        if value is None and optional:
-            return ""
-        ok = isinstance(value, int) and not isinstance(value, bool) and value >= minimum \
-            and (maximum is None or value <= maximum)
-        allowed = f"{minimum}..{maximum}" if maximum is not None else f">= {minimum}"
-        return "" if ok else f"must be a whole number {allowed}"
-    return check
-
-
-def _path_text(value: Any) -> str:
-    return "" if isinstance(value, str) and value.strip() == value and value else \
-        "must be a non-empty path without leading or trailing spaces"
-
-
-def _optional_path(value: Any) -> str:
-    return "" if value == "" else _path_text(value)
+def _optional_path(value: str) -> str | None:
+    return None if value == "" else _path_text(value)
 
 
 def _fixed(decimals: int) -> Callable[[Any], str]:
@@ -159,25 +130,27 @@ def _text(value: Any) -> str:
     return "" if value is None else str(value)
 
 
-_PX = _Rule(_parse_float, _number_in(-1e6, 1e6), _fixed(3))
-_NORMALISED = _Rule(_parse_float, _number_in(-1.0, 1.0), _fixed(6))
-_TRUTH = _Rule(_optional(_parse_float), _number_in(-1.0, 1.0, optional=True), _fixed(6))
-_SIZE = _Rule(_parse_int, _count(minimum=1), _text)
-_COUNT = _Rule(_optional(_parse_int), _count(minimum=0, optional=True), _text)
-_ID = _Rule(str, _identifier, _text)
+_NUMBER, _WHOLE, _BLANK = (int, float), (int,), (type(None),)
+_ID = Field((str,), check=matches(ID_PATTERN, "letters, digits, '.', '_' or '-', starting with a letter or digit"))
+_PX = _Rule(_parse_float, Field(_NUMBER, check=in_range(-1e6, 1e6), allowed="a number"), _fixed(3))
+_NORMALISED = _Rule(_parse_float, Field(_NUMBER, check=in_range(-1.0, 1.0), allowed="a number"), _fixed(6))
+_TRUTH = _Rule(_optional(_parse_float), Field(_NUMBER + _BLANK, check=optional(in_range(-1.0, 1.0)),
+                                               allowed="a number or blank"), _fixed(6))
+_SIZE = _Rule(int, Field(_WHOLE, check=at_least(1), allowed="a whole number"), _text)
+_COUNT = _Rule(_optional(int), Field(_WHOLE + _BLANK, check=optional(at_least(0)), allowed="a whole number or blank"),
+               _text)
 _COLUMN_RULES: dict[str, _Rule] = {
-    "image": _Rule(str, _path_text, _text),
-    "object_id": _ID,
-    "scene_id": _ID,
-    "subset": _Rule(str, _one_of(SUBSETS), _text),
-    "is_plant": _Rule(_parse_bool, lambda v: "" if isinstance(v, bool) else "must be 0 or 1",
-                      lambda v: "1" if v else "0"),
+    "image": _Rule(str, Field((str,), check=_path_text), _text),
+    "object_id": _Rule(str, _ID, _text),
+    "scene_id": _Rule(str, _ID, _text),
+    "subset": _Rule(str, Field((str,), check=one_of(*SUBSETS)), _text),
+    "is_plant": _Rule(_parse_bool, Field((bool,), allowed="0 or 1"), lambda v: "1" if v else "0"),
     "x_px": _PX, "y_px": _PX, "dx": _NORMALISED, "dy": _NORMALISED,
-    "zoom": _Rule(_parse_int, _count(minimum=0, maximum=Z_MAX), _text),
+    "zoom": _Rule(int, Field(_WHOLE, check=in_range(0, Z_MAX), allowed="a whole number"), _text),
     "width": _SIZE, "height": _SIZE,
-    "source": _Rule(str, _one_of(SOURCES), _text),
+    "source": _Rule(str, Field((str,), check=one_of(*SOURCES)), _text),
     "true_dx": _TRUTH, "true_dy": _TRUTH,
-    "centred_image": _Rule(str, _optional_path, _text),
+    "centred_image": _Rule(str, Field((str,), check=_optional_path), _text),
     "matches": _COUNT, "inliers": _COUNT,
 }
 assert tuple(_COLUMN_RULES) == COLUMNS == tuple(f.name for f in fields(LabelRow))

@@ -1,6 +1,7 @@
 """Training presets (``configs/train/*.toml``): one TOML file names the data,
 the two networks and both training stages. Every key is checked; every
-problem names the file, line, ``[section] key = value`` and what is allowed.
+problem names the file, line, ``[section] key = value`` and what is allowed
+(``validation.toml``).
 
     [data]      labels, val_fraction, image_size, batch_size, oversample_plants, workers, seed
     [augment]   flip, brightness, contrast, saturation, hue, zoom_crop, zoom_gate_x, zoom_gate_y
@@ -15,14 +16,15 @@ from __future__ import annotations
 
 import dataclasses
 import re
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from validation.problems import ProblemList, bad_input
 from selfcam_jax.data import AugmentConfig
 from selfcam_jax.nets import ARCHITECTURES, HEAD_KINDS, SALIENCY_BACKBONES
+from validation.problems import ProblemList, bad_input
+from validation.toml import (Field, KeyLines, at_least, check_table, greater_than, in_range, one_of, parse_toml,
+                             read_toml, resolve)
 
 
 @dataclass(frozen=True)
@@ -66,7 +68,7 @@ class TrainSection:
     decay: float = 0.1
     seed: int = 0
     dtype: str = "float32"  # compute dtype: float32 or bfloat16 (accelerators)
-    max_class_weight: float = 0.0  # cap on the inverse-support class weights; 0 = none (SPEC §4)
+    max_class_weight: float = 0.0  # cap on the inverse-support class weights; 0 = none (the thesis's)
 
 
 @dataclass(frozen=True)
@@ -103,83 +105,59 @@ PATHS = {("data", "labels"), ("saliency", "pretrained"), ("saliency", "from_run"
          ("network", "pretrained")}
 
 
-def _key_line(text: str, section: str, key: str | None) -> int | None:
-    """Line of ``[section]`` (or of ``key =`` inside it), for messages."""
-    current = ""
-    for number, line in enumerate(text.splitlines(), start=1):
-        header = re.match(r"^\s*\[\s*([A-Za-z0-9_-]+)\s*\]", line)
-        if header:
-            current = header.group(1)
-            if key is None and current == section:
-                return number
-        elif current == section and key and re.match(rf"^\s*{re.escape(key)}\s*=", line):
-            return number
-    return None
+def _field(section: str, key: str, default: Any) -> Field:
+    """What [section] key may be: the type of its default, and its range or choices."""
+    types = (int, float) if isinstance(default, float) else (type(default),)
+    if (section, key) in CHOICES:
+        check = one_of(*CHOICES[section, key])
+    elif (section, key) in POSITIVE:
+        check = greater_than(0)
+    elif (section, key) in FRACTIONS:
+        check = in_range(0, 1)
+    elif isinstance(default, (int, float)) and not isinstance(default, bool):
+        check = at_least(0)
+    else:
+        check = None
+    return Field(types, default=default, check=check)
 
 
-def _check_value(section: str, key: str, value: Any, default: Any) -> str:
-    """'' when ``value`` is allowed for [section] key, else what is allowed."""
-    wanted = type(default)
-    if wanted is float and isinstance(value, int) and not isinstance(value, bool):
-        value = float(value)
-    if not isinstance(value, wanted) or (wanted is int and isinstance(value, bool)):
-        return f"must be {'true or false' if wanted is bool else 'a ' + wanted.__name__}"
-    if (section, key) in CHOICES and value not in CHOICES[section, key]:
-        return f"must be one of {', '.join(CHOICES[section, key])}"
-    if (section, key) in POSITIVE and value <= 0:
-        return "must be greater than 0"
-    if (section, key) in FRACTIONS and not 0 <= value <= 1:
-        return "must be in [0, 1]"
-    if wanted in (int, float) and value < 0:
-        return "must not be negative"
-    return ""
+SCHEMAS: dict[str, dict[str, Field]] = {
+    name: {f.name: _field(name, f.name, getattr(cls(), f.name)) for f in dataclasses.fields(cls)}
+    for name, cls in SECTIONS.items()}
 
 
 def parse_config(document: dict[str, Any], text: str, path: Path) -> TrainConfig:
     problems = ProblemList(str(path))
-    sections: dict[str, Any] = {}
+    lines = KeyLines(text)
     for name, value in document.items():
         if name not in SECTIONS:
-            problems.add(f"unknown section [{name}]; allowed: {', '.join(SECTIONS)}",
-                         line=_key_line(text, name, None))
+            problems.add(f"unknown section [{name}]; allowed: {', '.join(SECTIONS)}", line=lines.table_line(name))
         elif not isinstance(value, dict):
-            problems.add("must be a table", key=name)
+            problems.add("must be a table", line=lines.key_line("", 0, name), key=name, value=value)
+    sections = {}
     for name, cls in SECTIONS.items():
         table = document.get(name, {})
-        if not isinstance(table, dict):
-            continue
-        defaults = cls()
-        values = {}
-        for key, value in table.items():
-            line = _key_line(text, name, key)
-            if key not in {f.name for f in dataclasses.fields(cls)}:
-                allowed = ", ".join(f.name for f in dataclasses.fields(cls))
-                problems.add(f"unknown key; allowed in [{name}]: {allowed}", line=line,
-                             key=f"[{name}] {key}", value=value)
-                continue
-            message = _check_value(name, key, value, getattr(defaults, key))
-            if message:
-                problems.add(message, line=line, key=f"[{name}] {key}", value=value)
-                continue
-            if (name, key) in PATHS and value:
-                value = str((path.parent / value).resolve()) if not Path(value).is_absolute() else value
-            values[key] = float(value) if isinstance(getattr(defaults, key), float) else value
-        sections[name] = cls(**values)
+        if isinstance(table, dict):
+            checked = check_table(table, SCHEMAS[name], problems, lines, name, item=name)
+            sections[name] = cls(**{key: _value(name, key, value, path) for key, value in checked.items()})
     problems.raise_if_any()
     return TrainConfig(name=path.stem, **sections)
+
+
+def _value(section: str, key: str, value: Any, path: Path) -> Any:
+    """A checked value as the config holds it: paths made absolute, whole numbers of float keys as floats."""
+    if (section, key) in PATHS and value:
+        return value if Path(value).is_absolute() else str(resolve(path, value).resolve())
+    default = getattr(SECTIONS[section](), key)
+    return float(value) if isinstance(default, float) else value
 
 
 def load_config(path: str | Path) -> TrainConfig:
     """Read and check a training preset (module doc)."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise bad_input(path, "training preset not found (see configs/train/)") from None
-    try:
-        document = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as error:
-        raise bad_input(path, f"TOML syntax error: {error}") from None
+    if not path.is_file():
+        raise bad_input(path, "training preset not found (see configs/train/)")
+    document, text = read_toml(path)
     return parse_config(document, text, path)
 
 
@@ -204,6 +182,6 @@ def _toml_value(value: Any) -> str:
 def config_from_toml_text(text: str, source: Path) -> TrainConfig:
     """Parse a config written by ``config_to_toml`` (a run folder's or the
     shipped model's), keeping the recorded name."""
-    config = parse_config(tomllib.loads(text), text, source)
+    config = parse_config(parse_toml(text, str(source)), text, source)
     match = re.match(r"# selfcam training preset '([^']*)'", text)
     return dataclasses.replace(config, name=match.group(1)) if match else config

@@ -124,9 +124,31 @@ def check_table(table: dict[str, Any], schema: dict[str, Field], problems: Probl
     return checked
 
 
+def optional(check: Callable[[Any], str | None]) -> Callable[[Any], str | None]:
+    """``check`` for a value that may also be left out (None)."""
+    return lambda value: None if value is None else check(value)
+
+
+def matches(pattern: re.Pattern[str], what: str) -> Callable[[Any], str | None]:
+    """A string the whole of which ``pattern`` matches; ``what`` says which strings those are."""
+    return lambda value: None if pattern.fullmatch(value) else f"must be {what}"
+
+
+def greater_than(low: float) -> Callable[[Any], str | None]:
+    def check(value: Any) -> str | None:
+        return None if value > low else f"must be greater than {low:g}"
+    return check
+
+
+def at_least(low: float) -> Callable[[Any], str | None]:
+    def check(value: Any) -> str | None:
+        return None if value >= low else f"must be at least {low:g}"
+    return check
+
+
 def in_range(low: float, high: float) -> Callable[[Any], str | None]:
     def check(value: Any) -> str | None:
-        return None if low <= value <= high else f"must be between {low} and {high}"
+        return None if low <= value <= high else f"must be in {low:g}..{high:g}"
     return check
 
 
