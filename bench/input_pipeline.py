@@ -54,7 +54,8 @@ def main() -> None:
     from selfcam_jax.config import load_config
     from selfcam_jax.data import Batches
     from selfcam_jax.nets import SaliencyAugmentedNet, init_variables
-    from selfcam_jax.train import (Placement, action_steps, build_models, new_state, pipeline_for,
+    from selfcam_jax.placement import Placement
+    from selfcam_jax.train import (action_steps, build_models, new_state, pipeline_for,
                                    saliency_steps, sgd, split_data, RunOptions)
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)

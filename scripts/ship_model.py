@@ -7,7 +7,8 @@ what ``selfcam_jax.load_policy()`` loads with no arguments).
 Copies the run's model, config, metrics and curves, the data set's
 ``recipe.json`` (the recipe that rebuilds the training data, with the
 commands), and writes one evaluation report per ``--eval CSV:SUBSET``
-(``eval-<data set>.md/json``). The new folder is assembled beside the old one
+(``eval-<data set>.md/json``: the policy the night runs, scored through the
+same decode as ``selfcam eval``, with the raw network's row beside it). The new folder is assembled beside the old one
 and swapped in with a rename, so a failure leaves the shipped model as it was.
 """
 

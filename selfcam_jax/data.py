@@ -331,12 +331,16 @@ class Batches:
         return make_sample(self.examples[index], self.config.image_size, self.augment,
                            self.config.bins, self._rng(position), self.with_mask, self.train)
 
+    def draws(self) -> list[Draw]:
+        """What the augmentations draw for every sample of the epoch, in batch
+        order, as its batches will carry them, without reading a pixel."""
+        return [draw_labels(self.examples[int(index)], self.augment, self.config.bins,
+                            self._rng(number * self.config.batch_size + offset), self.train)
+                for number, batch in enumerate(self.batches) for offset, index in enumerate(batch)]
+
     def labels(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(dx, dy, dz) of every sample of the epoch, as its batches will
-        carry them, without reading a pixel."""
-        draws = [draw_labels(self.examples[int(index)], self.augment, self.config.bins,
-                             self._rng(number * self.config.batch_size + offset), self.train)
-                 for number, batch in enumerate(self.batches) for offset, index in enumerate(batch)]
+        """(dx, dy, dz) of every sample of the epoch, as its batches will carry them."""
+        draws = self.draws()
         return (np.array([d.dx for d in draws], np.float32), np.array([d.dy for d in draws], np.float32),
                 np.array([d.dz for d in draws], np.int32))
 

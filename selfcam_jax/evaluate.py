@@ -1,7 +1,13 @@
-"""Evaluation (SPEC §4, thesis 4.3 and chapter 6): the Table 6.1 row of a
-model on a labelled set, the same split by "saliency map produced" (thesis
-6.2) and by subset (cluttered, uncluttered, plants), and a confusion matrix
-per direction head; Markdown and JSON reports.
+"""Evaluation (thesis 4.3 and chapter 6): the Table 6.1 row of a model on a
+labelled set, the same split by "saliency map produced" (thesis 6.2) and by
+subset (cluttered, uncluttered, plants), and a confusion matrix per direction
+head; Markdown and JSON reports.
+
+What is scored is the **policy** the night runs: every frame goes through
+``LearnedPolicy.decide_batch`` (the policy's own resize, mirror averaging,
+settling and zoom-range cut; ``selfcam_jax.decode``), the zoom crop level
+standing for the rig's zoom level. The **network**'s raw heads on the same
+frames (no mirror, no settling) stand beside it, named as such.
 
 Metrics: **model accuracy** = share of frames with the pan or the tilt
 direction right (or both); **X / Y accuracy** = pan / tilt direction right;
@@ -21,8 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from selfcam_jax.binning import (DIRECTION_HEADS, DIR_NONE, BinSpec, direction_sign, encode,
-                                 magnitude_bin, predictions)
+from selfcam_jax.action import Action
+from selfcam_jax.binning import DIRECTION_HEADS, BinSpec, direction_sign, encode, magnitude_bin, predictions
 
 DIRECTION_NAMES = ("negative", "none", "positive")
 TABLE_HEADER = ("| model | saliency | transfer | images | model acc. | X acc. | Y acc. | "
@@ -48,9 +54,21 @@ class Predictions:
             chosen["pan_mag"] = magnitude_bin(chosen["pan_mag"], bins.x_bins)
             chosen["tilt_mag"] = magnitude_bin(chosen["tilt_mag"], bins.y_bins)
             chosen["zoom_mag"] = np.clip(np.round(chosen["zoom_mag"]), 0, bins.zoom_max).astype(np.int32)
-        true = {k: np.asarray(v) for k, v in encode(np.asarray(dx), np.asarray(dy),
-                                                     np.asarray(dz), bins).items()}
-        return cls(chosen, true, np.asarray(produced, bool))
+        return cls(chosen, _true_classes(dx, dy, dz, bins), np.asarray(produced, bool))
+
+    @classmethod
+    def from_actions(cls, actions: list[Action], dx: np.ndarray, dy: np.ndarray, dz: np.ndarray,
+                     produced: np.ndarray, bins: BinSpec = BinSpec()) -> "Predictions":
+        """The policy's Actions as head values: its directions, and the bins
+        its moves fall in (a settled axis is direction "none", bin 0)."""
+        def column(name: str) -> np.ndarray:
+            return np.array([getattr(action, name) for action in actions])
+        chosen = {"pan_dir": column("pan_dir") + 1, "tilt_dir": column("tilt_dir") + 1,
+                  "zoom_dir": column("zoom_dir") + 1, "pan_mag": magnitude_bin(column("dx"), bins.x_bins),
+                  "tilt_mag": magnitude_bin(column("dy"), bins.y_bins),
+                  "zoom_mag": np.clip(np.abs(column("dz")), 0, bins.zoom_max).astype(np.int32)}
+        return cls({k: v.astype(np.int32) for k, v in chosen.items()}, _true_classes(dx, dy, dz, bins),
+                   np.asarray(produced, bool))
 
     def __len__(self) -> int:
         return int(self.produced.shape[0])
@@ -64,6 +82,10 @@ class Predictions:
         """direction sign × magnitude bin of one axis (pan, tilt, zoom)."""
         values = self.predicted if which == "predicted" else self.true
         return direction_sign(values[f"{head}_dir"]) * values[f"{head}_mag"]
+
+
+def _true_classes(dx: np.ndarray, dy: np.ndarray, dz: np.ndarray, bins: BinSpec) -> dict[str, np.ndarray]:
+    return {k: np.asarray(v) for k, v in encode(np.asarray(dx), np.asarray(dy), np.asarray(dz), bins).items()}
 
 
 def _rmse(a: np.ndarray, b: np.ndarray) -> float:
@@ -97,16 +119,20 @@ def confusion(p: Predictions, head: str) -> list[list[int]]:
 
 
 def report(p: Predictions, kinds: Mapping[str, np.ndarray], inference_s: float,
-           model: Mapping[str, object]) -> dict:
+           model: Mapping[str, object], network: Predictions | None = None) -> dict:
     """Everything ``selfcam eval`` writes: overall row, saliency split, subset
-    rows (``kinds``: name -> which frames) and confusion matrices."""
+    rows (``kinds``: name -> which frames) and confusion matrices of ``p``
+    (the policy's), and the overall row of the raw ``network`` when given."""
     rows = {"all": direction_metrics(p)}
     rows["all"]["inference_s"] = inference_s
     split = {"saliency map produced": direction_metrics(p.select(p.produced)),
              "no saliency map": direction_metrics(p.select(~p.produced))}
     subsets = {name: direction_metrics(p.select(keep)) for name, keep in kinds.items() if np.any(keep)}
-    return {"model": dict(model), "all": rows["all"], "by_saliency": split, "by_subset": subsets,
-            "confusion": {h: confusion(p, h) for h in DIRECTION_HEADS}}
+    result = {"model": dict(model), "all": rows["all"], "by_saliency": split, "by_subset": subsets,
+              "confusion": {h: confusion(p, h) for h in DIRECTION_HEADS}}
+    if network is not None:
+        result["network"] = direction_metrics(network)
+    return result
 
 
 def table_row(label: str, metrics: Mapping[str, float], saliency: str = "", transfer: str = "") -> str:
@@ -125,8 +151,12 @@ def markdown(result: Mapping) -> str:
     transfer = "yes" if model.get("transfer") else "no"
     lines = [f"# Evaluation of {model.get('name', 'model')} ({model.get('model_id', '')})", "",
              f"Labels: `{model.get('labels', '')}`, subset `{model.get('subset', '')}`.", "",
-             TABLE_HEADER, table_row(str(model.get("arch", "")), result["all"], saliency, transfer), "",
-             "## Saliency map produced or not (thesis 6.2)", "", TABLE_HEADER]
+             TABLE_HEADER, table_row(str(model.get("arch", "")), result["all"], saliency, transfer)]
+    if "network" in result:
+        lines.append(table_row(f"{model.get('arch', '')}: network (raw heads, no mirror, no settling)",
+                               result["network"], saliency, transfer))
+    lines += ["", "The first row is the policy the night runs (mirror averaging, settling, zoom range).", "",
+              "## Saliency map produced or not (thesis 6.2)", "", TABLE_HEADER]
     lines += [table_row(name, m, saliency, transfer) for name, m in result["by_saliency"].items()]
     lines += ["", "## By subset", "", TABLE_HEADER]
     lines += [table_row(name, m, saliency, transfer) for name, m in result["by_subset"].items()]
@@ -174,34 +204,49 @@ def subset_kinds(examples, dataset_dir: Path) -> dict[str, np.ndarray]:
 
 def evaluate_policy(policy, labels: str | Path, subset_name: str = "test", batch_size: int = 32,
                     timing_frames: int = 20, quiet: bool = False) -> dict:
-    """The full report of a LearnedPolicy on one subset of a labels CSV. The
-    frames go through the evaluation pipeline (no random augmentation; the
-    zoom crop seeded per image, as for validation)."""
-    from tqdm import tqdm
-
-    from validation.problems import bad_input
+    """The full report of a LearnedPolicy on one subset of a labels CSV (module
+    doc). Each frame is cut to its evaluation zoom crop (no random
+    augmentation; the level seeded per image, as for validation) and handed
+    to the policy with that level as the rig's, in batches."""
     from selfcam_jax.data import AugmentConfig, Batches, PipelineConfig, load_examples, read_image, subset
+    from validation.problems import bad_input
 
     examples = subset(load_examples(labels), subset_name)
     if not examples:
         raise bad_input(labels, f"no rows with subset = {subset_name!r}", key="subset", value=subset_name)
     augment = AugmentConfig(**policy.description.get("augment", {}))
-    pipeline = PipelineConfig(image_size=policy.image_size, batch_size=batch_size, workers=2,
-                              augment=augment, bins=policy.bins)
-    outputs, produced, truth = [], [], []
-    for batch in tqdm(Batches(examples, pipeline, train=False), desc=f"eval {subset_name}",
-                      unit="batch", disable=quiet):
-        out, found, _ = policy.predict_batch(batch["frames"])
-        outputs.append(out)
-        produced.append(found)
-        truth.append(batch)
-    joined = {k: np.concatenate([o[k] for o in outputs]) for k in outputs[0]}
-    p = Predictions.from_outputs(joined, *(np.concatenate([b[k] for b in truth]) for k in ("dx", "dy", "dz")),
-                                 np.concatenate(produced), policy.head_kind, policy.bins)
+    pipeline = PipelineConfig(image_size=policy.image_size, batch_size=batch_size, augment=augment, bins=policy.bins)
+    draws = Batches(examples, pipeline, train=False).draws()  # in order: one per example
+    actions, outputs, produced = _decide_all(policy, examples, draws, batch_size, f"eval {subset_name}", quiet)
+    truth = [np.array([getattr(d, k) for d in draws]) for k in ("dx", "dy", "dz")]
+    network = Predictions.from_outputs(outputs, *truth, produced, policy.head_kind, policy.bins)
     frames = [read_image(e.image) for e in examples[:max(1, timing_frames)]]
     model = {**{k: policy.description.get(k) for k in ("name", "model_id", "arch", "width", "head_kind",
                                                        "image_size")},
              "saliency": bool(policy.description.get("saliency")),
              "transfer": bool(policy.description.get("pretrained")),
              "labels": str(labels), "subset": subset_name}
-    return report(p, subset_kinds(examples, Path(labels).parent), time_policy(policy, frames), model)
+    return report(Predictions.from_actions(actions, *truth, produced, policy.bins),
+                  subset_kinds(examples, Path(labels).parent), time_policy(policy, frames), model, network)
+
+
+def _decide_all(policy, examples, draws, batch_size: int, desc: str, quiet: bool
+                ) -> tuple[list[Action], dict[str, np.ndarray], np.ndarray]:
+    """The policy's Actions, the network's head outputs and "saliency
+    produced" for every example, each cut to its draw's zoom crop."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from tqdm import tqdm
+
+    from selfcam_jax.data import centre_crop, read_image
+
+    actions, outputs, produced = [], [], []
+    with ThreadPoolExecutor(2) as pool:  # OpenCV decodes with the GIL released
+        for start in tqdm(range(0, len(examples), batch_size), desc=desc, unit="batch", disable=quiet):
+            chunk = range(start, min(start + batch_size, len(examples)))
+            frames = list(pool.map(lambda i: centre_crop(read_image(examples[i].image), draws[i].level), chunk))
+            decided, out, found, _ = policy.decide_batch(frames, [draws[i].level for i in chunk])
+            actions += decided
+            outputs.append(out)
+            produced.append(found)
+    return actions, {k: np.concatenate([o[k] for o in outputs]) for k in outputs[0]}, np.concatenate(produced)

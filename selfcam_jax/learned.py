@@ -1,23 +1,21 @@
-"""The learned policy (SPEC §10): a trained checkpoint folder -> a callable
-``policy(frame_bgr, zoom_level=None) -> Action``.
+"""The learned policy (docs/conventions.md, Public contracts): a trained model
+folder -> a callable ``policy(frame_bgr, zoom_level=None) -> Action``.
 
 The frame, of any size, is resized to the network's square input exactly as
 the training pipeline resizes it (``cv2.INTER_AREA``) and run, together with
-its mirror image, through the frozen saliency net and the frame-to-action net.
-The mirror's head outputs, read back through the flip, are averaged with the
-frame's (``mirror_averaged``), and the six heads are decoded into an Action
-(directions as the network chose them, magnitudes at their bin centres); an
-axis whose decoded move is smaller than one magnitude bin counts as settled
-(``SETTLE_BANDS``). Given the rig's zoom level, a zoom step is cut to the
-levels there are: at level 16 "zoom in by 3" is no move, so the loop can
-converge there. The offsets are normalised image offsets: the night loop
-turns them into gimbal targets through the rig's calibration
-(``Calibration.offset_to_target``), so one model serves any camera and head.
+its mirror image, through the frozen saliency net and the frame-to-action net;
+the outputs become an Action through ``selfcam_jax.decode`` (mirror averaging,
+settling inside the first magnitude bin, the zoom step cut to the rig's
+levels), the one route ``selfcam eval`` scores too (``decide_batch``). The
+offsets are normalised image offsets: the night loop turns them into gimbal
+targets through the rig's calibration (``Calibration.offset_to_target``), so
+one model serves any camera and head. Loading (``selfcam_jax.checkpoint``)
+never imports training.
 """
 
 from __future__ import annotations
 
-import json
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -27,21 +25,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from validation.problems import bad_input
-from rig.zoom import clamp_level, window_fraction
+from rig.zoom import window_fraction
 from selfcam_jax.action import Action, DeadBands
-from selfcam_jax.binning import MAGNITUDE_HEADS, BinSpec, actions_from_outputs
-from selfcam_jax.nets import SaliencyAugmentedNet, build_frame_to_action, build_saliency
-
-MODEL_JSON = "model.json"
-VARIABLES = "model"
-
-# The net cannot tell offsets apart inside its first magnitude bin (x: 1/30,
-# y: 1/15 of the half-frame; at 128 px input SPEC §3's x dead-band is one
-# pixel), so a move that decodes to the first bin is "no movement" and the loop
-# settles instead of dithering around the centre. Zoom: within one level, as
-# the classical policy.
-SETTLE_BANDS = DeadBands(x=1.0 / 30.0, y=1.0 / 15.0, zoom=1)
+from selfcam_jax.binning import BinSpec
+from selfcam_jax.checkpoint import VARIABLES, load_variables, model_from_description, read_description
+from selfcam_jax.decode import SETTLE_BANDS, decide, with_mirrors
+from selfcam_jax.nets import SaliencyAugmentedNet
 
 
 @dataclass(frozen=True)
@@ -94,18 +83,9 @@ class LearnedPolicy:
     @classmethod
     def from_checkpoint(cls, folder: str | Path, settle: DeadBands = SETTLE_BANDS) -> "LearnedPolicy":
         folder = Path(folder)
-        described = folder / MODEL_JSON
-        if not described.is_file():
-            raise FileNotFoundError(f"{folder} is not a trained model: no {MODEL_JSON} "
-                                    f"(train one with `selfcam train`)")
-        try:
-            description = json.loads(described.read_text())
-        except json.JSONDecodeError as error:
-            raise bad_input(described, f"not valid JSON: {error}") from None
+        description = read_description(folder)
         model = model_from_description(description)
-        from selfcam_jax.train import load_variables  # orbax restore, shared with training
-        variables = load_variables(folder / VARIABLES)
-        return cls(description, model, variables, folder, settle)
+        return cls(description, model, load_variables(folder / VARIABLES), folder, settle)
 
     def _outputs(self, variables: dict, frames: jax.Array):
         x, produced = self.model.inputs(variables, frames)
@@ -118,75 +98,26 @@ class LearnedPolicy:
         outputs, produced, saliency = self._forward(self.variables, jnp.asarray(frames))
         return jax.tree.map(np.asarray, outputs), np.asarray(produced), np.asarray(saliency)
 
+    def decide_batch(self, frames_bgr: Sequence[np.ndarray], zoom_levels: Sequence[int | None]
+                     ) -> tuple[list[Action], dict[str, np.ndarray], np.ndarray, np.ndarray]:
+        """The policy's Actions for frames of any size, given the rig's zoom
+        level of each (None where unknown), in one forward pass; also the
+        network's own head outputs, "saliency produced" and the maps of the
+        frames themselves (without their mirrors)."""
+        frames = np.stack([resize_frame(frame, self.image_size, level, self.source_width)
+                           for frame, level in zip(frames_bgr, zoom_levels, strict=True)])
+        outputs, produced, saliency = self.predict_batch(with_mirrors(frames))
+        actions = decide(outputs, produced, self.bins, self.head_kind, zoom_levels, self.settle)
+        count = len(frames)
+        return actions, {k: v[:count] for k, v in outputs.items()}, produced[:count], saliency[:count]
+
     def analyse(self, frame_bgr: np.ndarray, zoom_level: int | None = None) -> Analysis:
         """The action for one frame; ``zoom_level`` (the rig's) when known."""
-        frame = resize_frame(frame_bgr, self.image_size, zoom_level, self.source_width)
-        outputs, produced, saliency = self.predict_batch(np.stack([frame, frame[:, ::-1]]))
-        averaged = mirror_averaged(outputs, self.head_kind)
-        action = settled_actions(averaged, self.bins, self.head_kind, produced[:1], self.settle)[0]
-        if zoom_level is not None:
-            action = within_zoom_range(action, zoom_level, self.settle)
-        return Analysis(action, saliency[0] if self.model.saliency is not None else None,
-                        bool(produced[0]))
+        (action,), _, produced, saliency = self.decide_batch([frame_bgr], [zoom_level])
+        return Analysis(action, saliency[0] if self.model.saliency is not None else None, bool(produced[0]))
 
     def __call__(self, frame_bgr: np.ndarray, zoom_level: int | None = None) -> Action:
         # The network infers the zoom step from the frame alone (thesis 3.1.1);
         # the rig's level sets how sharp the frame is made (resize_frame) and
-        # which zoom steps there are (within_zoom_range).
+        # which zoom steps there are (selfcam_jax.decode.within_zoom_range).
         return self.analyse(frame_bgr, zoom_level).action
-
-
-def settled_actions(outputs: dict[str, np.ndarray], bins: BinSpec, head_kind: str,
-                    produced: np.ndarray | None = None, settle: DeadBands = SETTLE_BANDS
-                    ) -> list[Action]:
-    """The heads' Actions, with a move inside ``settle`` turned into "no movement"."""
-    return [Action.from_offsets(a.dx, a.dy, a.dz, settle, a.saliency_found)
-            for a in actions_from_outputs(outputs, bins, head_kind, produced)]
-
-
-def mirror_averaged(outputs: dict[str, np.ndarray], head_kind: str) -> dict[str, np.ndarray]:
-    """The head outputs of frame 0 averaged with those of frame 1, its mirror
-    image, read back through the flip: its pan direction classes swap, the
-    rest (magnitudes are unsigned) stay. Class heads are averaged as
-    probabilities and handed back as log-probabilities, so decoding takes
-    them as it takes logits; regression magnitudes are averaged as values.
-    Training flips half the frames, so both views are ones the net knows, and
-    the average is steadier in the loop than either (docs/training.md); the
-    policy also becomes exactly mirror-symmetric."""
-    averaged = {}
-    for name, value in outputs.items():
-        value = np.asarray(value, np.float64)
-        if name in MAGNITUDE_HEADS and head_kind != "classification":
-            averaged[name] = value[:1] / 2 + value[1:2] / 2
-            continue
-        probabilities = _softmax(value)
-        mirrored = probabilities[1][::-1] if name == "pan_dir" else probabilities[1]
-        averaged[name] = np.log(np.maximum(probabilities[:1] / 2 + mirrored[None] / 2, 1e-300))
-    return averaged
-
-
-def _softmax(logits: np.ndarray) -> np.ndarray:
-    exp = np.exp(logits - logits.max(axis=-1, keepdims=True))
-    return exp / exp.sum(axis=-1, keepdims=True)
-
-
-def within_zoom_range(action: Action, zoom_level: int, settle: DeadBands = SETTLE_BANDS) -> Action:
-    """The action with its zoom step cut to the levels reachable from
-    ``zoom_level``. The net asks for more zoom on a plant that is already at
-    the last level (it cannot know the lens ends there); counting that as a
-    move would keep the loop from ever converging."""
-    dz = clamp_level(zoom_level + action.dz) - zoom_level
-    if dz == action.dz:
-        return action
-    return Action.from_offsets(action.dx, action.dy, dz, settle, action.saliency_found)
-
-
-def model_from_description(description: dict[str, Any]) -> SaliencyAugmentedNet:
-    bins = BinSpec(**description.get("bins", {}))
-    saliency_cfg = description.get("saliency")
-    saliency = None
-    if saliency_cfg:
-        saliency = build_saliency(saliency_cfg["backbone"], float(saliency_cfg["width"]))
-    network = build_frame_to_action(description["arch"], int(description["in_channels"]),
-                                    description["head_kind"], float(description["width"]), bins)
-    return SaliencyAugmentedNet(network, saliency)

@@ -1,17 +1,18 @@
-"""Training (SPEC §6, thesis 4.4–4.5): the saliency net on the simulated
-subject masks first, then the frame-to-action net with the saliency frozen.
+"""Training (thesis 4.4–4.5): the saliency net on the simulated subject masks
+first, then the frame-to-action net with the saliency frozen.
 
 Both stages: SGD with momentum, the learning rate dropped by ``decay`` after
 ``decay_at`` of the epochs, an orbax checkpoint of the whole training state
-after every epoch (a killed run restarts from the last one: every epoch's
-batches are reproducible, see ``selfcam_jax.data``), per-epoch metrics in
-``metrics.csv``/``metrics.json`` and ``curves.png``. The frame-to-action stage
+after every epoch (``selfcam_jax.checkpoint``; a killed run restarts from the
+last one: every epoch's batches are reproducible, see ``selfcam_jax.data``),
+per-epoch metrics in ``metrics.csv``/``metrics.json`` and ``curves.png``
+(``selfcam_jax.metrics_files``). The frame-to-action stage
 keeps the epoch with the best validation model accuracy; the saliency stage
 the one with the lowest validation loss (the PFA authors' checkpoint rule).
 
-Data parallel: the batch axis is sharded over every device of a
-``("batch",)`` mesh (one CPU, one GPU, or many accelerators), parameters are
-replicated; BatchNorm statistics are over the global batch, so the result
+Data parallel (``selfcam_jax.placement``): the batch axis is sharded over
+every device of a ``("batch",)`` mesh (one CPU, one GPU, or many
+accelerators), parameters are replicated; BatchNorm statistics are over the global batch, so the result
 does not depend on the device count. Multi-host: ``initialize_distributed``
 (``jax.distributed``) first; each process reads its slice of every batch.
 
@@ -20,17 +21,13 @@ Run folder::
     RUN/config.toml                 the preset as run (a restart must match it)
     RUN/checkpoints/{saliency,action}/<epoch>/   orbax, every epoch
     RUN/saliency_best/  RUN/action_best/   orbax: the best epoch of each stage
-    RUN/model/                      orbax: {"network", "saliency"} variables to ship
-    RUN/model.json                  what ``LearnedPolicy`` needs to rebuild the nets
+    RUN/model/  RUN/model.json      the model to ship (``selfcam_jax.checkpoint``)
     RUN/metrics.csv  metrics.json  curves.png
 """
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import io
-import json
 import math
 import time
 from collections.abc import Callable, Iterable
@@ -43,73 +40,22 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-import orbax.checkpoint as ocp
 from flax import struct
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm import tqdm
 
-from rig.files import atomic_write_bytes, atomic_write_text
-from validation.problems import bad_input
+from rig.files import atomic_write_text
 from selfcam_jax import losses
 from selfcam_jax.binning import BinSpec, encode, regression_targets
+from selfcam_jax.checkpoint import MODEL_FORMAT, Checkpoints, load_variables, save_variables, write_model
 from selfcam_jax.config import TrainConfig, config_from_toml_text, config_to_toml
 from selfcam_jax.data import Batches, Example, PipelineConfig, load_examples, object_split
 from selfcam_jax.evaluate import Predictions, direction_metrics
+from selfcam_jax.metrics_files import write_metrics
 from selfcam_jax.nets import (SaliencyAugmentedNet, build_frame_to_action, build_saliency,
                               init_variables)
+from selfcam_jax.placement import Placement, check_batch_size, shard_of_process
 from selfcam_jax.pretrained import load_pretrained
-
-MODEL_FORMAT = 1
-
-
-# ------------------------------------------------------------------ devices
-
-def initialize_distributed() -> None:
-    """Multi-host training: every process calls this first (coordinator and
-    process ids from the environment, as ``jax.distributed`` reads them on
-    TPU pods, SLURM and Open MPI)."""
-    jax.distributed.initialize()
-
-
-@dataclass(frozen=True)
-class Placement:
-    """Where arrays go: batches split over the mesh's batch axis, state replicated."""
-
-    mesh: Mesh
-
-    @classmethod
-    def all_devices(cls) -> "Placement":
-        return cls(Mesh(np.array(jax.devices()), ("batch",)))
-
-    @property
-    def devices(self) -> int:
-        return self.mesh.devices.size
-
-    @property
-    def batch(self) -> NamedSharding:
-        return NamedSharding(self.mesh, PartitionSpec("batch"))
-
-    @property
-    def replicated(self) -> NamedSharding:
-        return NamedSharding(self.mesh, PartitionSpec())
-
-    def put_batch(self, local: dict[str, np.ndarray]) -> dict[str, jax.Array]:
-        """This process's slice of a batch -> global arrays sharded over ``batch``."""
-        return {k: jax.make_array_from_process_local_data(self.batch, v) for k, v in local.items()}
-
-    def put_state(self, tree: Any) -> Any:
-        return jax.device_put(tree, self.replicated)
-
-
-def shard_of_process() -> tuple[int, int]:
-    return jax.process_index(), jax.process_count()
-
-
-def check_batch_size(batch_size: int, placement: Placement, where: str) -> None:
-    if batch_size % placement.devices:
-        raise bad_input(where, f"must be a multiple of the {placement.devices} devices the batch is "
-                               f"split over", key="batch_size", value=batch_size)
-
+from validation.problems import bad_input
 
 # ------------------------------------------------------------------ state
 
@@ -233,91 +179,6 @@ def action_steps(model: SaliencyAugmentedNet, optimizer: optax.GradientTransform
         return loss_of(outputs, targets_for(batch, head_kind, bins), weights), outputs, produced
 
     return train_step, eval_step
-
-
-# ------------------------------------------------------------------ checkpoints
-
-class Checkpoints:
-    """Every epoch's training state (orbax), plus a JSON of the history so far."""
-
-    def __init__(self, folder: Path, keep: int = 2):
-        self.manager = ocp.CheckpointManager(
-            folder.resolve(), options=ocp.CheckpointManagerOptions(max_to_keep=keep, create=True))
-
-    def latest(self) -> int | None:
-        return self.manager.latest_step()
-
-    def save(self, epoch: int, state: TrainState, meta: dict) -> None:
-        self.manager.save(epoch, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
-                                                         meta=ocp.args.JsonSave(meta)))
-        self.manager.wait_until_finished()
-
-    def restore(self, epoch: int, like: TrainState) -> tuple[TrainState, dict]:
-        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, like)
-        restored = self.manager.restore(epoch, args=ocp.args.Composite(
-            state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()))
-        return restored.state, restored.meta
-
-    def close(self) -> None:
-        self.manager.close()
-
-
-def save_variables(folder: Path, variables: Any) -> None:
-    """One variable tree as an orbax checkpoint, replacing what was there."""
-    with ocp.StandardCheckpointer() as checkpointer:
-        checkpointer.save(folder.resolve(), jax.device_get(variables), force=True)
-
-
-def load_variables(folder: Path, like: Any | None = None) -> Any:
-    with ocp.StandardCheckpointer() as checkpointer:
-        if like is None:
-            return checkpointer.restore(folder.resolve())
-        return checkpointer.restore(folder.resolve(),
-                                    jax.tree.map(ocp.utils.to_shape_dtype_struct, like))
-
-
-# ------------------------------------------------------------------ metrics files
-
-def write_metrics(run: Path, history: list[dict]) -> None:
-    """metrics.csv, metrics.json and curves.png of every epoch so far."""
-    if jax.process_index() != 0 or not history:
-        return
-    atomic_write_text(run / "metrics.json", json.dumps(history, indent=1) + "\n")
-    keys = list(dict.fromkeys(k for row in history for k in row))
-    text = io.StringIO()
-    writer = csv.DictWriter(text, fieldnames=keys, lineterminator="\n")
-    writer.writeheader()
-    writer.writerows(history)
-    atomic_write_text(run / "metrics.csv", text.getvalue())
-    atomic_write_bytes(run / "curves.png", plot_curves(history))
-
-
-def plot_curves(history: list[dict]) -> bytes:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, (loss_ax, acc_ax) = plt.subplots(1, 2, figsize=(10, 4))
-    for stage, style in (("saliency", "--"), ("action", "-")):
-        rows = [r for r in history if r["stage"] == stage]
-        if not rows:
-            continue
-        epochs = [r["epoch"] for r in rows]
-        loss_ax.plot(epochs, [r["train_loss"] for r in rows], style, label=f"{stage} train")
-        loss_ax.plot(epochs, [r["val_loss"] for r in rows], style, label=f"{stage} val")
-        for key in ("val_model_accuracy", "val_x_accuracy", "val_y_accuracy", "val_mae"):
-            if key in rows[0]:
-                acc_ax.plot(epochs, [r[key] for r in rows], style, label=f"{stage} {key[4:]}")
-    loss_ax.set(xlabel="epoch", ylabel="loss", yscale="log", title="loss")
-    acc_ax.set(xlabel="epoch", ylim=(0, 1), title="validation")
-    for ax in (loss_ax, acc_ax):
-        ax.legend(fontsize=7)
-        ax.grid(alpha=0.3)
-    fig.tight_layout()
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", dpi=100)
-    plt.close(fig)
-    return buffer.getvalue()
 
 
 # ------------------------------------------------------------------ loops
@@ -590,7 +451,6 @@ def export_model(config: TrainConfig, run: Path, model: SaliencyAugmentedNet, sa
     variables = {"network": load_variables(run / "action_best")}
     if saliency_vars is not None:
         variables["saliency"] = jax.device_get(saliency_vars)
-    save_variables(run / "model", variables)
     best = max((r for r in history if r["stage"] == "action"), key=lambda r: r["val_model_accuracy"])
     description = {
         "format": MODEL_FORMAT, "model_id": f"{config.name}-{int(time.time())}",
@@ -604,6 +464,5 @@ def export_model(config: TrainConfig, run: Path, model: SaliencyAugmentedNet, sa
         "best_epoch": best["epoch"], "val": {k: v for k, v in best.items() if k.startswith("val_")},
     }
     write_metrics(run, history)
-    if jax.process_index() == 0:
-        atomic_write_text(run / "model.json", json.dumps(description, indent=1) + "\n")
+    write_model(run, variables, description)
     return description

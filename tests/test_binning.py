@@ -1,4 +1,4 @@
-"""Offsets <-> (direction, bin) (SPEC §3): known values, round trips, dead-bands
+"""Offsets <-> (direction, bin) (docs/conventions.md, Bins and heads): known values, round trips, dead-bands
 from configuration, NumPy and JAX (jit) giving the same answers."""
 
 from __future__ import annotations
@@ -139,12 +139,12 @@ def test_regression_outputs_decode_clipped():
 def test_the_learned_policy_settles_inside_the_first_magnitude_bin(pan_bin, tilt_bin, zoom_step, settled):
     """A move the net proposes in its first bin (it cannot resolve finer) is
     "no movement" for the learned policy; one bin further it moves."""
-    from selfcam_jax.learned import settled_actions
+    from selfcam_jax.decode import policy_actions
     logits = {name: np.full((1, size), -9.0) for name, size in SPEC.num_classes().items()}
     for head, index in (("pan_dir", DIR_POSITIVE), ("tilt_dir", DIR_NEGATIVE), ("zoom_dir", DIR_POSITIVE),
                         ("pan_mag", pan_bin), ("tilt_mag", tilt_bin), ("zoom_mag", zoom_step)):
         logits[head][0, index] = 9.0
-    (action,) = settled_actions(logits, SPEC, "classification")
+    (action,) = policy_actions(logits, SPEC, "classification")
     assert action.converged == settled
     assert (action.pan_dir == 0) == (pan_bin == 0) and (action.tilt_dir == 0) == (tilt_bin == 0)
 
@@ -155,7 +155,7 @@ def test_the_learned_policy_never_asks_for_zoom_past_the_last_level(level, dz, r
     """A zoom step is cut to the levels there are (a cut step of one level is
     inside the zoom dead-band), so a plant at the end of the range with pan
     and tilt settled converges instead of asking for zoom forever."""
-    from selfcam_jax.learned import SETTLE_BANDS, within_zoom_range
+    from selfcam_jax.decode import SETTLE_BANDS, within_zoom_range
     action = within_zoom_range(Action.from_offsets(0.0, 0.0, dz, SETTLE_BANDS), level)
     assert action.dz == reachable
     assert action.converged == (reachable == 0)

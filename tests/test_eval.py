@@ -1,4 +1,4 @@
-"""Evaluation metrics (SPEC §4) against numbers worked out by hand."""
+"""Evaluation metrics (thesis 4.3) against numbers worked out by hand."""
 
 from __future__ import annotations
 

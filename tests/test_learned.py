@@ -1,4 +1,4 @@
-"""The shipped learned policy (SPEC §10): loads with no arguments, takes any
+"""The shipped learned policy (docs/conventions.md, Public contracts): loads with no arguments, takes any
 frame size, drives `selfcam predict` and a simulated night."""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from scheduler.cli import main
 from selfcam_jax import Action, load_policy
 from selfcam_jax.learned import LearnedPolicy
 from selfcam_jax.policy import SHIPPED_MODEL_DIR
-from tiny_dataset import draw_frame
+from tiny_dataset import draw_frame, make_dataset
 
 pytestmark = pytest.mark.skipif(not (SHIPPED_MODEL_DIR / "model.json").is_file(),
                                 reason="no model shipped in selfcam_jax/shipped/ yet")
@@ -63,7 +63,7 @@ def test_the_policy_is_mirror_symmetric(policy):
 
 
 def test_mirror_averaging_reads_the_mirror_back_through_the_flip():
-    from selfcam_jax.learned import mirror_averaged
+    from selfcam_jax.decode import mirror_averaged
     logits = {"pan_dir": np.array([[2.0, 0.0, -1.0], [-1.0, 0.0, 2.0]]),  # mirror: the same, flipped
               "tilt_dir": np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 3.0]]),
               "pan_mag": np.array([[1.0, 0.0], [1.0, 0.0]])}
@@ -74,6 +74,34 @@ def test_mirror_averaging_reads_the_mirror_back_through_the_flip():
                                (softmax(logits["tilt_dir"][0]) + softmax(logits["tilt_dir"][1])) / 2)
     regression = mirror_averaged({"pan_mag": np.array([0.2, 0.4])}, "regression")
     np.testing.assert_allclose(regression["pan_mag"], [0.3])
+
+
+def test_a_batch_decides_as_the_policy_does_frame_by_frame(policy):
+    """``decide_batch`` (what ``selfcam eval`` scores) gives each frame the
+    Action the night's one-frame call gives it, zoom-range cut included."""
+    rng = np.random.default_rng(5)
+    frames = [draw_frame(rng, 320, 180, float(dx), float(dy), 14, True)[0]
+              for dx, dy in rng.uniform(-0.6, 0.6, (5, 2))]
+    levels = [0, 3, 16, None, 9]
+    actions, outputs, produced, _ = policy.decide_batch(frames, levels)
+    assert actions == [policy(frame, zoom_level=level) for frame, level in zip(frames, levels)]
+    assert len(produced) == 5 and all(len(value) == 5 for value in outputs.values())
+
+
+def test_eval_scores_the_policy_with_the_network_beside_it(policy, tmp_path):
+    from selfcam_jax.evaluate import evaluate_policy, markdown
+    labels = make_dataset(tmp_path, objects=4, views=3, width=160, height=90, test_objects=2)
+    result = evaluate_policy(policy, labels, "test", batch_size=4, timing_frames=1, quiet=True)
+    assert result["all"]["images"] == result["network"]["images"] == 6
+    assert "network (raw heads, no mirror, no settling)" in markdown(result)
+
+
+def test_loading_a_policy_does_not_import_training():
+    import subprocess
+    import sys
+    check = "import selfcam_jax, sys; selfcam_jax.load_policy(); print('selfcam_jax.train' in sys.modules)"
+    done = subprocess.run([sys.executable, "-c", check], capture_output=True, text=True, check=True)
+    assert done.stdout.strip() == "False"
 
 
 def test_bad_frames_are_refused(policy):

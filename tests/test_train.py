@@ -84,7 +84,7 @@ def test_lr_drops_tenfold_at_half_the_epochs():
 
 
 def leaves(folder: Path):
-    from selfcam_jax.train import load_variables
+    from selfcam_jax.checkpoint import load_variables
     return jax.tree.leaves(load_variables(folder))
 
 
@@ -166,8 +166,8 @@ DEVICE_RUN = textwrap.dedent("""
     from selfcam_jax.config import load_config
     from selfcam_jax.data import Batches
     from selfcam_jax.nets import SaliencyAugmentedNet, init_variables
-    from selfcam_jax.train import (Placement, RunOptions, action_steps, build_models, new_state,
-                                   pipeline_for, sgd, split_data)
+    from selfcam_jax.placement import Placement
+    from selfcam_jax.train import RunOptions, action_steps, build_models, new_state, pipeline_for, sgd, split_data
     assert len(jax.devices()) == {devices}, jax.devices()
     config = load_config({config!r})
     placement, bins = Placement.all_devices(), BinSpec()

@@ -10,7 +10,9 @@ HELP = """Evaluate a trained model on a labelled set (docs/training.md): model a
 X and Y direction accuracy, magnitude RMSEs in bins and inference time (thesis
 Table 6.1), the same split by whether a saliency map was produced (thesis 6.2)
 and by subset (cluttered, uncluttered, plants, objects), and a confusion
-matrix per direction head. Writes PREFIX.md and PREFIX.json.
+matrix per direction head. What is scored is the policy the night runs (mirror
+averaging, settling, zoom range); the raw network's row stands beside it.
+Writes PREFIX.md and PREFIX.json.
 
 examples:
   selfcam eval --checkpoint runs/shipped --labels data/synth-heldout/labels.csv
@@ -30,10 +32,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from validation.problems import bad_input
     from selfcam_jax.evaluate import evaluate_policy, markdown, write_report
-    from selfcam_jax.policy import SHIPPED_MODEL_DIR
     from selfcam_jax.learned import LearnedPolicy
+    from selfcam_jax.policy import SHIPPED_MODEL_DIR
+    from validation.problems import bad_input
 
     folder = args.checkpoint or SHIPPED_MODEL_DIR
     try:

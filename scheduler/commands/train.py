@@ -33,7 +33,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from validation.problems import bad_input
     from selfcam_jax.config import load_config
-    from selfcam_jax.train import RunOptions, initialize_distributed, train
+    from selfcam_jax.placement import initialize_distributed
+    from selfcam_jax.train import RunOptions, train
 
     config = load_config(args.config)
     if args.labels:
