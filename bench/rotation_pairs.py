@@ -108,7 +108,7 @@ def true_landing(centred: View, offset: View) -> tuple[float, float]:
 
 
 def true_offset(centred: View, offset: View) -> tuple[float, float]:
-    """The exact label (x_px, y_px) of SPEC §7."""
+    """The exact label (x_px, y_px) of the labels CSV (docs/conventions.md, Labels CSV)."""
     u, v = true_landing(centred, offset)
     return u - offset.width / 2.0, offset.height / 2.0 - v
 
@@ -286,7 +286,7 @@ class Setup:
 
 
 def rig_view(width: int, height: int) -> View:
-    """The seed rig's camera (f ≈ 4800 px at 1920 wide, SPEC §8) at another resolution."""
+    """The seed rig's camera (f ≈ 4800 px at 1920 wide) at another resolution."""
     return View(width, height, 4800.0 * width / 1920.0)
 
 

@@ -1,4 +1,4 @@
-"""What a policy returns for one frame (SPEC §2): normalised offsets, a zoom
+"""What a policy returns for one frame (docs/conventions.md, Actions and dead-bands): normalised offsets, a zoom
 step, and the three direction classes derived from them through dead-bands."""
 
 from __future__ import annotations
@@ -11,7 +11,8 @@ NEGATIVE, NONE, POSITIVE = -1, 0, 1
 
 @dataclass(frozen=True)
 class DeadBands:
-    """Below these magnitudes an axis counts as "no movement" (SPEC §3:
+    """Below these magnitudes an axis counts as "no movement" (docs/conventions.md,
+    Actions and dead-bands:
     half the first magnitude bin: 1/60 for x, 1/30 for y; zoom: dz = 0)."""
 
     x: float = 1.0 / 60.0
@@ -21,7 +22,7 @@ class DeadBands:
     def direction(self, value: float, band: float) -> int:
         if math.isnan(value):
             raise ValueError("offset is NaN")
-        if abs(value) < band:  # SPEC §3: "none" is strictly below the band
+        if abs(value) < band:  # "none" is strictly below the band
             return NONE
         return POSITIVE if value > 0 else NEGATIVE
 

@@ -1,4 +1,4 @@
-"""Offsets <-> (direction, magnitude bin) for the six heads (SPEC §3).
+"""Offsets <-> (direction, magnitude bin) for the six heads (docs/conventions.md, Bins and heads).
 
 Directions are class indices 0 = negative, 1 = none, 2 = positive. Magnitude
 bins are fixed-width: |dx| in [0, 1] over ``x_bins`` bins, |dy| over ``y_bins``,
@@ -38,7 +38,7 @@ def _xp(*arrays: Array):
 
 @dataclass(frozen=True)
 class BinSpec:
-    """How magnitudes are binned and where "no movement" ends (SPEC §3)."""
+    """How magnitudes are binned and where "no movement" ends (docs/conventions.md, Bins and heads)."""
 
     x_bins: int = 30
     y_bins: int = 15
@@ -58,7 +58,7 @@ class BinSpec:
 
 
 def direction_class(value: Array, band: float) -> Array:
-    """Direction class of each value: none when |value| < band (SPEC §3)."""
+    """Direction class of each value: none when |value| < band (docs/conventions.md, Actions and dead-bands)."""
     xp = _xp(value)
     value = xp.asarray(value)
     positive = xp.where(value > 0, DIR_POSITIVE, DIR_NEGATIVE)

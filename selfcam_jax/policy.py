@@ -1,4 +1,4 @@
-"""Policies map a frame to an Action (SPEC §10).
+"""Policies map a frame to an Action (docs/conventions.md, Public contracts).
 
 ``load_policy("classical")`` is the rule-based policy; ``load_policy(path)``
 loads a trained checkpoint directory; ``load_policy()`` loads the model shipped

@@ -1,4 +1,4 @@
-"""Calibration (thesis 5.1, SPEC §8): photos, the on-rig sweep, the JSON, and
+"""Calibration (thesis 5.1): photos, the on-rig sweep, the JSON, and
 the three pixel-offset → gimbal conversions."""
 
 from __future__ import annotations
@@ -53,7 +53,7 @@ def test_photo_calibration_agrees_with_plain_opencv(tmp_path, capsys):
     assert code == 0
     data = json.loads(out.read_text())
     K, reference = np.array(data["K"]), plain_opencv(CHESSBOARDS)[0]
-    assert K.shape == (3, 3)  # SPEC §10
+    assert K.shape == (3, 3)  # a public contract (docs/conventions.md)
     assert abs(K[0, 0] / reference[0, 0] - 1) < 0.005 and abs(K[1, 1] / reference[1, 1] - 1) < 0.005
     assert abs(K[0, 2] - reference[0, 2]) < 2 and abs(K[1, 2] - reference[1, 2]) < 2
     # The figures the data's README quotes for plain OpenCV on these 13 views.

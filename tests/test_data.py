@@ -26,7 +26,7 @@ def examples(tmp_path_factory) -> list:
 
 
 def mask_offset(mask: np.ndarray) -> tuple[float, float]:
-    """The mask's bounding-box centre as normalised offsets (SPEC §2 signs)."""
+    """The mask's bounding-box centre as normalised offsets (docs/conventions.md, Offsets)."""
     ys, xs = np.nonzero(mask > 0.5)
     size = mask.shape[0]
     u, v = (xs.min() + xs.max() + 1) / 2, (ys.min() + ys.max() + 1) / 2

@@ -1,4 +1,4 @@
-"""The labels CSV schema (SPEC §7): round trip, and every kind of bad row named;
+"""The labels CSV schema (docs/conventions.md, Labels CSV): round trip, and every kind of bad row named;
 and `selfcam label`, which makes such a CSV from folders of photos."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Losses against hand-computed values (SPEC §4, §5)."""
+"""Losses against hand-computed values (thesis 4.1.5)."""
 
 from __future__ import annotations
 

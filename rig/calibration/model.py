@@ -1,5 +1,5 @@
 """Camera calibration: intrinsics K (and distortion) of a rig, and the
-conversion of a policy's pixel offset into a gimbal target (thesis 5.1, SPEC §8).
+conversion of a policy's pixel offset into a gimbal target (thesis 5.1).
 
 Three conversions are offered and compared in the docs:
 
@@ -7,7 +7,7 @@ Three conversions are offered and compared in the docs:
   ray is rotated into the world with the current pan/tilt and the head is
   pointed along it. This stays exact when the camera is tilted, where panning
   moves the image along a curve rather than a line.
-* ``atan``: ``pan += atan(x_px / fx)``, ``tilt += atan(y_px / fy)`` (SPEC §8),
+* ``atan``: ``pan += atan(x_px / fx)``, ``tilt += atan(y_px / fy)``,
   on the raw offset; exact only at tilt 0 without lens distortion.
 * ``thesis``: ``pan += x_px · degrees_per_pixel`` (the thesis's method).
 
@@ -99,7 +99,7 @@ class Calibration:
                          zoom_level: int, pan: float, tilt: float,
                          method: str = "ray") -> tuple[float, float]:
         """The (pan, tilt) that brings a subject seen at normalised offset
-        (dx, dy) (SPEC §2) to the image centre."""
+        (dx, dy) (docs/conventions.md, Offsets) to the image centre."""
         x_px, y_px = dx * width / 2.0, dy * height / 2.0
         K = self.camera_matrix(width, height, zoom_level)
         if method == "ray":

@@ -17,7 +17,7 @@ from rig.calibration.sweep import capture_view
 from rig.gimbal import StepSize
 from rig.rig import Rig
 
-# Where in the frame conversions are judged, as normalised offsets (SPEC §2).
+# Where in the frame conversions are judged, as normalised offsets (docs/conventions.md, Offsets).
 FIELD_POINTS: tuple[tuple[str, float, float], ...] = (
     ("centre", 0.0, 0.0), ("half right", 0.5, 0.0), ("half up", 0.0, 0.5),
     ("left edge", -1.0, 0.0), ("right edge", 1.0, 0.0), ("top edge", 0.0, 1.0), ("bottom edge", 0.0, -1.0),
@@ -106,7 +106,7 @@ def _nearest_corners(views: Sequence[View], points: Sequence[tuple[str, float, f
 
 
 def _offset_of(uv: np.ndarray, width: int, height: int) -> tuple[float, float]:
-    """A pixel position as a normalised offset from the image centre (SPEC §2)."""
+    """A pixel position as a normalised offset from the image centre (docs/conventions.md, Offsets)."""
     return float((uv[0] - width / 2) / (width / 2)), float(-(uv[1] - height / 2) / (height / 2))
 
 
