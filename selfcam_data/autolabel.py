@@ -27,9 +27,9 @@ import numpy as np
 from PIL import Image
 from tqdm import tqdm
 
+from rig.offsets import Features, OffsetSettings, detect_features, estimate_from_matches, match_features
 from selfcam_data.labels import ID_PATTERN, LabelRow
 from selfcam_data.layout import stored_name
-from rig.offsets import Features, OffsetSettings, detect_features, estimate_from_matches, match_features
 from validation.problems import Problem
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp")

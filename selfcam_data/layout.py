@@ -7,6 +7,7 @@
     masks/                             mirrors images/: the subject's 0/255 mask (simulated rigs)
     recipe.json, report.json           what ``synth`` was asked for, and what it made
     parts/<scene>.csv, parts/<scene>.json   ``synth``'s finished scenes (a rerun resumes)
+    preview.png                        ``collect``'s live preview while the operator centres
 
 Image paths in a labels CSV are stored as written; a relative path is relative
 to the folder the CSV is in, so a data set folder can be moved whole.
@@ -30,6 +31,7 @@ IMAGES_FOLDER = "images"
 MASKS_FOLDER = "masks"
 RECIPE_JSON = "recipe.json"
 REPORT_JSON = "report.json"
+PREVIEW_PNG = "preview.png"  # collect: the live view while the operator centres
 PARTS_FOLDER = "parts"
 
 

@@ -30,10 +30,10 @@ from PIL import Image, ImageOps
 from tqdm import tqdm
 
 from rig.files import atomic_write_image, atomic_write_text
+from rig.zoom import window_fraction
 from selfcam_data.labels import LabelRow, format_labels, rebase
 from selfcam_data.layout import resolve_image
 from validation.problems import Problem, ProblemList
-from rig.zoom import window_fraction
 
 ARROW, WINDOW, TRUTH, TEXT, BAD = (0, 230, 255), (255, 200, 0), (255, 0, 255), (20, 20, 20), (0, 0, 200)
 LOG_COLUMNS = ("id", "image", "object_id", "dx", "dy", "reason", "removed_at")

@@ -15,8 +15,8 @@ import pytest
 from rig.calibration import fit, geometry, recentring, sweep
 from rig.calibration.model import Calibration, CalibrationMismatch
 from rig.gimbal import StepSize
-from validation.problems import BadInput
 from scheduler.cli import main
+from validation.problems import BadInput
 
 REPO = Path(__file__).resolve().parents[1]
 CHESSBOARDS = REPO / ".." / "shared" / "data" / "opencv-chessboard-left"

@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 
 from rig.cameras import CameraError
-from rig.clock import SimClock, WallClock
 from rig.cameras.opencv import OpenCVCamera
+from rig.clock import SimClock, WallClock
 from validation.problems import BadInput
 
 pytestmark = pytest.mark.timeout(60)

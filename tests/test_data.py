@@ -10,12 +10,12 @@ import cv2
 import numpy as np
 import pytest
 
-from validation.problems import BadInput
 from rig.zoom import window_fraction
 from selfcam_jax.binning import BinSpec
 from selfcam_jax.data import (EVAL_AUGMENT, AugmentConfig, Batches, PipelineConfig, colour_jitter,
                               draw_labels, epoch_order, load_examples, make_sample, object_split)
 from tiny_dataset import make_dataset
+from validation.problems import BadInput
 
 BINS = BinSpec()
 

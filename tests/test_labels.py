@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 
 from bench import rotation_pairs as rp
+from scheduler.cli import main
 from selfcam_data.labels import COLUMNS, LabelRow, append_labels, format_labels, read_labels, rebase, write_labels
 from selfcam_data.layout import resolve_image
 from validation.problems import BadInput
-from scheduler.cli import main
 
 
 def row(image: str = "offset/mug_1.jpg", **changes) -> LabelRow:

@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from scheduler.cli import main
 from selfcam_data import review
 from selfcam_data.labels import LabelRow, read_labels, write_labels
 from validation.problems import BadInput
-from scheduler.cli import main
 
 
 def row(image: str, **changes) -> LabelRow:

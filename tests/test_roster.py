@@ -8,9 +8,9 @@ from pathlib import Path
 import pytest
 
 from rig.gimbal import GimbalLimits
-from validation.problems import BadInput
 from scheduler import roster as roster_file
 from scheduler.cli import main
+from validation.problems import BadInput
 
 LIMITS = GimbalLimits(-60, 60, -70, 10)
 GOOD = """# header comment

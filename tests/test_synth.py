@@ -13,13 +13,13 @@ import cv2
 import numpy as np
 import pytest
 
+from rig.sim.world import View, World
+from scheduler.cli import main
 from selfcam_data.check import check_dataset
 from selfcam_data.labels import read_labels
-from validation.problems import BadInput
-from rig.sim.world import View, World
 from selfcam_data.synth import build_world, choose_lens, synthesise
 from selfcam_data.synth_recipe import SynthRecipe, plan_scenes
-from scheduler.cli import main
+from validation.problems import BadInput
 
 # Two one-subject scenes, rendered and labelled at 640×360 and stored at 160×90.
 TINY = SynthRecipe(images=12, seed=4, width=160, height=90, offsets=2, max_subjects=1, test_share=0.5)

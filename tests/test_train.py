@@ -15,10 +15,10 @@ import jax
 import numpy as np
 import pytest
 
-from validation.problems import BadInput
 from selfcam_jax.config import config_to_toml, config_from_toml_text, load_config
 from selfcam_jax.train import RunOptions, lr_schedule, train
 from tiny_dataset import make_dataset
+from validation.problems import BadInput
 
 REPO = Path(__file__).resolve().parents[1]
 PRESETS = sorted((REPO / "configs" / "train").rglob("*.toml"))

@@ -12,12 +12,12 @@ from tqdm import tqdm
 
 from rig.calibration import fit, recentring, sweep
 from rig.calibration.model import Calibration
-from validation.problems import bad_input
 from rig.sim.chessboard import Chessboard, board_in_front
 from rig.sim.world import View
 from scheduler.rigs import BuiltRig, build_rig
 from scheduler.roster import load_roster
 from scheduler.site import Site, load_site
+from validation.problems import bad_input
 
 NAME = "calibrate"
 HELP = """Calibrate the camera (thesis 5.1): find a chessboard in many views, fit the

@@ -15,7 +15,7 @@ from selfcam_data.collect import (CollectionAborted, CollectSettings, ObjectInfo
                                   collect_object)
 from selfcam_data.collect_ui import TerminalOperator, keys_from
 from selfcam_data.labels import ID_PATTERN, SUBSETS, append_labels, read_labels
-from selfcam_data.layout import Layout
+from selfcam_data.layout import PREVIEW_PNG, Layout
 from selfcam_data.synth import SimOperator, SimWitness
 from validation.problems import BadInput, Problem, bad_input
 
@@ -112,7 +112,7 @@ def _collect(args: argparse.Namespace, built: BuiltRig, roster, scene: str, layo
     if use_truth:
         return collect_object(rig, SimOperator(camera.world, camera.day), info, settings, layout, rng, **common)
     with keys_from(sys.stdin) as keys:
-        operator = TerminalOperator(keys, args.preview or args.out / "preview.png",
+        operator = TerminalOperator(keys, args.preview or args.out / PREVIEW_PNG,
                                     say=lambda text: print(text, file=sys.stderr), step=args.step)
         return collect_object(rig, operator, info, settings, layout, rng, **common)
 

@@ -7,10 +7,10 @@ import argparse
 import sys
 from pathlib import Path
 
+from rig.zoom import Z_MAX
 from selfcam_data.autolabel import RowInfo, label_folders, plan_pairs
 from selfcam_data.labels import ID_PATTERN, SOURCES, SUBSETS, append_labels, write_labels
 from validation.problems import BadInput, Problem
-from rig.zoom import Z_MAX
 
 NAME = "label"
 HELP = """Label offset photos against their centred photo (SIFT matches, a robust

@@ -13,9 +13,10 @@ from pathlib import Path
 from tqdm import tqdm
 
 from selfcam_data.check import check_dataset
-from validation.problems import BadInput, bad_input
+from selfcam_data.layout import LABELS_CSV, REPORT_JSON
 from selfcam_data.synth import SynthReport, synthesise
 from selfcam_data.synth_recipe import SynthRecipe
+from validation.problems import BadInput, bad_input
 
 NAME = "synth"
 HELP = """Make a labelled data set with the simulated rig: random scenes of plants and
@@ -103,8 +104,8 @@ def _recipe(args: argparse.Namespace) -> SynthRecipe:
 
 
 def _verify(out: Path) -> int:
-    if not (out / "labels.csv").exists():
-        raise bad_input(out, "holds no labels.csv")
+    if not (out / LABELS_CSV).exists():
+        raise bad_input(out, f"holds no {LABELS_CSV}")
     problems = check_dataset(out)
     if problems:
         raise BadInput(problems)
@@ -113,7 +114,7 @@ def _verify(out: Path) -> int:
 
 
 def summary(report: SynthReport, out: Path, workers: int) -> str:
-    data = json.loads((out / "report.json").read_text())
+    data = json.loads((out / REPORT_JSON).read_text())
     rate = report.images_per_second
     lines = [f"{out}: {data['images']} images of {data['objects']} objects in {data['scenes']} scenes "
              f"({data['plants']} of plants); images per subset {data['subsets']}, objects {data['objects_per_subset']}",
