@@ -54,8 +54,8 @@ def main() -> None:
     from selfcam_jax.config import load_config
     from selfcam_jax.data import Batches
     from selfcam_jax.nets import SaliencyAugmentedNet, init_variables
+    from selfcam_jax.placement import Placement
     from selfcam_jax.train import (
-        Placement,
         RunOptions,
         action_steps,
         build_models,

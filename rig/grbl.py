@@ -49,8 +49,8 @@ import serial
 import serial.tools.list_ports
 
 from rig.gimbal import Gimbal, GimbalError, GimbalGone, GimbalLimits, LimitError, StepSize
-from rig.problems import BadInput, Problem
 from rig.sketch_gimbal import BANNER_PREFIX as SKETCH_BANNER_PREFIX
+from validation.problems import BadInput, Problem
 
 log = logging.getLogger(__name__)
 

@@ -23,7 +23,7 @@ from typing import Protocol
 
 import serial
 
-from rig.problems import BadInput, Problem
+from validation.problems import BadInput, Problem
 
 
 class LightsError(RuntimeError):

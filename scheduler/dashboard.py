@@ -35,7 +35,6 @@ import numpy as np
 from flask import Flask, Response, abort, redirect, render_template, request, url_for
 
 from rig.files import atomic_write_bytes
-from rig.problems import BadInput, bad_input
 from scheduler import growth, report
 from scheduler.captures import CaptureStore
 from scheduler.locks import RIG_LOCK, Busy, exclusive
@@ -43,6 +42,7 @@ from scheduler.roster import PLANT_FIELDS, Plant, edit_plant, load_roster
 from scheduler.runner import sim_day, state_dir
 from scheduler.service import LOG_FILE, format_status, service_status
 from scheduler.site import Site
+from validation.problems import BadInput, bad_input
 
 TOKEN_COOKIE = "selfcam_token"
 THUMB_WIDTH = 240

@@ -17,11 +17,11 @@ import numpy as np
 
 from rig.gimbal import GimbalError
 from rig.lights import Lights, LightsError, NoLamp
-from rig.problems import BadInput
 from rig.rig import Rig
 from scheduler.locks import RIG_LOCK, Busy, exclusive
 from scheduler.rigs import lamp_only
 from scheduler.site import Site
+from validation.problems import BadInput
 
 log = logging.getLogger("selfcam.lights")
 

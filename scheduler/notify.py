@@ -31,10 +31,10 @@ from pathlib import Path
 from typing import Any
 
 from rig.files import atomic_write_text
-from rig.problems import bad_input
 from scheduler.runner import NightOutcome
 from scheduler.site import Site
-from scheduler.tomlcheck import resolve
+from validation.problems import bad_input
+from validation.toml import resolve
 
 log = logging.getLogger("selfcam.notify")
 

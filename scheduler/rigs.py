@@ -9,18 +9,18 @@ import datetime as dt
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 
-from rig.calibration import Calibration
-from rig.camera import Camera
+from rig.calibration.model import Calibration
+from rig.cameras import Camera
 from rig.clock import SimClock, WallClock
 from rig.gimbal import Gimbal
 from rig.lights import BoardLamp, Lights, NoLamp, SerialRelay, parse_hex_bytes
-from rig.problems import bad_input
 from rig.rig import Rig
 from rig.sim.devices import SimCamera, SimGimbal, SimLamp, SimZoom
 from rig.sim.world import World, WorldConfig
 from rig.zoom import DigitalZoom
 from scheduler.roster import Roster
 from scheduler.site import Site
+from validation.problems import bad_input
 
 
 @dataclass
@@ -114,9 +114,9 @@ def _real_camera(site: Site, clock: WallClock) -> Camera:
     c = site["camera"]
     exposure = float(c["exposure"]) or None
     if c["backend"] == "opencv":
-        from rig.opencv_camera import OpenCVCamera
+        from rig.cameras.opencv import OpenCVCamera
         return OpenCVCamera(c["source"], width=c["width"], height=c["height"], exposure=exposure, clock=clock)
-    from rig.spinnaker_camera import SpinnakerCamera
+    from rig.cameras.spinnaker import SpinnakerCamera
     serial = str(c["source"]) if c["source"] not in (0, "", "0") else None
     return SpinnakerCamera(serial, width=c["width"], height=c["height"], exposure_us=exposure, clock=clock)
 

@@ -44,7 +44,6 @@ from apscheduler.triggers.cron import CronTrigger
 from sqlalchemy.exc import OperationalError
 
 from rig.files import atomic_write_text
-from rig.problems import BadInput
 from scheduler.journal import JOURNAL_FOLDER, Journal, Run
 from scheduler.lighting import lamp_off_at_start
 from scheduler.locks import RIG_LOCK, SCHEDULER_LOCK, Busy, exclusive, holder
@@ -53,6 +52,7 @@ from scheduler.notify import NightSummary, Notifier, settings_from_site, summary
 from scheduler.roster import load_roster
 from scheduler.runner import NightOutcome, NightRequest, run_night, sim_day, state_dir
 from scheduler.site import Site, load_site
+from validation.problems import BadInput
 
 log = logging.getLogger("selfcam.service")
 

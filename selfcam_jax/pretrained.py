@@ -28,10 +28,10 @@ import jax
 import numpy as np
 from flax.core import unfreeze
 
-from rig.problems import ProblemList, bad_input
 from selfcam_jax.nets.mobilenet import MobileNetV2
 from selfcam_jax.nets.pfa import PFA
 from selfcam_jax.nets.resnet import MultiHeadResNet
+from validation.problems import ProblemList, bad_input
 
 SALIENCY_INITS = ("zeros", "mean")
 IGNORED_PREFIXES = ("fc.", "classifier.")  # ImageNet classifiers: replaced by the heads

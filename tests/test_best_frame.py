@@ -38,7 +38,7 @@ def one_plant(sim_site, policy, tmp_path):
     roster = load_roster(site.roster_path, site.limits)
     built = build_rig(site, roster, 3)
     store = CaptureStore(tmp_path / "captures")
-    start = dt.datetime(2026, 12, 4, 22, tzinfo=dt.timezone.utc)
+    start = dt.datetime(2026, 12, 4, 22, tzinfo=dt.UTC)
     ctx = NightContext(built.rig, built.calibration, policy, store, dt.date(2026, 12, 4),
                        clock_to_time=lambda t: start + dt.timedelta(seconds=t),
                        settings=LoopSettings(max_steps=4))

@@ -10,12 +10,12 @@ import cv2
 import numpy as np
 import pytest
 
-from rig.problems import BadInput
 from rig.zoom import window_fraction
 from selfcam_jax.binning import BinSpec
 from selfcam_jax.data import (EVAL_AUGMENT, AugmentConfig, Batches, PipelineConfig, colour_jitter,
                               draw_labels, epoch_order, load_examples, make_sample, object_split)
 from tiny_dataset import make_dataset
+from validation.problems import BadInput
 
 BINS = BinSpec()
 
@@ -26,7 +26,7 @@ def examples(tmp_path_factory) -> list:
 
 
 def mask_offset(mask: np.ndarray) -> tuple[float, float]:
-    """The mask's bounding-box centre as normalised offsets (SPEC §2 signs)."""
+    """The mask's bounding-box centre as normalised offsets (docs/conventions.md, Offsets)."""
     ys, xs = np.nonzero(mask > 0.5)
     size = mask.shape[0]
     u, v = (xs.min() + xs.max() + 1) / 2, (ys.min() + ys.max() + 1) / 2

@@ -23,7 +23,7 @@ import pytest
 
 from bench.faults import Fault, FaultPlan
 from bench.soak import DiskGauge, MisbehavingPolicy, faulty_rigs, soak
-from rig.camera import CameraError
+from rig.cameras import CameraError
 from scheduler.captures import CaptureStore
 from scheduler.cli import main
 from scheduler.journal import Journal, audit_night

@@ -9,10 +9,10 @@ import logging
 
 import pytest
 
-from rig.calibration import Calibration
+from rig.calibration.model import Calibration
 from rig.sim.grbl_emulator import GrblEmulator
 from scheduler.cli import main
-from tests.test_real_rig import SITE, write_video
+from tests.conftest import REAL_SITE, write_video
 
 pytestmark = pytest.mark.timeout(90)
 
@@ -22,7 +22,7 @@ RIG = {110: 1800, 111: 1200, 120: 60, 121: 40}
 def write_site(tmp_path, emulator: GrblEmulator, gimbal_lines: str = "", settings: str = ""):
     write_video(tmp_path / "bench.avi")
     Calibration.ideal(320, 180, 800.0, rig_id="uno-grbl-1").save(tmp_path / "cal.json")
-    text = SITE.format(port=emulator.port, video=tmp_path / "bench.avi", calibration="cal.json")
+    text = REAL_SITE.format(port=emulator.port, video=tmp_path / "bench.avi", calibration="cal.json")
     text = text.replace("tilt_max = 10.0\n", "tilt_max = 10.0\n" + gimbal_lines)
     site = tmp_path / "site.toml"
     site.write_text(text + (f"\n[gimbal.settings]\n{settings}" if settings else ""))

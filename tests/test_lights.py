@@ -18,9 +18,9 @@ from pathlib import Path
 
 import pytest
 
+from rig.cameras.opencv import OpenCVCamera
 from rig.grbl import GrblGimbal
 from rig.lights import SerialRelay
-from rig.opencv_camera import OpenCVCamera
 from rig.sim.devices import DARK_GAIN
 from scheduler.cli import main
 from scheduler.lighting import lamp_off_at_start
@@ -172,7 +172,7 @@ def test_a_lamp_that_stays_dark_stops_the_night_with_every_plant_recorded(sim_si
 
 
 def test_bad_lights_settings_name_their_keys(sim_site):
-    from rig.problems import BadInput
+    from validation.problems import BadInput
 
     with_lights(sim_site, '\n[lights]\nswitch = "lamp"\nsettle_s = -1\nrelay_on = "zz"\n')
     with pytest.raises(BadInput) as error:
@@ -184,7 +184,7 @@ def test_bad_lights_settings_name_their_keys(sim_site):
 
 
 def test_serial_relay_refuses_a_port_that_cannot_open():
-    from rig.problems import BadInput
+    from validation.problems import BadInput
 
     with pytest.raises(BadInput, match="relay_port"):
         SerialRelay("/nonexistent/ttyUSB9", b"\x01", b"\x00")

@@ -26,8 +26,7 @@ from cryptography.hazmat.primitives import hashes, serialization  # noqa: E402
 from cryptography.hazmat.primitives.asymmetric import ec  # noqa: E402
 from cryptography.x509.oid import NameOID  # noqa: E402
 
-from rig.calibration import Calibration  # noqa: E402
-from rig.problems import BadInput  # noqa: E402
+from rig.calibration.model import Calibration  # noqa: E402
 from scheduler.cli import main  # noqa: E402
 from scheduler.locks import RIG_LOCK, exclusive  # noqa: E402
 from scheduler.notify import OUTBOX, NightSummary, Notifier, NotifySettings  # noqa: E402
@@ -35,6 +34,7 @@ from scheduler.runner import state_dir  # noqa: E402
 from scheduler.service import scheduled_night  # noqa: E402
 from scheduler.site import load_site  # noqa: E402
 from tests.night_sites import small_frames  # noqa: E402
+from validation.problems import BadInput  # noqa: E402
 
 PASSWORD_ENV = "SELFCAM_TEST_SMTP_PASSWORD"
 

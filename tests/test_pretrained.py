@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 import torch
 
-from rig.problems import BadInput
 from selfcam_jax.binning import BinSpec
 from selfcam_jax.nets import SaliencyAugmentedNet, build_frame_to_action, build_saliency, init_variables
 from selfcam_jax.nets import torch_reference as reference
 from selfcam_jax.pretrained import export_state_dict, import_state_dict, load_pretrained, load_state_dict_file
+from validation.problems import BadInput
 
 TOLERANCE = 1e-4
 SIZE = 64

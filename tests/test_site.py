@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import pytest
 
-from rig.problems import BadInput
 from scheduler.site import load_site
 from tests.conftest import SITE_TEMPLATE
+from validation.problems import BadInput
 
 
 def problems(tmp_path, text: str) -> list[str]:

@@ -11,8 +11,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from rig.labels import LabelRow, write_labels
 from rig.zoom import framing_level
+from selfcam_data.labels import LabelRow, write_labels
 
 
 def draw_frame(rng: np.random.Generator, width: int, height: int, dx: float, dy: float,

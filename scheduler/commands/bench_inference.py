@@ -11,7 +11,7 @@ import os
 import sys
 from typing import TYPE_CHECKING
 
-from rig.problems import ProblemList, bad_input
+from validation.problems import ProblemList, bad_input
 
 if TYPE_CHECKING:  # imported where used, so that `--help` does not load JAX
     from selfcam_jax.bench_inference import BenchSettings

@@ -8,14 +8,16 @@ from pathlib import Path
 
 import numpy as np
 
-from rig.collect import (CollectionAborted, CollectSettings, Layout, ObjectInfo, ObjectResult, OffsetBounds,
-                         TerminalOperator, collect_object, keys_from)
-from rig.labels import ID_PATTERN, SUBSETS, append_labels, read_labels
-from rig.problems import BadInput, Problem, bad_input
-from rig.synth import SimOperator, SimWitness
 from scheduler.rigs import BuiltRig, build_rig
 from scheduler.roster import load_roster
 from scheduler.site import load_site
+from selfcam_data.collect import (CollectionAborted, CollectSettings, ObjectInfo, ObjectResult, OffsetBounds,
+                                  collect_object)
+from selfcam_data.collect_ui import TerminalOperator, keys_from
+from selfcam_data.labels import ID_PATTERN, SUBSETS, append_labels, read_labels
+from selfcam_data.layout import PREVIEW_PNG, Layout
+from selfcam_data.synth import SimOperator, SimWitness
+from validation.problems import BadInput, Problem, bad_input
 
 NAME = "collect"
 HELP = """Collect labelled images of one object (thesis 3.1). You centre the object with
@@ -110,7 +112,7 @@ def _collect(args: argparse.Namespace, built: BuiltRig, roster, scene: str, layo
     if use_truth:
         return collect_object(rig, SimOperator(camera.world, camera.day), info, settings, layout, rng, **common)
     with keys_from(sys.stdin) as keys:
-        operator = TerminalOperator(keys, args.preview or args.out / "preview.png",
+        operator = TerminalOperator(keys, args.preview or args.out / PREVIEW_PNG,
                                     say=lambda text: print(text, file=sys.stderr), step=args.step)
         return collect_object(rig, operator, info, settings, layout, rng, **common)
 

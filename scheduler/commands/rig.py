@@ -7,16 +7,16 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from rig.camera import CameraError
+from rig.cameras import CameraError
 from rig.gimbal import GimbalError
 from rig.lights import LightsError
-from rig.problems import BadInput, Problem
 from scheduler.locks import RIG_LOCK, Busy, exclusive
 from scheduler.rigs import BuiltRig, build_rig, lamp_only
 from scheduler.roster import Roster
 from scheduler.runner import state_dir
 from scheduler.site import Site, load_site
-from scheduler.tomlcheck import KeyLines
+from validation.problems import BadInput, Problem
+from validation.toml import KeyLines
 
 NAME = "rig"
 HELP = """Talk to the rig a site config describes.

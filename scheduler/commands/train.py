@@ -31,9 +31,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rig.problems import bad_input
     from selfcam_jax.config import load_config
-    from selfcam_jax.train import RunOptions, initialize_distributed, train
+    from selfcam_jax.placement import initialize_distributed
+    from selfcam_jax.train import RunOptions, train
+    from validation.problems import bad_input
 
     config = load_config(args.config)
     if args.labels:

@@ -1,9 +1,10 @@
-"""The labels CSV (SPEC §7): one row per image, the one place its columns are
-defined, read (every problem named by file, line, column and value) and
-written (atomically: a crash never leaves half a file).
+"""The labels CSV (docs/conventions.md, Labels CSV): one row per image, the one
+place its columns are defined, read (every problem named by file, line, column
+and value) and written (atomically: a crash never leaves half a file).
 
 Image paths are stored as written; a relative path is relative to the folder
-the CSV is in (``resolve_image``), so a data set folder can be moved whole.
+the CSV is in (``selfcam_data.layout.resolve_image``), so a data set folder
+can be moved whole.
 """
 
 from __future__ import annotations
@@ -11,7 +12,6 @@ from __future__ import annotations
 import csv
 import io
 import math
-import os
 import re
 from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, fields, replace
@@ -19,14 +19,16 @@ from pathlib import Path
 from typing import Any
 
 from rig.files import atomic_write_text
-from rig.problems import ProblemList, bad_input
 from rig.zoom import Z_MAX
+from selfcam_data.layout import moved_name
+from validation.problems import ProblemList, bad_input
+from validation.toml import Field, at_least, in_range, matches, one_of, optional
 
 SUBSETS = ("train", "val", "test")
 SOURCES = ("rig", "phone", "sim")
 ID_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
 
-# The columns in file order. The first group is SPEC §7; the last five may be
+# The columns in file order. The first group is required; the last five may be
 # missing from a file's header (they are then blank for every row).
 REQUIRED_COLUMNS = ("image", "object_id", "scene_id", "subset", "is_plant", "x_px", "y_px",
                     "dx", "dy", "zoom", "width", "height", "source")
@@ -65,7 +67,7 @@ class LabelRow:
 
     @classmethod
     def from_pixels(cls, *, x_px: float, y_px: float, width: int, height: int,
-                    **other: Any) -> "LabelRow":
+                    **other: Any) -> LabelRow:
         """A row whose dx, dy are computed from the pixel offset (eq. 3.1)."""
         return cls(x_px=x_px, y_px=y_px, dx=x_px / (0.5 * width), dy=y_px / (0.5 * height),
                    width=width, height=height, **other)
@@ -83,11 +85,16 @@ class LabelRow:
 
 @dataclass(frozen=True)
 class _Rule:
-    """How one column is parsed from text, checked and written back."""
+    """How one column is parsed from text, checked (``validation``'s Field:
+    its type and what is allowed) and written back."""
 
     parse: Callable[[str], Any]
-    check: Callable[[Any], str]  # "" when the value is allowed, else what is allowed
+    field: Field
     format: Callable[[Any], str]
+
+    def check(self, value: Any) -> str:
+        """"" when the value is allowed, else what is allowed."""
+        return self.field.problem(value) or ""
 
 
 def _parse_float(text: str) -> float:
@@ -95,10 +102,6 @@ def _parse_float(text: str) -> float:
     if not math.isfinite(value):
         raise ValueError
     return value
-
-
-def _parse_int(text: str) -> int:
-    return int(text)
 
 
 def _parse_bool(text: str) -> bool:
@@ -111,43 +114,12 @@ def _optional(parse: Callable[[str], Any]) -> Callable[[str], Any]:
     return lambda text: None if text == "" else parse(text)
 
 
-def _identifier(value: Any) -> str:
-    return "" if isinstance(value, str) and ID_PATTERN.fullmatch(value) else \
-        "must be letters, digits, '.', '_' or '-', starting with a letter or digit"
+def _path_text(value: str) -> str | None:
+    return None if value.strip() == value and value else "must be a non-empty path without leading or trailing spaces"
 
 
-def _one_of(allowed: tuple[str, ...]) -> Callable[[Any], str]:
-    return lambda value: "" if value in allowed else f"must be one of {', '.join(allowed)}"
-
-
-def _number_in(low: float, high: float, *, optional: bool = False) -> Callable[[Any], str]:
-    def check(value: Any) -> str:
-        if value is None and optional:
-            return ""
-        ok = isinstance(value, (int, float)) and not isinstance(value, bool) \
-            and math.isfinite(value) and low <= value <= high
-        return "" if ok else f"must be a number in [{low:g}, {high:g}]"
-    return check
-
-
-def _count(*, minimum: int, maximum: int | None = None, optional: bool = False) -> Callable[[Any], str]:
-    def check(value: Any) -> str:
-        if value is None and optional:
-            return ""
-        ok = isinstance(value, int) and not isinstance(value, bool) and value >= minimum \
-            and (maximum is None or value <= maximum)
-        allowed = f"{minimum}..{maximum}" if maximum is not None else f">= {minimum}"
-        return "" if ok else f"must be a whole number {allowed}"
-    return check
-
-
-def _path_text(value: Any) -> str:
-    return "" if isinstance(value, str) and value.strip() == value and value else \
-        "must be a non-empty path without leading or trailing spaces"
-
-
-def _optional_path(value: Any) -> str:
-    return "" if value == "" else _path_text(value)
+def _optional_path(value: str) -> str | None:
+    return None if value == "" else _path_text(value)
 
 
 def _fixed(decimals: int) -> Callable[[Any], str]:
@@ -158,25 +130,27 @@ def _text(value: Any) -> str:
     return "" if value is None else str(value)
 
 
-_PX = _Rule(_parse_float, _number_in(-1e6, 1e6), _fixed(3))
-_NORMALISED = _Rule(_parse_float, _number_in(-1.0, 1.0), _fixed(6))
-_TRUTH = _Rule(_optional(_parse_float), _number_in(-1.0, 1.0, optional=True), _fixed(6))
-_SIZE = _Rule(_parse_int, _count(minimum=1), _text)
-_COUNT = _Rule(_optional(_parse_int), _count(minimum=0, optional=True), _text)
-_ID = _Rule(str, _identifier, _text)
+_NUMBER, _WHOLE, _BLANK = (int, float), (int,), (type(None),)
+_ID = Field((str,), check=matches(ID_PATTERN, "letters, digits, '.', '_' or '-', starting with a letter or digit"))
+_PX = _Rule(_parse_float, Field(_NUMBER, check=in_range(-1e6, 1e6), allowed="a number"), _fixed(3))
+_NORMALISED = _Rule(_parse_float, Field(_NUMBER, check=in_range(-1.0, 1.0), allowed="a number"), _fixed(6))
+_TRUTH = _Rule(_optional(_parse_float), Field(_NUMBER + _BLANK, check=optional(in_range(-1.0, 1.0)),
+                                               allowed="a number or blank"), _fixed(6))
+_SIZE = _Rule(int, Field(_WHOLE, check=at_least(1), allowed="a whole number"), _text)
+_COUNT = _Rule(_optional(int), Field(_WHOLE + _BLANK, check=optional(at_least(0)), allowed="a whole number or blank"),
+               _text)
 _COLUMN_RULES: dict[str, _Rule] = {
-    "image": _Rule(str, _path_text, _text),
-    "object_id": _ID,
-    "scene_id": _ID,
-    "subset": _Rule(str, _one_of(SUBSETS), _text),
-    "is_plant": _Rule(_parse_bool, lambda v: "" if isinstance(v, bool) else "must be 0 or 1",
-                      lambda v: "1" if v else "0"),
+    "image": _Rule(str, Field((str,), check=_path_text), _text),
+    "object_id": _Rule(str, _ID, _text),
+    "scene_id": _Rule(str, _ID, _text),
+    "subset": _Rule(str, Field((str,), check=one_of(*SUBSETS)), _text),
+    "is_plant": _Rule(_parse_bool, Field((bool,), allowed="0 or 1"), lambda v: "1" if v else "0"),
     "x_px": _PX, "y_px": _PX, "dx": _NORMALISED, "dy": _NORMALISED,
-    "zoom": _Rule(_parse_int, _count(minimum=0, maximum=Z_MAX), _text),
+    "zoom": _Rule(int, Field(_WHOLE, check=in_range(0, Z_MAX), allowed="a whole number"), _text),
     "width": _SIZE, "height": _SIZE,
-    "source": _Rule(str, _one_of(SOURCES), _text),
+    "source": _Rule(str, Field((str,), check=one_of(*SOURCES)), _text),
     "true_dx": _TRUTH, "true_dy": _TRUTH,
-    "centred_image": _Rule(str, _optional_path, _text),
+    "centred_image": _Rule(str, Field((str,), check=_optional_path), _text),
     "matches": _COUNT, "inliers": _COUNT,
 }
 assert tuple(_COLUMN_RULES) == COLUMNS == tuple(f.name for f in fields(LabelRow))
@@ -200,22 +174,11 @@ def _row_problems(row: LabelRow) -> list[tuple[str, Any, str]]:
     return found
 
 
-def resolve_image(csv_path: str | Path, image: str) -> Path:
-    """Where a row's image is: relative paths are relative to the CSV's folder."""
-    path = Path(image)
-    return path if path.is_absolute() else Path(csv_path).parent / path
-
-
 def rebase(rows: Iterable[LabelRow], from_csv: str | Path, to_csv: str | Path) -> list[LabelRow]:
     """The rows as a CSV in another folder must store them: relative image
     paths rewritten so that they still name the same files."""
-    def moved(image: str) -> str:
-        if not image or Path(image).is_absolute():
-            return image
-        target = os.path.abspath(resolve_image(from_csv, image))
-        return Path(os.path.relpath(target, os.path.abspath(Path(to_csv).parent))).as_posix()
-
-    return [replace(row, image=moved(row.image), centred_image=moved(row.centred_image)) for row in rows]
+    return [replace(row, image=moved_name(row.image, from_csv, to_csv),
+                    centred_image=moved_name(row.centred_image, from_csv, to_csv)) for row in rows]
 
 
 def read_labels(path: str | Path) -> list[LabelRow]:

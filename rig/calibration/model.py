@@ -1,5 +1,5 @@
 """Camera calibration: intrinsics K (and distortion) of a rig, and the
-conversion of a policy's pixel offset into a gimbal target (thesis 5.1, SPEC §8).
+conversion of a policy's pixel offset into a gimbal target (thesis 5.1).
 
 Three conversions are offered and compared in the docs:
 
@@ -7,7 +7,7 @@ Three conversions are offered and compared in the docs:
   ray is rotated into the world with the current pan/tilt and the head is
   pointed along it. This stays exact when the camera is tilted, where panning
   moves the image along a curve rather than a line.
-* ``atan``: ``pan += atan(x_px / fx)``, ``tilt += atan(y_px / fy)`` (SPEC §8),
+* ``atan``: ``pan += atan(x_px / fx)``, ``tilt += atan(y_px / fy)``,
   on the raw offset; exact only at tilt 0 without lens distortion.
 * ``thesis``: ``pan += x_px · degrees_per_pixel`` (the thesis's method).
 
@@ -25,13 +25,13 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 
-import cv2
-
-from rig import geometry, zoom
+from rig import zoom
+from rig.calibration import geometry
 from rig.files import atomic_write_text
-from rig.problems import BadInput, Problem, ProblemList, bad_input
+from validation.problems import BadInput, Problem, ProblemList, bad_input
 
 METHODS = ("ray", "atan", "thesis")
 
@@ -58,7 +58,7 @@ class Calibration:
         return f"{self.rig_id}@{self.date}" if self.date else self.rig_id
 
     @classmethod
-    def ideal(cls, width: int, height: int, focal_px: float, rig_id: str = "sim") -> "Calibration":
+    def ideal(cls, width: int, height: int, focal_px: float, rig_id: str = "sim") -> Calibration:
         """A distortion-free pinhole with the principal point at the image centre."""
         K = np.array([[focal_px, 0.0, width / 2.0], [0.0, focal_px, height / 2.0], [0.0, 0.0, 1.0]])
         dpp = math.degrees(math.atan(1.0 / focal_px))
@@ -98,7 +98,7 @@ class Calibration:
                          zoom_level: int, pan: float, tilt: float,
                          method: str = "ray") -> tuple[float, float]:
         """The (pan, tilt) that brings a subject seen at normalised offset
-        (dx, dy) (SPEC §2) to the image centre."""
+        (dx, dy) (docs/conventions.md, Offsets) to the image centre."""
         x_px, y_px = dx * width / 2.0, dy * height / 2.0
         K = self.camera_matrix(width, height, zoom_level)
         if method == "ray":
@@ -130,7 +130,7 @@ class Calibration:
         atomic_write_text(path, json.dumps(self.to_json(), indent=2) + "\n")
 
     @classmethod
-    def load(cls, path: str | Path) -> "Calibration":
+    def load(cls, path: str | Path) -> Calibration:
         path = Path(path)
         try:
             data = json.loads(path.read_text(encoding="utf-8"))
@@ -143,7 +143,7 @@ class Calibration:
         return cls.from_json(data, source=str(path))
 
     @classmethod
-    def from_json(cls, data: dict, source: str = "calibration") -> "Calibration":
+    def from_json(cls, data: dict, source: str = "calibration") -> Calibration:
         problems = ProblemList(source)
         K = _numbers(data.get("K", []))
         if K is None or K.shape != (3, 3) or K[0, 0] <= 0 or K[1, 1] <= 0:
