@@ -1,4 +1,4 @@
-"""Offset labels from image pairs (thesis 3.1, 3.1.3; SPEC §7).
+"""Offset labels from image pairs (thesis 3.1, 3.1.3; docs/conventions.md, Labels CSV).
 
 Given a centred image of a subject and an offset image of the same scene, the
 label is where the centred image's centre (the subject) lands in the offset
@@ -53,7 +53,7 @@ class OffsetEstimate:
 
     ``x_px, y_px``: pixels from the offset image's centre, right and up
     positive; ``dx, dy``: the same over half the offset image's width and
-    height (SPEC §2). When ``ok`` is False they are NaN and ``reason`` says
+    height (docs/conventions.md, Offsets). When ``ok`` is False they are NaN and ``reason`` says
     why: no label is ever made up.
     """
 
@@ -102,7 +102,7 @@ class Matches:
 def estimate_offset(centred_bgr: np.ndarray, offset_bgr: np.ndarray, *,
                     method: str = "homography",
                     settings: OffsetSettings = OffsetSettings()) -> OffsetEstimate:
-    """The offset label of ``offset_bgr`` against ``centred_bgr`` (SPEC §7, §10).
+    """The offset label of ``offset_bgr`` against ``centred_bgr`` (docs/conventions.md, Labels CSV and Public contracts).
     The two images may differ in resolution and aspect ratio (phone and rig)."""
     if method not in METHODS:
         raise ValueError(f"unknown offset method {method!r}; allowed: {', '.join(METHODS)}")

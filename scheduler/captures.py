@@ -1,4 +1,4 @@
-"""The captures folder (SPEC §9):
+"""The captures folder (docs/conventions.md, Captures and file names):
 
     captures/<YYYY-MM-DD>/<plant_id>_<YYYY-MM-DD-HH-MM-SS>.png   the image
     captures/<YYYY-MM-DD>/<plant_id>_<YYYY-MM-DD-HH-MM-SS>.json  its sidecar

@@ -1,4 +1,4 @@
-"""One night's run (SPEC §9): for each enabled plant, move to its stored
+"""One night's run: for each enabled plant, move to its stored
 pan/tilt/zoom, then loop frame → policy → move until the policy says the plant
 is centred and framed or the step limit is reached, and save the image.
 

@@ -1,4 +1,4 @@
-"""The nightly service (SPEC §9): ``selfcam schedule --site F``.
+"""The nightly service: ``selfcam schedule --site F``.
 
 An APScheduler 3 ``BlockingScheduler`` runs one job, ``selfcam-night``, on a
 ``CronTrigger`` built from the site's ``[schedule]`` in the site's timezone.

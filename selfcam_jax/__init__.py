@@ -1,5 +1,5 @@
 """selfcam_jax: frame → action. The networks, losses, data pipeline, training,
-evaluation, and the policies the nightly run calls (SPEC §10)."""
+evaluation, and the policies the nightly run calls (docs/conventions.md, Public contracts)."""
 
 from selfcam_jax.action import Action, DeadBands
 from selfcam_jax.policy import Policy, load_policy

@@ -1,4 +1,4 @@
-"""Loss functions (SPEC §4, §5; thesis 4.1.5), pure and jit-able, for optax.
+"""Loss functions (thesis 4.1.5; docs/networks.md), pure and jit-able, for optax.
 
 Classification: a weighted cross-entropy per head, weights w_k ∝ 1/|y_k| (the
 inverse support of class k in the training labels), summed over the six heads.
@@ -70,7 +70,7 @@ def class_weights(dx: np.ndarray, dy: np.ndarray, dz: np.ndarray,
 
 def class_weights_from_csv(path: str | Path, spec: BinSpec = BinSpec(),
                            subset: str = "train") -> dict[str, np.ndarray]:
-    """Class weights from a labels CSV (SPEC §7, read and checked by
+    """Class weights from a labels CSV (docs/conventions.md, Labels CSV; read and checked by
     ``selfcam_data.labels.read_labels``): the rows of ``subset``, their ``dx``, ``dy``
     and ``zoom`` (the optimal view's level, i.e. the zoom step from the image
     as stored, at level 0)."""

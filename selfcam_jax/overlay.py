@@ -11,7 +11,7 @@ from selfcam_jax.action import Action
 
 def draw_prediction(frame_bgr: np.ndarray, action: Action, saliency: np.ndarray | None = None) -> np.ndarray:
     """A copy of the frame with the (resized) saliency map tinted red, the
-    centre cross, the arrow (dx, dy in normalised offsets, SPEC §2) and the
+    centre cross, the arrow (dx, dy in normalised offsets, docs/conventions.md, Offsets) and the
     zoom step as text."""
     image = frame_bgr.copy()
     height, width = image.shape[:2]

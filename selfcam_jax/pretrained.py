@@ -1,5 +1,5 @@
 """torchvision-format state dicts <-> Flax variables for the ResNets,
-MobileNetV2 and the PFA saliency net (SPEC §5).
+MobileNetV2 and the PFA saliency net (docs/networks.md).
 
 ``import_state_dict`` fills a freshly initialised Flax variable tree from a
 PyTorch state dict with torchvision's names (``conv1.weight``,

@@ -13,15 +13,15 @@ from selfcam_jax.binning import (DIR_NEGATIVE, DIR_NONE, DIR_POSITIVE, BinSpec,
                                  actions_from_outputs, decode, decode_outputs, encode,
                                  regression_targets)
 
-SPEC = BinSpec()
+BINS = BinSpec()
 
 
 def test_head_sizes_follow_spec():
-    assert SPEC.num_classes() == {"pan_dir": 3, "tilt_dir": 3, "zoom_dir": 3,
+    assert BINS.num_classes() == {"pan_dir": 3, "tilt_dir": 3, "zoom_dir": 3,
                                   "pan_mag": 30, "tilt_mag": 15, "zoom_mag": 17}
-    assert SPEC.num_classes("regression")["pan_mag"] == 1
+    assert BINS.num_classes("regression")["pan_mag"] == 1
     with pytest.raises(ValueError, match="head_kind"):
-        SPEC.num_classes("ordinal")
+        BINS.num_classes("ordinal")
 
 
 @pytest.mark.parametrize("dx, direction, bin_", [
@@ -140,11 +140,11 @@ def test_the_learned_policy_settles_inside_the_first_magnitude_bin(pan_bin, tilt
     """A move the net proposes in its first bin (it cannot resolve finer) is
     "no movement" for the learned policy; one bin further it moves."""
     from selfcam_jax.decode import policy_actions
-    logits = {name: np.full((1, size), -9.0) for name, size in SPEC.num_classes().items()}
+    logits = {name: np.full((1, size), -9.0) for name, size in BINS.num_classes().items()}
     for head, index in (("pan_dir", DIR_POSITIVE), ("tilt_dir", DIR_NEGATIVE), ("zoom_dir", DIR_POSITIVE),
                         ("pan_mag", pan_bin), ("tilt_mag", tilt_bin), ("zoom_mag", zoom_step)):
         logits[head][0, index] = 9.0
-    (action,) = policy_actions(logits, SPEC, "classification")
+    (action,) = policy_actions(logits, BINS, "classification")
     assert action.converged == settled
     assert (action.pan_dir == 0) == (pan_bin == 0) and (action.tilt_dir == 0) == (tilt_bin == 0)
 

@@ -1,4 +1,4 @@
-"""Network structure (SPEC §5): head shapes, parameter counts equal to
+"""Network structure: head shapes, parameter counts equal to
 torchvision's, BatchNorm in training vs evaluation, the PFA saliency net, and
 the saliency-augmented forward pass (1 % threshold, 4th channel, frozen)."""
 

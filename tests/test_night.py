@@ -1,4 +1,4 @@
-"""A whole night on the simulated rig, and the capture files' contract (SPEC §9)."""
+"""A whole night on the simulated rig, and the capture files' contract (docs/conventions.md, Captures and file names)."""
 
 from __future__ import annotations
 

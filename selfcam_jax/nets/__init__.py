@@ -1,4 +1,4 @@
-"""The networks (SPEC §5): the PFA saliency net, the multi-head ResNet-18…152
+"""The networks (thesis 4.1–4.2): the PFA saliency net, the multi-head ResNet-18…152
 and MobileNetV2 frame-to-action nets, and the saliency-augmented forward pass.
 
 Training and evaluation code builds them only through the factories here::

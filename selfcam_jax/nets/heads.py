@@ -1,4 +1,4 @@
-"""The six heads on the pooled backbone feature (SPEC §3): pan/tilt/zoom
+"""The six heads on the pooled backbone feature (docs/conventions.md, Bins and heads): pan/tilt/zoom
 direction (3 classes each) and pan/tilt/zoom magnitude (bins, or one scalar in
 the regression variant)."""
 

@@ -1,5 +1,5 @@
 """Pyramid Feature Attention saliency network (Zhao & Wu, CVPR 2019), after
-the authors' Keras code (SPEC §5), on a VGG16 or ResNet backbone with a width
+the authors' Keras code (Zhao & Wu, CVPR 2019), on a VGG16 or ResNet backbone with a width
 multiplier. Output: saliency logits at input resolution, shape (N, H, W, 1);
 ``jax.nn.sigmoid`` gives the map in [0, 1].
 

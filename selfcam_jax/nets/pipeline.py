@@ -1,4 +1,4 @@
-"""Saliency-augmented frame-to-action forward pass (SPEC §5, thesis 4.2).
+"""Saliency-augmented frame-to-action forward pass (thesis 4.2).
 
 The frozen saliency net runs in evaluation mode on Caffe-mean-centred BGR
 pixels; its map is zeroed when its total intensity is below 1 % of the most it
