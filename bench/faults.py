@@ -28,7 +28,7 @@ import numpy as np
 
 from rig.camera import Camera, CameraError
 from rig.clock import Clock
-from rig.gimbal import Gimbal, GimbalError
+from rig.gimbals.base import Gimbal, GimbalError
 
 KINDS = {"camera": ("dropout", "unplug", "bad_frame"), "gimbal": ("dropout", "unplug", "alarm")}
 

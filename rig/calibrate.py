@@ -22,7 +22,7 @@ import numpy as np
 from rig import geometry
 from rig.calibration import METHODS, Calibration
 from rig.files import atomic_write_image
-from rig.gimbal import StepSize
+from rig.gimbals.base import StepSize
 from rig.problems import ProblemList, bad_input
 from rig.rig import Rig
 

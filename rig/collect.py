@@ -39,7 +39,7 @@ import numpy as np
 from PIL import Image
 
 from rig.files import atomic_write_image
-from rig.gimbal import GimbalLimits, LimitError
+from rig.gimbals.base import GimbalLimits, LimitError
 from rig.labels import LabelRow, read_labels, resolve_image
 from rig.offsets import (Features, OffsetEstimate, OffsetSettings, detect_features, estimate_from_matches,
                          match_features)

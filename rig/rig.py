@@ -14,7 +14,7 @@ import numpy as np
 
 from rig.camera import Camera, check_frame
 from rig.clock import Clock
-from rig.gimbal import Gimbal
+from rig.gimbals.base import Gimbal
 
 
 class Zoom(Protocol):

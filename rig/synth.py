@@ -41,7 +41,7 @@ from rig.clock import SimClock
 from rig.collect import (Centring, CollectSettings, Layout, ObjectInfo, ObjectUnusable, OffsetBounds,
                          check_dataset, collect_object)
 from rig.files import atomic_write_text
-from rig.gimbal import GimbalLimits, StepSize
+from rig.gimbals.base import GimbalLimits, StepSize
 from rig.labels import LabelRow, read_labels, rebase, write_labels
 from rig.problems import BadInput, Problem, ProblemList, bad_input
 from rig.rig import Rig

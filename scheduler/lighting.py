@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rig.gimbal import GimbalError
+from rig.gimbals.base import GimbalError
 from rig.lights import Lights, LightsError, NoLamp
 from rig.problems import BadInput
 from rig.rig import Rig

@@ -43,7 +43,7 @@ import numpy as np
 
 from rig.calibration import Calibration
 from rig.camera import CameraError
-from rig.gimbal import GimbalError, GimbalGone, LimitError
+from rig.gimbals.base import GimbalError, GimbalGone, LimitError
 from rig.rig import Pose, Rig
 from rig.zoom import clamp_level
 from scheduler.captures import CaptureStore, row_from_sidecar

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from rig.calibration import Calibration
 from rig.camera import Camera
 from rig.clock import SimClock, WallClock
-from rig.gimbal import Gimbal
+from rig.gimbals.base import Gimbal
 from rig.lights import BoardLamp, Lights, NoLamp, SerialRelay, parse_hex_bytes
 from rig.problems import bad_input
 from rig.rig import Rig
@@ -102,11 +102,11 @@ def _real(site: Site, require_calibration: bool) -> BuiltRig:
 def _real_gimbal(site: Site) -> Gimbal:
     g = site["gimbal"]
     if g["backend"] == "grbl":
-        from rig.grbl import GrblGimbal
+        from rig.gimbals.grbl import GrblGimbal
         return GrblGimbal(g["port"], baud=g["baud"], limits=site.limits, steps=site.steps,
                           feed_rate=float(g["feed_deg_per_min"]), settings=site.grbl_settings,
                           homing=bool(g["homing"]))
-    from rig.sketch_gimbal import SketchGimbal
+    from rig.gimbals.sketch import SketchGimbal
     return SketchGimbal(g["port"], site.limits, site.steps, baud=g["baud"])
 
 

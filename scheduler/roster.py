@@ -15,7 +15,7 @@ from typing import Any
 import tomlkit
 
 from rig.files import atomic_write_text
-from rig.gimbal import GimbalLimits
+from rig.gimbals.base import GimbalLimits
 from rig.problems import ProblemList, bad_input
 from rig.zoom import Z_MAX
 from scheduler.tomlcheck import Field, KeyLines, check_table, in_range, parse_toml, read_toml

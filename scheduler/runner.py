@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from rig.camera import CameraError
-from rig.gimbal import GimbalError
+from rig.gimbals.base import GimbalError
 from rig.problems import bad_input
 from scheduler.captures import CaptureStore
 from scheduler.journal import Journal, Recovery, Run, recover

@@ -15,8 +15,8 @@ from typing import Any
 
 from apscheduler.triggers.cron import CronTrigger
 
-from rig.gimbal import GimbalLimits, StepSize
-from rig.grbl import setting_problem, step_rate_problem
+from rig.gimbals.base import GimbalLimits, StepSize
+from rig.gimbals.grbl_settings import setting_problem, step_rate_problem
 from rig.problems import ProblemList
 from scheduler.tomlcheck import Field, KeyLines, check_table, in_range, one_of, read_toml, resolve
 

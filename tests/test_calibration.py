@@ -15,7 +15,7 @@ import pytest
 from rig import geometry
 from rig import calibrate as cal
 from rig.calibration import Calibration, CalibrationMismatch
-from rig.gimbal import StepSize
+from rig.gimbals.base import StepSize
 from rig.problems import BadInput
 from scheduler.cli import main
 

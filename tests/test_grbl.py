@@ -13,8 +13,10 @@ import tty
 import pytest
 import serial
 
-from rig.gimbal import GimbalError, GimbalLimits, LimitError, StepSize
-from rig.grbl import GRBL_ALARMS, GRBL_ERRORS, GrblAlarm, GrblError, GrblGimbal, parse_status
+from rig.gimbals.base import GimbalError, GimbalLimits, LimitError, StepSize
+from rig.gimbals.grbl import GrblGimbal
+from rig.gimbals.grbl_codes import GRBL_ALARMS, GRBL_ERRORS, GrblAlarm, GrblError
+from rig.gimbals.grbl_status import parse_status
 from rig.problems import BadInput
 from rig.sim.grbl_emulator import GrblEmulator
 

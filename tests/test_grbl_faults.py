@@ -10,8 +10,9 @@ import time
 import pytest
 import serial
 
-from rig.gimbal import GimbalError, GimbalGone, GimbalLimits, LimitError
-from rig.grbl import GrblAlarm, GrblGimbal
+from rig.gimbals.base import GimbalError, GimbalGone, GimbalLimits, LimitError
+from rig.gimbals.grbl import GrblGimbal
+from rig.gimbals.grbl_codes import GrblAlarm
 from rig.sim.grbl_emulator import GrblEmulator
 
 pytestmark = pytest.mark.timeout(60)

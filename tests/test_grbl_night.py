@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from rig.grbl import GrblGimbal
+from rig.gimbals.grbl import GrblGimbal
 from rig.rig import Rig
 from rig.sim.devices import SimCamera
 from rig.sim.grbl_emulator import GrblEmulator

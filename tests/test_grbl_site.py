@@ -12,7 +12,7 @@ import pytest
 from rig.calibration import Calibration
 from rig.sim.grbl_emulator import GrblEmulator
 from scheduler.cli import main
-from tests.test_real_rig import SITE, write_video
+from tests.conftest import REAL_SITE, write_video
 
 pytestmark = pytest.mark.timeout(90)
 
@@ -22,7 +22,7 @@ RIG = {110: 1800, 111: 1200, 120: 60, 121: 40}
 def write_site(tmp_path, emulator: GrblEmulator, gimbal_lines: str = "", settings: str = ""):
     write_video(tmp_path / "bench.avi")
     Calibration.ideal(320, 180, 800.0, rig_id="uno-grbl-1").save(tmp_path / "cal.json")
-    text = SITE.format(port=emulator.port, video=tmp_path / "bench.avi", calibration="cal.json")
+    text = REAL_SITE.format(port=emulator.port, video=tmp_path / "bench.avi", calibration="cal.json")
     text = text.replace("tilt_max = 10.0\n", "tilt_max = 10.0\n" + gimbal_lines)
     site = tmp_path / "site.toml"
     site.write_text(text + (f"\n[gimbal.settings]\n{settings}" if settings else ""))
@@ -36,7 +36,7 @@ def line_of(site, text: str) -> int:
 def test_gimbal_settings_are_written_to_grbl_where_they_differ_and_logged(tmp_path, capsys, caplog):
     with GrblEmulator(tmp_path / "tty", speedup=50, boot_delay=0.2, settings=RIG) as emu:
         site = write_site(tmp_path, emu, settings='110 = 1500\n"$121" = 30\n1 = 255\n')
-        with caplog.at_level(logging.INFO, logger="rig.grbl"):
+        with caplog.at_level(logging.INFO, logger="rig.gimbals.grbl"):
             assert main(["rig", "check", "--site", str(site)]) == 0
         assert (emu.settings[110], emu.settings[121], emu.settings[1]) == (1500, 30, 255)
         assert emu.lines.count("$110=1500") == 1 and not any(line.startswith("$111=") for line in emu.lines)

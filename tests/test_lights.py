@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from rig.grbl import GrblGimbal
+from rig.gimbals.grbl import GrblGimbal
 from rig.lights import SerialRelay
 from rig.opencv_camera import OpenCVCamera
 from rig.sim.devices import DARK_GAIN

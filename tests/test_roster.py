@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from rig.gimbal import GimbalLimits
+from rig.gimbals.base import GimbalLimits
 from rig.problems import BadInput
 from scheduler import roster as roster_file
 from scheduler.cli import main

@@ -1,6 +1,6 @@
 """The project's gimbal sketch, for real: firmware/gimbal/gimbal.ino compiled with
 avr-gcc, run under simavr by firmware/harness/simavr_pty.c, and driven by
-rig.sketch_gimbal.SketchGimbal with pyserial over a real pseudo-terminal.
+rig.gimbals.sketch.SketchGimbal with pyserial over a real pseudo-terminal.
 
 The harness watches the step/dir/enable pins and reports each finished motion,
 so the tests check what the motors did, not only what the sketch says.
@@ -21,8 +21,9 @@ from pathlib import Path
 
 import pytest
 
-from rig.gimbal import GimbalError, GimbalGone, GimbalLimits, LimitError, StepSize
-from rig.sketch_gimbal import MotionProfile, PortUnavailable, SketchError, SketchGimbal, SketchLink
+from rig.gimbals.base import GimbalError, GimbalGone, GimbalLimits, LimitError, StepSize
+from rig.gimbals.serial_link import PortUnavailable
+from rig.gimbals.sketch import MotionProfile, SketchError, SketchGimbal, SketchLink
 
 ROOT = Path(__file__).resolve().parents[1]
 FIRMWARE = ROOT / "firmware"

@@ -10,7 +10,7 @@ import pytest
 
 from rig.rig import Rig
 from rig.sim.devices import SimCamera
-from rig.sketch_gimbal import SketchGimbal
+from rig.gimbals.sketch import SketchGimbal
 from scheduler.night import NightWatcher, PlantResult
 from scheduler.rigs import build_rig
 from scheduler.runner import NightHooks

@@ -9,7 +9,7 @@ import pytest
 from rig import geometry
 from rig.calibration import Calibration
 from rig.clock import SimClock
-from rig.gimbal import GimbalLimits, LimitError, StepSize
+from rig.gimbals.base import GimbalLimits, LimitError, StepSize
 from rig.sim.devices import AxisMotion, SimGimbal
 from rig.sim.world import View, World, WorldConfig
 

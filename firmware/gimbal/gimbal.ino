@@ -1,7 +1,7 @@
 // selfcam gimbal firmware: two steppers (pan, tilt) on an Arduino Uno R3 with a
 // CNC Shield V3 and DRV8825 drivers, driven by a line protocol over USB serial.
 // The protocol is documented in firmware/README.md; the host side is
-// rig/sketch_gimbal.py.
+// rig/gimbals/sketch.py.
 //
 // Motion is acceleration-limited (trapezoidal speed profile) and computed here
 // step by step with D. Austin's recurrence ("Generate stepper-motor speed

@@ -17,7 +17,7 @@ import numpy as np
 
 from rig.camera import Camera
 from rig.clock import SimClock
-from rig.gimbal import Gimbal, GimbalLimits, StepSize
+from rig.gimbals.base import Gimbal, GimbalLimits, StepSize
 from rig.sim.world import SubjectTruth, View, World
 from rig.zoom import check_level
 

@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from rig.camera import CameraError
-from rig.gimbal import GimbalError
+from rig.gimbals.base import GimbalError
 from rig.lights import LightsError
 from rig.problems import BadInput, Problem
 from scheduler.locks import RIG_LOCK, Busy, exclusive

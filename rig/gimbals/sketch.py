@@ -3,7 +3,7 @@
 The sketch speaks a line protocol over USB serial (documented in
 ``firmware/README.md``): one command line, one reply line, ``ok ...`` or
 ``err <code> <text>``.  Positions are whole motor steps; this driver converts
-degrees with :class:`rig.gimbal.StepSize`, sends the site's soft limits and
+degrees with :class:`rig.gimbals.base.StepSize`, sends the site's soft limits and
 motion settings on every connection, and polls ``S`` until a move is done.
 
 Opening the port resets an Uno (DTR), so every connection starts by waiting
@@ -22,14 +22,12 @@ import math
 import time
 from dataclasses import dataclass
 
-import serial
-
-from rig.gimbal import Gimbal, GimbalError, GimbalGone, GimbalLimits, LimitError, StepSize
+from rig.gimbals.base import Gimbal, GimbalError, GimbalGone, GimbalLimits, LimitError, StepSize
+from rig.gimbals.serial_link import LinkLost, PortUnavailable, SerialLink
 
 BANNER_PREFIX = "selfcam-gimbal "
 SUPPORTED_MAJOR = 1
 MAX_REPLY_BYTES = 256
-READ_SLICE_S = 0.05  # serial read timeout; longer waits loop until their own deadline
 MAX_JUNK_LINES = 3  # lines other than the banner before a device is judged not to be the sketch
 SPEED_RANGE = (1, 4000)  # steps/s, as firmware/gimbal/gimbal.ino accepts
 ACCEL_RANGE = (1, 100000)  # steps/s²
@@ -43,14 +41,6 @@ ERROR_HINTS = {
     4: "the gimbal is still moving; wait until it is done",
     5: "the line is longer than the firmware accepts: a driver bug, please report it",
 }
-
-
-class PortUnavailable(GimbalError):
-    """The serial port could not be opened (wrong name, unplugged, in use)."""
-
-
-class LinkLost(GimbalError):
-    """The serial link failed: an I/O error, no reply in time, or a board reset."""
 
 
 class SketchError(GimbalError):
@@ -100,11 +90,11 @@ class SketchLink:
                  reply_timeout: float = 1.0):
         self.port = port
         self.reply_timeout = reply_timeout
-        self._serial = _open_port(port, baud)
+        self._line = SerialLink(port, baud, max_line_bytes=MAX_REPLY_BYTES)
         try:
             self.banner = self._handshake(banner_timeout)
         except BaseException:
-            self._serial.close()
+            self._line.close()
             raise
         self.version = self.banner.split()[1]
         self.position_restored = "position=restored" in self.banner.split()
@@ -112,16 +102,16 @@ class SketchLink:
     def request(self, line: str) -> str:
         """Send one command; return the reply after ``ok`` or raise SketchError/LinkLost."""
         try:
-            self._serial.write(line.encode("ascii") + b"\n")
-            reply = self._read_line(time.monotonic() + self.reply_timeout)
-        except (serial.SerialException, OSError) as exc:
-            raise LinkLost(f"{self.port}: serial link failed during {line!r}: {exc}") from exc
+            self._line.write(line.encode("ascii") + b"\n")
+            reply = self._line.read_line(time.monotonic() + self.reply_timeout)
+        except LinkLost as lost:
+            raise LinkLost(f"{self.port}: serial link failed during {line!r}: {lost}") from lost
         if reply is None:
             raise LinkLost(f"{self.port}: no reply to {line!r} within {self.reply_timeout:.1f} s")
         return self._parse_reply(line, reply)
 
     def close(self) -> None:
-        self._serial.close()
+        self._line.close()
 
     def _parse_reply(self, line: str, reply: str) -> str:
         if reply == "ok" or reply.startswith("ok "):
@@ -142,19 +132,10 @@ class SketchLink:
         message = f"{self.port}: the gimbal sketch refused {line!r}: {text} ({hint})"
         return LimitError(message) if code == 3 else SketchError(message, code)
 
-    def _read_line(self, deadline: float) -> str | None:
-        """One line without its line ending, or None if it did not end in time."""
-        buffer = b""
-        while not buffer.endswith(b"\n") and len(buffer) < MAX_REPLY_BYTES:
-            if time.monotonic() > deadline:
-                return None
-            buffer += self._serial.read_until(b"\n", MAX_REPLY_BYTES - len(buffer))
-        return buffer.decode("ascii", errors="replace").strip()
-
     def _handshake(self, timeout: float) -> str:
         deadline = time.monotonic() + timeout
         received = []
-        while len(received) < MAX_JUNK_LINES and (line := self._read_line(deadline)) is not None:
+        while len(received) < MAX_JUNK_LINES and (line := self._line.read_line(deadline)) is not None:
             # Noise on the line at reset may precede the banner on the same line.
             if BANNER_PREFIX in line:
                 return self._checked_banner(line[line.index(BANNER_PREFIX):])
@@ -192,17 +173,6 @@ class SketchLink:
                               f"(needs {BANNER_PREFIX}{SUPPORTED_MAJOR}.x): "
                               + FLASH_HINT.format(port=self.port) + " from this checkout")
         return banner
-
-
-def _open_port(port: str, baud: int) -> serial.Serial:
-    try:
-        return serial.Serial(port, baud, timeout=READ_SLICE_S, write_timeout=1.0)
-    except (serial.SerialException, OSError, ValueError) as exc:
-        raise PortUnavailable(
-            f"cannot open the gimbal port {port!r}: {exc}. List the boards with "
-            f"`ls /dev/serial/by-id/` (or /dev/ttyACM*, /dev/ttyUSB*), set gimbal.port in the "
-            f"site file, and close any other program using the port (e.g. a serial monitor)."
-        ) from exc
 
 
 def _not_a_sketch_message(port: str, received: list[str]) -> str:

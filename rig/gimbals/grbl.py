@@ -32,6 +32,11 @@ coordinates. What the protocol asks of a host, and how this driver does it:
   the next command tries to reconnect once more.
 
 The settings a user flashes by hand, wiring and homing: ``docs/grbl.md``.
+What GRBL's codes mean is in ``grbl_codes``, its ``$`` settings in
+``grbl_settings``, its status report in ``grbl_status``. ``GrblGimbal`` stays
+whole here, over 500 lines, because connecting, streaming, alarms and recovery
+are one state machine over the same link, answer queue and last known pose:
+spread over modules, that state would be reached into from outside.
 """
 
 from __future__ import annotations
@@ -43,14 +48,14 @@ import re
 import time
 from collections import deque
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, field
 
-import serial
-import serial.tools.list_ports
-
-from rig.gimbal import Gimbal, GimbalError, GimbalGone, GimbalLimits, LimitError, StepSize
+from rig.gimbals.base import Gimbal, GimbalError, GimbalGone, GimbalLimits, StepSize
+from rig.gimbals.grbl_codes import HOMING_FAILURES, POSITION_LOST, GrblAlarm, GrblError, GrblSoftLimit
+from rig.gimbals.grbl_settings import Disagreement, check_parameters, settings_disagreements
+from rig.gimbals.grbl_status import GrblStatus, parse_status
+from rig.gimbals.serial_link import LinkLost, PortUnavailable, SerialLink, available_ports
+from rig.gimbals.sketch import BANNER_PREFIX as SKETCH_BANNER_PREFIX
 from rig.problems import BadInput, Problem
-from rig.sketch_gimbal import BANNER_PREFIX as SKETCH_BANNER_PREFIX
 
 log = logging.getLogger(__name__)
 
@@ -73,370 +78,6 @@ VERSION_RE = re.compile(r"^\[VER:(\d+\.\d+)(\w*)\.")
 ERROR_RE = re.compile(r"^error:(\d+)$")
 ALARM_RE = re.compile(r"^ALARM:(\d+)$")
 SETTING_RE = re.compile(r"^\$(\d+)=(-?[\d.]+)")
-
-# GRBL 1.1 error codes: (short name, GRBL's description), from gnea/grbl doc/csv/error_codes_en_US.csv.
-GRBL_ERRORS: dict[int, tuple[str, str]] = {
-    1: ("Expected command letter", "G-code words consist of a letter and a value. Letter was not found."),
-    2: ("Bad number format", "Missing the expected G-code word value or numeric value format is not valid."),
-    3: ("Invalid statement", "Grbl '$' system command was not recognized or supported."),
-    4: ("Value < 0", "Negative value received for an expected positive value."),
-    5: ("Setting disabled", "Homing cycle failure. Homing is not enabled via settings."),
-    6: ("Value < 3 usec", "Minimum step pulse time must be greater than 3usec."),
-    7: ("EEPROM read fail. Using defaults",
-        "An EEPROM read failed. Auto-restoring affected EEPROM to default values."),
-    8: ("Not idle", "Grbl '$' command cannot be used unless Grbl is IDLE. Ensures smooth operation during a job."),
-    9: ("G-code lock", "G-code commands are locked out during alarm or jog state."),
-    10: ("Homing not enabled", "Soft limits cannot be enabled without homing also enabled."),
-    11: ("Line overflow", "Max characters per line exceeded. Received command line was not executed."),
-    12: ("Step rate > 30kHz", "Grbl '$' setting value cause the step rate to exceed the maximum supported."),
-    13: ("Check Door", "Safety door detected as opened and door state initiated."),
-    14: ("Line length exceeded", "Build info or startup line exceeded EEPROM line length limit. Line not stored."),
-    15: ("Travel exceeded", "Jog target exceeds machine travel. Jog command has been ignored."),
-    16: ("Invalid jog command", "Jog command has no '=' or contains prohibited g-code."),
-    17: ("Setting disabled", "Laser mode requires PWM output."),
-    20: ("Unsupported command", "Unsupported or invalid g-code command found in block."),
-    21: ("Modal group violation", "More than one g-code command from same modal group found in block."),
-    22: ("Undefined feed rate", "Feed rate has not yet been set or is undefined."),
-    23: ("Invalid gcode ID:23", "G-code command in block requires an integer value."),
-    24: ("Invalid gcode ID:24", "More than one g-code command that requires axis words found in block."),
-    25: ("Invalid gcode ID:25", "Repeated g-code word found in block."),
-    26: ("Invalid gcode ID:26",
-         "No axis words found in block for g-code command or current modal state which requires them."),
-    27: ("Invalid gcode ID:27", "Line number value is invalid."),
-    28: ("Invalid gcode ID:28", "G-code command is missing a required value word."),
-    29: ("Invalid gcode ID:29", "G59.x work coordinate systems are not supported."),
-    30: ("Invalid gcode ID:30", "G53 only allowed with G0 and G1 motion modes."),
-    31: ("Invalid gcode ID:31", "Axis words found in block when no command or current modal state uses them."),
-    32: ("Invalid gcode ID:32", "G2 and G3 arcs require at least one in-plane axis word."),
-    33: ("Invalid gcode ID:33", "Motion command target is invalid."),
-    34: ("Invalid gcode ID:34", "Arc radius value is invalid."),
-    35: ("Invalid gcode ID:35", "G2 and G3 arcs require at least one in-plane offset word."),
-    36: ("Invalid gcode ID:36", "Unused value words found in block."),
-    37: ("Invalid gcode ID:37", "G43.1 dynamic tool length offset is not assigned to configured tool length axis."),
-    38: ("Invalid gcode ID:38", "Tool number greater than max supported value."),
-}
-
-# GRBL 1.1 alarm codes, from gnea/grbl doc/csv/alarm_codes_en_US.csv.
-GRBL_ALARMS: dict[int, tuple[str, str]] = {
-    1: ("Hard limit", "Hard limit has been triggered. Machine position is likely lost due to sudden halt. "
-                      "Re-homing is highly recommended."),
-    2: ("Soft limit", "Soft limit alarm. G-code motion target exceeds machine travel. Machine position "
-                      "retained. Alarm may be safely unlocked."),
-    3: ("Abort during cycle", "Reset while in motion. Machine position is likely lost due to sudden halt. "
-                              "Re-homing is highly recommended."),
-    4: ("Probe fail", "Probe fail. Probe is not in the expected initial state before starting probe cycle "
-                      "when G38.2 and G38.3 is not triggered and G38.4 and G38.5 is triggered."),
-    5: ("Probe fail", "Probe fail. Probe did not contact the workpiece within the programmed travel for "
-                      "G38.2 and G38.4."),
-    6: ("Homing fail", "Homing fail. The active homing cycle was reset."),
-    7: ("Homing fail", "Homing fail. Safety door was opened during homing cycle."),
-    8: ("Homing fail", "Homing fail. Pull off travel failed to clear limit switch. Try increasing pull-off "
-                       "setting or check wiring."),
-    9: ("Homing fail", "Homing fail. Could not find limit switch within search distances. Try increasing max "
-                       "travel, decreasing pull-off distance, or check wiring."),
-}
-
-HOMING_FAILURES = frozenset({6, 7, 8, 9})  # homing again would fail again: stay locked, tell the user
-POSITION_LOST = frozenset({1, 3})  # GRBL's words: "Re-homing is highly recommended"
-
-MAX_STEP_RATE_HZ = 30000  # GRBL refuses rates that step an axis faster (error:12)
-
-
-@dataclass(frozen=True)
-class SettingRule:
-    """What one GRBL 1.1 ``$N`` setting means and which values this driver lets
-    a site write (GRBL's own range, narrowed where the driver depends on it)."""
-
-    meaning: str
-    low: float
-    high: float = math.inf
-    whole: bool = False
-    above_low: bool = False  # the value must be strictly above ``low``
-
-    def problem(self, value: float) -> str | None:
-        fits = (value > self.low if self.above_low else value >= self.low) and value <= self.high
-        if fits and (not self.whole or float(value).is_integer()):
-            return None
-        return f"{self.meaning}: must be {self.allowed()}"
-
-    def allowed(self) -> str:
-        kind = "a whole number" if self.whole else "a number"
-        if self.low == self.high:
-            return f"{self.low:g}"
-        if self.high == math.inf:
-            return f"{kind} {'above' if self.above_low else 'of at least'} {self.low:g}"
-        return f"{kind} from {self.low:g} to {self.high:g}"
-
-
-def _flag(meaning: str) -> SettingRule:
-    return SettingRule(meaning + " (0 or 1)", 0, 1, whole=True)
-
-
-def _mask(meaning: str) -> SettingRule:
-    return SettingRule(meaning + " (a bit mask: 1 = X/pan, 2 = Y/tilt, 4 = Z)", 0, 7, whole=True)
-
-
-def _rate(meaning: str) -> SettingRule:
-    return SettingRule(meaning, 0, above_low=True)
-
-
-# The settings a site may have the driver write ([gimbal.settings]). $100/$101 are
-# not among them: the driver writes them from the site's step sizes.
-GRBL_SETTINGS: dict[int, SettingRule] = {
-    0: SettingRule("step pulse, microseconds", 3, 255, whole=True),
-    1: SettingRule("step idle delay, milliseconds (255 keeps the motors energised)", 0, 255, whole=True),
-    2: _mask("step pulse invert"), 3: _mask("direction invert"), 4: _flag("step enable invert"),
-    5: _flag("limit pins invert"), 6: _flag("probe pin invert"),
-    10: SettingRule("status report mask (1 = MPos instead of WPos, 2 = buffer state)", 0, 3, whole=True),
-    11: _rate("junction deviation, degrees"), 12: _rate("arc tolerance, degrees"),
-    13: SettingRule("report in inches: the driver counts GRBL's mm as degrees, so it must stay 0", 0, 0,
-                    whole=True),
-    20: _flag("soft limits (needs $22=1)"), 21: _flag("hard limits"), 22: _flag("homing cycle"),
-    23: _mask("homing direction invert"), 24: _rate("homing locate feed, degrees/min"),
-    25: _rate("homing seek rate, degrees/min"),
-    26: SettingRule("homing switch debounce, milliseconds", 0, 65535, whole=True),
-    27: SettingRule("homing pull-off, degrees", 0), 30: SettingRule("maximum spindle speed, RPM", 0),
-    31: SettingRule("minimum spindle speed, RPM", 0), 32: _flag("laser mode"),
-    102: _rate("Z steps per unit"),
-    110: _rate("pan maximum rate, degrees/min"), 111: _rate("tilt maximum rate, degrees/min"),
-    112: _rate("Z maximum rate, units/min"),
-    120: _rate("pan acceleration, degrees/s²"), 121: _rate("tilt acceleration, degrees/s²"),
-    122: _rate("Z acceleration, units/s²"),
-    130: _rate("pan maximum travel, degrees"), 131: _rate("tilt maximum travel, degrees"),
-    132: _rate("Z maximum travel, units"),
-}
-STEP_SETTINGS = {100: "pan_step_deg", 101: "tilt_step_deg"}
-
-
-def setting_problem(key: int, value: float) -> str | None:
-    """What is wrong with writing ``$key=value`` from a site config, or None."""
-    if key in STEP_SETTINGS:
-        return (f"${key} (steps per degree) follows the site's {STEP_SETTINGS[key]}: set that instead "
-                f"(degrees per step = 1 / ${key})")
-    rule = GRBL_SETTINGS.get(key)
-    if rule is None:
-        return f"${key} is not a GRBL 1.1 setting the driver writes; allowed: " + ", ".join(
-            f"${k}" for k in GRBL_SETTINGS)
-    return rule.problem(value)
-
-
-def step_rate_problem(key: int, value: float, steps: StepSize) -> str | None:
-    """$110/$111 with the site's step sizes must stay under GRBL's 30 kHz step rate."""
-    step = {110: steps.pan, 111: steps.tilt}.get(key)
-    if step is None or value / 60.0 / step <= MAX_STEP_RATE_HZ:
-        return None
-    return (f"{value:g} degrees/min at {step:g} degrees per step is {value / 60.0 / step:.0f} steps/s, above "
-            f"GRBL's {MAX_STEP_RATE_HZ} (it would answer error:12): at most {MAX_STEP_RATE_HZ * 60 * step:.0f}")
-
-
-# What a gimbal user should do about an alarm, beyond GRBL's own words.
-ALARM_ADVICE: dict[int, str] = {
-    1: "a limit switch closed during a move: check that nothing blocks the head and the switch wiring",
-    2: "GRBL's own travel limits ($130/$131, machine coordinates) refused a target inside the site's soft "
-       "limits: make the two agree (docs/grbl.md)",
-    3: "the board was reset while moving; the position may be off by a few steps",
-    8: "raise $27 (homing pull-off) or check the limit switch wiring",
-    9: "check that the limit switches are wired and that $130/$131 cover the whole travel",
-}
-
-
-class GrblError(GimbalError):
-    """GRBL refused a line with ``error:N``."""
-
-    def __init__(self, code: int, line: str):
-        self.code, self.line = code, line
-        name, meaning = GRBL_ERRORS.get(code, ("unknown error", "not in GRBL 1.1's error table"))
-        self.name, self.meaning = name, meaning
-        super().__init__(f"GRBL answered error:{code} ({name}: {meaning}) to {line!r}")
-
-
-class GrblAlarm(GimbalError):
-    """GRBL reported ``ALARM:N``: it stopped and locked out motion."""
-
-    def __init__(self, code: int, context: str = ""):
-        self.code = code
-        name, meaning = GRBL_ALARMS.get(code, ("unknown alarm", "not in GRBL 1.1's alarm table"))
-        self.name, self.meaning = name, meaning
-        advice = ALARM_ADVICE.get(code)
-        super().__init__(f"GRBL ALARM:{code} ({name}: {meaning})" + (f" {context}" if context else "")
-                         + (f"; what to do: {advice}" if advice else ""))
-
-
-class GrblSoftLimit(GrblAlarm, LimitError):
-    """ALARM:2: GRBL's own travel limits refused a target the site allows. The
-    same target would be refused again, so it is a limit error, not a fault to retry."""
-
-
-class LinkLost(GimbalError):
-    """The serial port failed (USB unplugged, board power lost)."""
-
-
-@dataclass(frozen=True)
-class GrblStatus:
-    """One real-time status report, e.g. ``<Idle|MPos:1.000,2.000,0.000|FS:0,0|WCO:0.000,0.000,0.000>``."""
-
-    state: str  # Idle, Run, Hold, Jog, Alarm, Door, Check, Home, Sleep
-    substate: int | None
-    mpos: tuple[float, ...] | None
-    wpos: tuple[float, ...] | None
-    wco: tuple[float, ...] | None
-    planner_free: int | None  # Bf: available planner blocks ($10 bit 1)
-    rx_free: int | None  # Bf: available RX buffer bytes
-    fields: dict[str, str] = field(default_factory=dict)
-
-    def work_position(self, wco: tuple[float, ...] | None) -> tuple[float, ...]:
-        """WPos = MPos - WCO (GRBL sends one of the two, and WCO only now and then)."""
-        if self.wpos is not None:
-            return self.wpos
-        offset = self.wco or wco or (0.0,) * len(self.mpos)
-        return tuple(m - o for m, o in zip(self.mpos, offset))
-
-
-def _axes(text: str) -> tuple[float, ...]:
-    return tuple(float(v) for v in text.split(","))
-
-
-def parse_status(line: str) -> GrblStatus:
-    """Parse a GRBL 1.1 status report; ValueError if ``line`` is not one."""
-    if not (line.startswith("<") and line.endswith(">")):
-        raise ValueError(f"not a GRBL 1.1 status report: {line!r}")
-    state_text, *parts = line[1:-1].split("|")
-    state, _, sub = state_text.partition(":")
-    fields = dict(part.partition(":")[::2] for part in parts)
-    if "MPos" not in fields and "WPos" not in fields:
-        raise ValueError(f"status report without MPos or WPos: {line!r}")
-    buffers = _axes(fields["Bf"]) if "Bf" in fields else (None, None)
-    return GrblStatus(
-        state=state, substate=int(sub) if sub else None,
-        mpos=_axes(fields["MPos"]) if "MPos" in fields else None,
-        wpos=_axes(fields["WPos"]) if "WPos" in fields else None,
-        wco=_axes(fields["WCO"]) if "WCO" in fields else None,
-        planner_free=None if buffers[0] is None else int(buffers[0]),
-        rx_free=None if buffers[1] is None else int(buffers[1]),
-        fields=fields)
-
-
-@dataclass(frozen=True)
-class Disagreement:
-    """GRBL's settings contradict one of the driver's (the site's) parameters:
-    ``key`` names that parameter, ``message`` the ``$`` line or value that fixes it."""
-
-    key: str
-    value: object
-    message: str
-
-
-def settings_disagreements(settings: Mapping[int, float], limits: GimbalLimits, steps: StepSize, homing: bool,
-                           wco: tuple[float, ...]) -> list[Disagreement]:
-    """Where GRBL's ``$$`` disagrees with the site: steps per degree, reporting
-    units, homing, and GRBL's own travel against the site's limits."""
-    found = [_step_disagreement(settings, key, axis, step)
-             for key, axis, step in ((100, "pan", steps.pan), (101, "tilt", steps.tilt))]
-    if settings.get(13):
-        found.append(Disagreement("settings", "$13=1", "GRBL reports in inches ($13=1) but the driver reads its "
-                                  "reports as degrees: send $13=0"))
-    if settings.get(22) and not homing:
-        found.append(Disagreement("homing", False, "GRBL's homing is on ($22=1), so it starts locked and counts its "
-                                  "machine position from wherever the head was at power-up, but the site does not "
-                                  "home: set homing = true, or send $22=0 (and $20=0)"))
-    if settings.get(20) and not homing:
-        found.append(Disagreement("homing", False, "GRBL's soft limits ($20=1) are measured from the homing switches, "
-                                  "but the site does not home, so they fence an arbitrary range: send $20=0, or set "
-                                  "homing = true"))
-    if settings.get(20) and homing:
-        for axis, index in (("pan", 0), ("tilt", 1)):
-            found.extend(_travel_disagreements(settings, limits, axis, index, wco[index]))
-    return [d for d in found if d is not None]
-
-
-def _step_disagreement(settings: Mapping[int, float], key: int, axis: str, step: float) -> Disagreement | None:
-    wanted = 1.0 / step
-    if math.isclose(settings.get(key, math.nan), wanted, rel_tol=1e-3):
-        return None
-    return Disagreement(f"{axis}_step_deg", step, f"GRBL's ${key} = {settings.get(key)} steps per degree, but "
-                        f"{axis}_step_deg = {step:g} means {wanted:.3f}: send ${key}={wanted:.3f} (the driver writes "
-                        "it at every connect; if it does not stay, GRBL's EEPROM write failed)")
-
-
-def _travel_disagreements(settings: Mapping[int, float], limits: GimbalLimits, axis: str, index: int,
-                          offset: float) -> list[Disagreement]:
-    """GRBL's soft limits allow machine positions -$13x..0, i.e. work positions
-    -$13x - WCO .. -WCO. The end the head homes towards is the switch: only the
-    site's limit (or $23, if the switch is on the other side) can move it; the
-    far end moves with $13x."""
-    travel_key, bit = 130 + index, 1 << index
-    travel = settings.get(travel_key, 0.0)
-    low, high = -travel - offset, -offset
-    towards_minus = bool(int(settings.get(23, 0)) & bit)
-    site_low, site_high = getattr(limits, f"{axis}_min"), getattr(limits, f"{axis}_max")
-    mask_flipped = int(settings.get(23, 0)) ^ bit
-    found = []
-    if site_high > high + 1e-3:
-        fix = (f"send ${travel_key}={travel + site_high - high:.3f}" if towards_minus else
-               f"lower {axis}_max to {high:.3f}, or, if the switch is at the other end, send $23={mask_flipped}")
-        found.append(Disagreement(f"{axis}_max", site_high, f"GRBL's soft limits ($20=1) stop {axis} at "
-                                  f"{high:.3f}° (machine 0{'' if towards_minus else ', the homing switch side'}), "
-                                  f"below {axis}_max: {fix}"))
-    if site_low < low - 1e-3:
-        fix = (f"raise {axis}_min to {low:.3f}, or, if the switch is at the other end, send $23={mask_flipped}"
-               if towards_minus else f"send ${travel_key}={travel + low - site_low:.3f}")
-        measured = ", from the homing switch" if towards_minus else ""
-        found.append(Disagreement(f"{axis}_min", site_low, f"GRBL's soft limits ($20=1) stop {axis} at {low:.3f}° "
-                                  f"(${travel_key} = {travel:g}° of travel{measured}), above {axis}_min: {fix}"))
-    return found
-
-
-class _Link:
-    """One open serial port: writes, and lines read with a deadline. Serial
-    failures become LinkLost so the gimbal can tell a lost port from a GRBL fault."""
-
-    READ_SLICE_S = 0.05  # the port's own timeout: no read ever blocks longer
-
-    def __init__(self, port: str, baud: int, write_timeout: float):
-        self.port = port
-        self._serial = serial.Serial(port=None, baudrate=baud, timeout=self.READ_SLICE_S,
-                                     write_timeout=write_timeout, dsrdtr=False, rtscts=False)
-        self._serial.port = port
-        self._serial.open()  # opening asserts DTR, which resets an Uno
-        self._buffer = bytearray()
-        self.received: list[str] = []  # everything read so far, for error messages
-
-    def write(self, data: bytes) -> None:
-        try:
-            self._serial.write(data)
-            self._serial.flush()
-        except (serial.SerialException, OSError) as error:
-            raise LinkLost(f"writing to {self.port} failed: {error}") from error
-
-    def read_line(self, deadline: float) -> str | None:
-        """The next whole line (without CR/LF), or None once ``deadline`` passes."""
-        while True:
-            newline = self._buffer.find(b"\n")
-            if newline >= 0:
-                raw = bytes(self._buffer[:newline])
-                del self._buffer[:newline + 1]
-                line = raw.decode("latin-1").strip("\r\x00 ")
-                self.received.append(line)
-                return line
-            if time.monotonic() >= deadline:
-                return None
-            try:
-                self._buffer += self._serial.read(max(1, self._serial.in_waiting))
-            except (serial.SerialException, OSError) as error:
-                raise LinkLost(f"reading from {self.port} failed: {error}") from error
-
-    def unread_text(self) -> str:
-        return self._buffer.decode("latin-1")
-
-    def close(self) -> None:
-        try:
-            self._serial.close()
-        except (serial.SerialException, OSError):
-            pass  # the port is already gone; nothing left to release
-
-
-def available_ports() -> list[str]:
-    return sorted(p.device for p in serial.tools.list_ports.comports())
 
 
 def _port_problem(port: str, message: str) -> BadInput:
@@ -463,7 +104,7 @@ class GrblGimbal(Gimbal):
                  homing_timeout: float = 120.0, reconnect_timeout: float = 20.0,
                  status_interval: float = MIN_STATUS_INTERVAL_S):
         super().__init__(limits, steps)
-        _check_parameters(port, baud, feed_rate, status_interval, homed_position, settings or {}, steps)
+        check_parameters(port, baud, feed_rate, status_interval, homed_position, settings or {}, steps)
         self.port, self.baud, self.feed_rate = port, baud, float(feed_rate)
         self.extra_settings = dict(settings or {})
         self.homing, self.homed_position = homing, homed_position
@@ -473,7 +114,7 @@ class GrblGimbal(Gimbal):
         self.version: str | None = None
         self.grbl_settings: dict[int, float] = {}
         self.messages: deque[str] = deque(maxlen=50)  # GRBL's [MSG:...] feedback, newest last
-        self._link: _Link | None = None
+        self._link: SerialLink | None = None
         self._responses: deque[str] = deque()
         self._feedback: list[str] = []  # non-report lines that came with the current command's answer
         self._synced = False  # False while (re)connecting: reports must not overwrite the last known pose
@@ -608,24 +249,23 @@ class GrblGimbal(Gimbal):
         if not homed:
             self._resync_position(trust_grbl)
 
-    def _open_link(self, first: bool) -> _Link:
+    def _open_link(self, first: bool) -> SerialLink:
         try:
-            return _Link(self.port, self.baud, write_timeout=self.command_timeout)
-        except serial.SerialException as error:
+            return SerialLink(self.port, self.baud, write_timeout=self.command_timeout)
+        except PortUnavailable as error:
             if not first:
-                raise LinkLost(f"cannot reopen {self.port}: {error}") from error
+                raise LinkLost(f"cannot reopen {self.port}: {error.reason}") from error
             raise self._open_problem(error) from error
 
-    def _open_problem(self, error: serial.SerialException) -> BadInput:
-        code = getattr(error, "errno", None)
+    def _open_problem(self, error: PortUnavailable) -> BadInput:
         ports = ", ".join(available_ports()) or "none found"
-        if code == errno.ENOENT:
+        if error.errno == errno.ENOENT:
             return _port_problem(self.port, f"no such serial port; ports on this computer: {ports}. "
                                             "Plug the gimbal in, or set port to the one that appears when you do")
-        if code == errno.EACCES:
+        if error.errno == errno.EACCES:
             return _port_problem(self.port, "permission denied: add your user to the 'dialout' group "
                                             "(sudo usermod -aG dialout $USER, then log in again)")
-        return _port_problem(self.port, f"cannot open the port ({error}); ports on this computer: {ports}")
+        return _port_problem(self.port, f"cannot open the port ({error.reason}); ports on this computer: {ports}")
 
     def _await_version(self, first: bool) -> str:
         """Ask first; reset only a board that neither printed its banner nor answered."""
@@ -797,7 +437,7 @@ class GrblGimbal(Gimbal):
                         f"{self.reconnect_timeout:.0f} s: check the USB cable and the board's power") from cause
                 time.sleep(0.1)
 
-    def _io(self) -> _Link:
+    def _io(self) -> SerialLink:
         """The open port; LinkLost where an earlier loss left none, so the caller reconnects."""
         if self._link is None:
             raise LinkLost(f"{self.port} is not open: it was lost earlier")
@@ -986,25 +626,3 @@ class GrblGimbal(Gimbal):
                 self.messages.append(line)
         self._responses.clear()
         self._target = None
-
-
-def _check_parameters(port: str, baud: int, feed_rate: float, status_interval: float,
-                      homed_position: tuple[float, float] | None, settings: Mapping[int, float],
-                      steps: StepSize) -> None:
-    problems = [Problem("gimbal", problem, key=f"settings.${key}", value=value) for key, value in settings.items()
-                if (problem := setting_problem(key, value) or step_rate_problem(key, value, steps))]
-    if not port:
-        problems.append(Problem("gimbal", "a serial port is required, e.g. /dev/ttyACM0", key="port", value=port))
-    if baud <= 0:
-        problems.append(Problem("gimbal", "GRBL 1.1 talks at 115200 baud", key="baud", value=baud))
-    if not feed_rate > 0:
-        problems.append(Problem("gimbal", "the feed rate is in degrees per minute and must be > 0",
-                                key="feed_rate", value=feed_rate))
-    if not status_interval > 0:
-        problems.append(Problem("gimbal", "the status poll interval must be > 0 s (GRBL recommends >= 0.2 s)",
-                                key="status_interval", value=status_interval))
-    if homed_position is not None and len(homed_position) != 2:
-        problems.append(Problem("gimbal", "homed_position is [pan, tilt] in degrees",
-                                key="homed_position", value=homed_position))
-    if problems:
-        raise BadInput(problems)
