@@ -54,8 +54,7 @@ HEADER = ("| policy / world | plants | converged | centred+framed | within 4 mov
 
 
 def with_seed(site: Site, seed: int) -> Site:
-    sections = {**site.sections, "sim": {**site["sim"], "seed": seed}}
-    return dataclasses.replace(site, sections=sections)
+    return dataclasses.replace(site, sim=dataclasses.replace(site.sim, seed=seed))
 
 
 def run_nights(site: Site, roster: Roster, policy: Policy, days: list[int], max_steps: int) -> list[PlantResult]:
@@ -71,11 +70,11 @@ def run_day(site: Site, roster: Roster, policy: Policy, store: CaptureStore, day
             max_steps: int) -> list[PlantResult]:
     """One simulated night; each plant's result carries the world's truth."""
     built = build_rig(site, roster, day)
-    night = dt.date.fromisoformat(site["sim"]["planted"]) + dt.timedelta(days=day)
+    night = dt.date.fromisoformat(site.sim.planted) + dt.timedelta(days=day)
     start, zero = sim_start_time(site, night), built.rig.clock.now()
     ctx = NightContext(built.rig, built.calibration, policy, store, night,
                        clock_to_time=lambda t: start + dt.timedelta(seconds=t - zero),
-                       settings=LoopSettings(max_steps=max_steps, conversion=site["policy"]["conversion"]))
+                       settings=LoopSettings(max_steps=max_steps, conversion=site.policy.conversion))
     camera = built.rig.camera
 
     def truth(plant_id: str) -> dict:
@@ -117,7 +116,7 @@ def main() -> None:
         for seed in args.seeds:
             started = time.perf_counter()
             results = run_nights(with_seed(site, seed), roster, policy, args.days, args.max_steps)
-            label = f"{name} / seed {seed}{' (demo)' if seed == site['sim']['seed'] else ''}"
+            label = f"{name} / seed {seed}{' (demo)' if seed == site.sim.seed else ''}"
             print(score(results).row(label), f"<!-- {time.perf_counter() - started:.0f} s -->", flush=True)
 
 

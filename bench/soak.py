@@ -204,7 +204,7 @@ class Soak:
     problems: list[str] = field(default_factory=list)
 
     def night(self, index: int) -> None:
-        night = dt.date.fromisoformat(self.site["sim"]["planted"]) + dt.timedelta(days=index)
+        night = dt.date.fromisoformat(self.site.sim.planted) + dt.timedelta(days=index)
         faults = draw_faults(self.rng, len(self.roster.enabled))
         for kind in faults.kinds():
             self.faults[kind] += 1
@@ -305,9 +305,8 @@ class Soak:
 def soak_site(site_path: Path, width: int = 320, height: int = 180, plants: int = 3) -> tuple[Site, Roster]:
     """The example bench at a small frame size with its first few plants."""
     site = load_site(site_path)
-    site = dataclasses.replace(site, sections={**site.sections,
-                                               "camera": {**site["camera"], "width": width, "height": height},
-                                               "sim": {**site["sim"], "focal_px": 4800.0 * width / 1920}})
+    site = dataclasses.replace(site, camera=dataclasses.replace(site.camera, width=width, height=height),
+                               sim=dataclasses.replace(site.sim, focal_px=4800.0 * width / 1920))
     roster = load_roster(site.roster_path, site.limits)
     return site, Roster(roster.path, roster.plants[:plants])
 
@@ -317,8 +316,7 @@ def soak(nights: int = 30, seed: int = 1, out: Path | None = None, site_path: Pa
     site, roster = soak_site(site_path, plants=plants)
     with tempfile.TemporaryDirectory(prefix="selfcam-soak-") as scratch:
         out = Path(out or scratch)
-        site = dataclasses.replace(site, sections={**site.sections,
-                                                   "site": {**site["site"], "state": str(out / ".selfcam")}})
+        site = dataclasses.replace(site, site=dataclasses.replace(site.site, state=str(out / ".selfcam")))
         run = Soak(site, roster, out, random.Random(seed))
         for index in range(nights):
             run.night(index)

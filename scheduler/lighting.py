@@ -35,9 +35,9 @@ class LightSettings:
 
     @classmethod
     def of(cls, site: Site) -> LightSettings:
-        table = site["lights"]
-        return cls(switched=table["switch"] != "none", settle_s=float(table["settle_s"]),
-                   retry_settle_s=float(table["retry_settle_s"]), dark_level=float(table["dark_level"]))
+        lights = site.lights
+        return cls(switched=lights.switch != "none", settle_s=lights.settle_s,
+                   retry_settle_s=lights.retry_settle_s, dark_level=lights.dark_level)
 
 
 def mean_brightness(frame_bgr: np.ndarray) -> float:

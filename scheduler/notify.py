@@ -217,15 +217,13 @@ class Notifier:
 
 
 def settings_from_site(site: Site) -> NotifySettings:
-    table = site["notify"]
+    n = site.notify
     return NotifySettings(
-        email_to=tuple(table["email_to"]), email_from=table["email_from"], smtp_host=table["smtp_host"],
-        smtp_port=int(table["smtp_port"]), smtp_user=table["smtp_user"],
-        smtp_password_env=table["smtp_password_env"],
-        smtp_password_file=resolve(site.path, table["smtp_password_file"]) if table["smtp_password_file"] else None,
-        smtp_ca_file=resolve(site.path, table["smtp_ca_file"]) if table["smtp_ca_file"] else None,
-        webhook_url=table["webhook_url"], retries=int(table["retries"]), backoff_s=float(table["backoff_s"]),
-        timeout_s=float(table["timeout_s"]))
+        email_to=n.email_to, email_from=n.email_from, smtp_host=n.smtp_host, smtp_port=n.smtp_port,
+        smtp_user=n.smtp_user, smtp_password_env=n.smtp_password_env,
+        smtp_password_file=resolve(site.path, n.smtp_password_file) if n.smtp_password_file else None,
+        smtp_ca_file=resolve(site.path, n.smtp_ca_file) if n.smtp_ca_file else None,
+        webhook_url=n.webhook_url, retries=n.retries, backoff_s=n.backoff_s, timeout_s=n.timeout_s)
 
 
 def summary_of_outcome(site: Site, outcome: NightOutcome) -> NightSummary:

@@ -60,9 +60,9 @@ def lamp_only(site: Site) -> Iterator[Lights]:
     """The site's lamp without the camera (to switch it off after a crash, or
     by hand): the gimbal is opened only when the lamp is on its board. A
     simulated lamp lives as long as its night, so it has nothing to switch."""
-    gimbal = _real_gimbal(site) if site["lights"]["switch"] == "gimbal" and not site.is_simulated else None
+    gimbal = _real_gimbal(site) if site.lights.switch == "gimbal" and not site.is_simulated else None
     try:
-        lights = build_lights(site, gimbal) if gimbal is not None or site["lights"]["switch"] == "relay" else NoLamp()
+        lights = build_lights(site, gimbal) if gimbal is not None or site.lights.switch == "relay" else NoLamp()
         try:
             yield lights
         finally:
@@ -74,12 +74,12 @@ def lamp_only(site: Site) -> Iterator[Lights]:
 
 def build_lights(site: Site, gimbal: Gimbal | None) -> Lights:
     """The lamp the site's [lights] table describes."""
-    table = site["lights"]
-    if table["switch"] == "gimbal":
+    lights = site.lights
+    if lights.switch == "gimbal":
         return BoardLamp(gimbal)
-    if table["switch"] == "relay":
-        return SerialRelay(table["relay_port"], parse_hex_bytes(table["relay_on"]),
-                           parse_hex_bytes(table["relay_off"]), baud=int(table["relay_baud"]))
+    if lights.switch == "relay":
+        return SerialRelay(lights.relay_port, parse_hex_bytes(lights.relay_on),
+                           parse_hex_bytes(lights.relay_off), baud=lights.relay_baud)
     return NoLamp()
 
 
@@ -100,52 +100,50 @@ def _real(site: Site, require_calibration: bool) -> BuiltRig:
 
 
 def _real_gimbal(site: Site) -> Gimbal:
-    g = site["gimbal"]
-    if g["backend"] == "grbl":
+    g = site.gimbal
+    if g.backend == "grbl":
         from rig.gimbals.grbl import GrblGimbal
-        return GrblGimbal(g["port"], baud=g["baud"], limits=site.limits, steps=site.steps,
-                          feed_rate=float(g["feed_deg_per_min"]), settings=site.grbl_settings,
-                          homing=bool(g["homing"]))
+        return GrblGimbal(g.port, baud=g.baud, limits=site.limits, steps=site.steps,
+                          feed_rate=g.feed_deg_per_min, settings=g.settings, homing=g.homing)
     from rig.gimbals.sketch import SketchGimbal
-    return SketchGimbal(g["port"], site.limits, site.steps, baud=g["baud"])
+    return SketchGimbal(g.port, site.limits, site.steps, baud=g.baud)
 
 
 def _real_camera(site: Site, clock: WallClock) -> Camera:
-    c = site["camera"]
-    exposure = float(c["exposure"]) or None
-    if c["backend"] == "opencv":
+    c = site.camera
+    exposure = c.exposure or None
+    if c.backend == "opencv":
         from rig.opencv_camera import OpenCVCamera
-        return OpenCVCamera(c["source"], width=c["width"], height=c["height"], exposure=exposure, clock=clock)
+        return OpenCVCamera(c.source, width=c.width, height=c.height, exposure=exposure, clock=clock)
     from rig.spinnaker_camera import SpinnakerCamera
-    serial = str(c["source"]) if c["source"] not in (0, "", "0") else None
-    return SpinnakerCamera(serial, width=c["width"], height=c["height"], exposure_us=exposure, clock=clock)
+    serial = str(c.source) if c.source not in (0, "", "0") else None
+    return SpinnakerCamera(serial, width=c.width, height=c.height, exposure_us=exposure, clock=clock)
 
 
 def sim_world(site: Site, roster: Roster) -> World:
     """The simulated bench for a site: the roster's plants, each a little off
     its stored position, among clutter; the same world every night (its seed)."""
-    sim = site["sim"]
-    config = WorldConfig(focal_px=float(sim["focal_px"]), rig_height_m=float(sim["rig_height_m"]),
-                         cluttered=bool(sim["cluttered"]), reference_width=int(site["camera"]["width"]))
-    return World.for_roster([(p.id, p.pan, p.tilt) for p in roster.plants], seed=int(sim["seed"]), config=config)
+    sim = site.sim
+    config = WorldConfig(focal_px=sim.focal_px, rig_height_m=sim.rig_height_m,
+                         cluttered=sim.cluttered, reference_width=site.camera.width)
+    return World.for_roster([(p.id, p.pan, p.tilt) for p in roster.plants], seed=sim.seed, config=config)
 
 
 def _simulated(site: Site, roster: Roster, day: int) -> BuiltRig:
-    camera_cfg = site["camera"]
-    width, height = int(camera_cfg["width"]), int(camera_cfg["height"])
+    width, height = site.camera.width, site.camera.height
     clock = SimClock()
     lamp = SimLamp()
     gimbal = SimGimbal(clock, site.limits, site.steps, lamp=lamp)
     zoom = SimZoom()
     # The simulated bench is dark at night only where selfcam switches its lamp.
-    seen_lamp = lamp if site["lights"]["switch"] == "gimbal" else None
+    seen_lamp = lamp if site.lights.switch == "gimbal" else None
     camera = SimCamera(sim_world(site, roster), gimbal, zoom, clock, width, height, day=day,
-                       seed=int(site["sim"]["seed"]) * 1000 + day, lamp=seen_lamp)
+                       seed=site.sim.seed * 1000 + day, lamp=seen_lamp)
     calibration = (Calibration.load(site.calibration_path) if site.calibration_path else
-                   Calibration.ideal(width, height, float(site["sim"]["focal_px"]), rig_id=site.rig_id))
+                   Calibration.ideal(width, height, site.sim.focal_px, rig_id=site.rig_id))
     return BuiltRig(Rig(camera, gimbal, zoom, clock), calibration, simulated=True)
 
 
 def sim_start_time(site: Site, night: dt.date) -> dt.datetime:
     """When a simulated night starts: the site's start time on that date."""
-    return dt.datetime.combine(night, dt.time.fromisoformat(site["sim"]["start"]), tzinfo=site.timezone)
+    return dt.datetime.combine(night, dt.time.fromisoformat(site.sim.start), tzinfo=site.timezone)

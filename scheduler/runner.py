@@ -86,16 +86,16 @@ class NightHooks:
 
 def state_dir(site: Site) -> Path:
     """The site's state folder: job store, locks, the service's log."""
-    value = site["site"]["state"]
+    value = site.site.state
     return resolve(site.path, value) if value else site.output / STATE_FOLDER
 
 
 def sim_day(site: Site, night: dt.date) -> int:
-    return max(0, (night - dt.date.fromisoformat(site["sim"]["planted"])).days)
+    return max(0, (night - dt.date.fromisoformat(site.sim.planted)).days)
 
 
 def make_policy(site: Site, requested: str | None = None) -> Policy:
-    name = requested or site["policy"]["name"]
+    name = requested or site.policy.name
     if name == "classical":
         return classical_policy(site)
     try:
@@ -105,7 +105,7 @@ def make_policy(site: Site, requested: str | None = None) -> Policy:
 
 
 def classical_policy(site: Site) -> ClassicalPolicy:
-    bands = DeadBands(x=float(site["policy"]["deadband_x"]), y=float(site["policy"]["deadband_y"]), zoom=1)
+    bands = DeadBands(x=site.policy.deadband_x, y=site.policy.deadband_y, zoom=1)
     return ClassicalPolicy(bands=bands)
 
 
@@ -190,8 +190,8 @@ def _open_rig(request: NightRequest, hooks: NightHooks, journal: Journal, run: R
 
 
 def retry_settings(site: Site) -> RetrySettings:
-    return RetrySettings(attempts=site["site"]["device_retries"] + 1, backoff_s=float(site["site"]["retry_backoff_s"]),
-                         stop_after_failed_plants=site["site"]["stop_after_failed_plants"])
+    return RetrySettings(attempts=site.site.device_retries + 1, backoff_s=site.site.retry_backoff_s,
+                         stop_after_failed_plants=site.site.stop_after_failed_plants)
 
 
 def _context(request: NightRequest, built: BuiltRig, policy: Policy, store: CaptureStore, journal: Journal,
@@ -199,9 +199,9 @@ def _context(request: NightRequest, built: BuiltRig, policy: Policy, store: Capt
     site, rig = request.site, built.rig
     start = _sim_start(site, store, request.night) if built.simulated else dt.datetime.now(site.timezone)
     zero = rig.clock.now()
-    settings = LoopSettings(max_steps=request.max_steps or site["policy"]["max_steps"],
-                            conversion=site["policy"]["conversion"],
-                            max_wander_deg=float(site["site"]["max_wander_deg"]))
+    settings = LoopSettings(max_steps=request.max_steps or site.policy.max_steps,
+                            conversion=site.policy.conversion,
+                            max_wander_deg=site.site.max_wander_deg)
     retry = retry_settings(site)
 
     def on_event(event: str, **fields) -> None:
@@ -215,7 +215,7 @@ def _context(request: NightRequest, built: BuiltRig, policy: Policy, store: Capt
                         clock_to_time=lambda t: start + dt.timedelta(seconds=t - zero), settings=settings,
                         rig_id=site.rig_id, extra_sidecar=extra,
                         fallback_policy=hooks.wrap_fallback(classical_policy(site)),
-                        retry=retry, min_free_bytes=int(site["site"]["min_free_mb"]) * 1_000_000,
+                        retry=retry, min_free_bytes=site.site.min_free_mb * 1_000_000,
                         free_bytes=hooks.free_bytes, on_event=on_event)
 
 

@@ -72,13 +72,13 @@ class _Process:
 
 
 def night_trigger(site: Site) -> CronTrigger:
-    schedule = site["schedule"]
-    return CronTrigger(hour=schedule["hour"], minute=schedule["minute"], day_of_week=schedule["day_of_week"],
+    schedule = site.schedule
+    return CronTrigger(hour=schedule.hour, minute=schedule.minute, day_of_week=schedule.day_of_week,
                        timezone=site.timezone)
 
 
 def grace_seconds(site: Site) -> int:
-    return int(float(site["schedule"]["misfire_grace_hours"]) * 3600)
+    return int(site.schedule.misfire_grace_hours * 3600)
 
 
 def job_store(state: Path) -> SQLAlchemyJobStore:
@@ -169,7 +169,7 @@ def scheduled_night(site_path: str, state: str, fire_time: str | None = None) ->
         roster = load_roster(site.roster_path, site.limits)
         request = NightRequest(site, roster, night, sim_day(site, night), origin="schedule",
                                scheduled_for=fire.isoformat(),
-                               lock_wait_s=float(site["schedule"]["lock_wait_minutes"]) * 60)
+                               lock_wait_s=site.schedule.lock_wait_minutes * 60)
         outcome = run_night(request, should_stop=_Process.stop.is_set, watcher=LogWatcher())
         record.update(_outcome_record(outcome))
         _notify(site, state, summary_of_outcome(site, outcome))

@@ -9,7 +9,7 @@ import datetime as dt
 import os
 import zoneinfo
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -160,55 +160,194 @@ SCHEMA: dict[str, dict[str, Field]] = {
 
 
 @dataclass(frozen=True)
+class SiteSection:
+    """[site]: who the lab and rig are, where captures and state go, how hard a night tries."""
+
+    name: str
+    rig_id: str
+    timezone: str
+    roster: str
+    output: str
+    calibration: str
+    min_free_mb: int
+    state: str
+    device_retries: int
+    retry_backoff_s: float
+    stop_after_failed_plants: int
+    max_wander_deg: float
+
+
+@dataclass(frozen=True)
+class GimbalSection:
+    """[gimbal]: the backend, its soft limits and step sizes, its port and, for
+    GRBL, the ``$N`` settings the driver writes (``settings``, by setting number)."""
+
+    backend: str
+    pan_min: float
+    pan_max: float
+    tilt_min: float
+    tilt_max: float
+    pan_step_deg: float
+    tilt_step_deg: float
+    port: str
+    baud: int
+    feed_deg_per_min: float
+    homing: bool
+    settings: dict[int, float]
+
+
+@dataclass(frozen=True)
+class CameraSection:
+    """[camera]: the backend, the frame size, its source (device, file, URL) and exposure (0: automatic)."""
+
+    backend: str
+    width: int
+    height: int
+    source: int | str
+    exposure: float
+
+
+@dataclass(frozen=True)
+class SimSection:
+    """[sim]: the simulated bench (seed, planting date, optics, clutter, the night's start)."""
+
+    seed: int
+    planted: str
+    focal_px: float
+    rig_height_m: float
+    cluttered: bool
+    start: str
+
+
+@dataclass(frozen=True)
+class PolicySection:
+    """[policy]: which policy, how many steps, the offset-to-degrees conversion, the dead-bands."""
+
+    name: str
+    max_steps: int
+    conversion: str
+    deadband_x: float
+    deadband_y: float
+
+
+@dataclass(frozen=True)
+class LightsSection:
+    """[lights]: how the lamp is switched, how long it settles, what counts as too dark; the relay's port and bytes."""
+
+    switch: str
+    settle_s: float
+    dark_level: float
+    retry_settle_s: float
+    relay_port: str
+    relay_baud: int
+    relay_on: str
+    relay_off: str
+
+
+@dataclass(frozen=True)
+class NotifySection:
+    """[notify]: who hears about a night, by e-mail or webhook, and how hard sending tries."""
+
+    email_to: tuple[str, ...]
+    email_from: str
+    smtp_host: str
+    smtp_port: int
+    smtp_user: str
+    smtp_password_env: str
+    smtp_password_file: str
+    smtp_ca_file: str
+    webhook_url: str
+    retries: int
+    backoff_s: float
+    timeout_s: float
+
+
+@dataclass(frozen=True)
+class ScheduleSection:
+    """[schedule]: when the service starts a night (cron fields), how late it may start, how long it waits for the rig."""
+
+    hour: int | str
+    minute: int | str
+    day_of_week: str
+    misfire_grace_hours: float
+    lock_wait_minutes: float
+
+
+SECTIONS: dict[str, type] = {"site": SiteSection, "gimbal": GimbalSection, "camera": CameraSection,
+                             "sim": SimSection, "policy": PolicySection, "lights": LightsSection,
+                             "notify": NotifySection, "schedule": ScheduleSection}
+
+
+def _section(kind: type, table: dict[str, Any]) -> Any:
+    """A checked table as its section: numbers the schema lets be int or float become floats."""
+    return kind(**{f.name: _typed(f.type, table[f.name]) for f in fields(kind)})
+
+
+def _typed(annotation: object, value: Any) -> Any:
+    """``annotation`` is the field's type as written (this module postpones annotations)."""
+    if annotation == "float":
+        return float(value)
+    if annotation == "tuple[str, ...]":
+        return tuple(value)
+    if annotation == "dict[int, float]":
+        return {_setting_number(key): float(number) for key, number in value.items()}
+    return value
+
+
+@dataclass(frozen=True)
 class Site:
     path: Path
-    sections: dict[str, dict[str, Any]]
+    site: SiteSection
+    gimbal: GimbalSection
+    camera: CameraSection
+    sim: SimSection
+    policy: PolicySection
+    lights: LightsSection
+    notify: NotifySection
+    schedule: ScheduleSection
 
     def __getitem__(self, section: str) -> dict[str, Any]:
-        return self.sections[section]
+        # Reading a section as a dict goes when the last dict reader (on the data-set branch) does.
+        if section not in SECTIONS:
+            raise KeyError(section)
+        return asdict(getattr(self, section))
 
     @property
     def name(self) -> str:
-        return self["site"]["name"]
+        return self.site.name
 
     @property
     def rig_id(self) -> str:
-        return self["site"]["rig_id"]
+        return self.site.rig_id
 
     @property
     def timezone(self) -> zoneinfo.ZoneInfo:
-        return zoneinfo.ZoneInfo(self["site"]["timezone"])
+        return zoneinfo.ZoneInfo(self.site.timezone)
 
     @property
     def roster_path(self) -> Path:
-        return resolve(self.path, self["site"]["roster"])
+        return resolve(self.path, self.site.roster)
 
     @property
     def output(self) -> Path:
-        return resolve(self.path, self["site"]["output"])
+        return resolve(self.path, self.site.output)
 
     @property
     def calibration_path(self) -> Path | None:
-        value = self["site"]["calibration"]
-        return resolve(self.path, value) if value else None
+        return resolve(self.path, self.site.calibration) if self.site.calibration else None
 
     @property
     def limits(self) -> GimbalLimits:
-        g = self["gimbal"]
-        return GimbalLimits(float(g["pan_min"]), float(g["pan_max"]), float(g["tilt_min"]), float(g["tilt_max"]))
+        g = self.gimbal
+        return GimbalLimits(g.pan_min, g.pan_max, g.tilt_min, g.tilt_max)
 
     @property
     def steps(self) -> StepSize:
-        return StepSize(float(self["gimbal"]["pan_step_deg"]), float(self["gimbal"]["tilt_step_deg"]))
-
-    @property
-    def grbl_settings(self) -> dict[int, float]:
-        """[gimbal.settings] as {N: value}: what the GRBL driver writes where GRBL differs."""
-        return {_setting_number(key): float(value) for key, value in self["gimbal"]["settings"].items()}
+        return StepSize(self.gimbal.pan_step_deg, self.gimbal.tilt_step_deg)
 
     @property
     def is_simulated(self) -> bool:
-        return self["gimbal"]["backend"] == "sim" and self["camera"]["backend"] == "sim"
+        return self.gimbal.backend == "sim" and self.camera.backend == "sim"
 
 
 def default_site_path() -> Path:
@@ -238,7 +377,7 @@ def load_site(path: str | Path | None = None) -> Site:
                                      item=name)
     _check_cross_fields(sections, problems, lines)
     problems.raise_if_any()
-    return Site(path, sections)
+    return Site(path, **{name: _section(kind, sections[name]) for name, kind in SECTIONS.items()})
 
 
 def _setting_number(key: str) -> int:

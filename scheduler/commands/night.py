@@ -77,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _night_and_day(site, args) -> tuple[dt.date, int]:
-    planted = dt.date.fromisoformat(site["sim"]["planted"])
+    planted = dt.date.fromisoformat(site.sim.planted)
     if args.date:
         night = args.date
     elif args.day is not None and site.is_simulated:
@@ -94,7 +94,7 @@ def _announce(site, request: NightRequest, outcome: NightOutcome, plants: list, 
     taken_up = f"taking up run {outcome.run.id} ({len(outcome.already_done)} plants already imaged" + (
         f"; {outcome.recovery.describe()}" if outcome.recovery else "") + "), " if outcome.resumed else ""
     print(f"night {request.night} on {site.name} ({site.path}): {taken_up}{len(plants)} plants to image, "
-          f"policy {request.policy or site['policy']['name']}" +
+          f"policy {request.policy or site.policy.name}" +
           (f", simulated day {request.day}" if site.is_simulated else ""), flush=True)
     watcher.open(len(plants))
 

@@ -54,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
 
 def switch_lights(args: argparse.Namespace) -> int:
     site = load_site(args.site)
-    if site["lights"]["switch"] == "none":
+    if site.lights.switch == "none":
         raise BadInput([Problem(str(site.path), "selfcam does not switch this site's lamp; set switch = "
                                                 "\"gimbal\" or \"relay\"", item="lights", key="switch",
                                 value="none")])
@@ -67,14 +67,14 @@ def switch_lights(args: argparse.Namespace) -> int:
     except (GimbalError, LightsError) as error:
         print(f"error: the lamp could not be switched {args.state}: {error}", file=sys.stderr)
         return 1
-    print(f"lamp {args.state} ({site['lights']['switch']})")
+    print(f"lamp {args.state} ({site.lights.switch})")
     return 0
 
 
 def check(args: argparse.Namespace) -> int:
     site = load_site(args.site)
-    print(f"site {site.name} ({site.path}), rig {site.rig_id}: gimbal {site['gimbal']['backend']}, "
-          f"camera {site['camera']['backend']}")
+    print(f"site {site.name} ({site.path}), rig {site.rig_id}: gimbal {site.gimbal.backend}, "
+          f"camera {site.camera.backend}")
     at = SiteLines(site)
     problems: list[Problem] = []
     built = _connect(site, at, problems)
@@ -102,7 +102,7 @@ class SiteLines:
 
     def problem(self, table: str, key: str, message: str, value: Any = None) -> Problem:
         return Problem(str(self.site.path), message, line=self.lines.key_line(table, 0, key), item=table, key=key,
-                       value=self.site[table].get(key) if value is None else value)
+                       value=getattr(getattr(self.site, table), key, None) if value is None else value)
 
     def device_fault(self, error: Exception) -> Problem:
         """A camera fault is about [camera] source; a gimbal fault about [gimbal] port."""
