@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 
 from rig.gimbals.grbl import GrblGimbal
-from rig.sim.grbl_emulator import GrblEmulator
+from rig.sim.grbl import GrblEmulator
 
 
 class BannerFirstGimbal(GrblGimbal):

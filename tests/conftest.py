@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from rig.calibration import Calibration
-from rig.sim.grbl_emulator import GrblEmulator
+from rig.sim.grbl import GrblEmulator
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO.parent / "shared" / "data"

@@ -209,8 +209,9 @@ def test_collect_command_on_a_real_rig_grbl_and_a_camera(tmp_path, monkeypatch, 
     from skimage.data import astronaut
 
     from rig.calibration import Calibration
-    from rig.sim.grbl_emulator import GrblEmulator
-    from test_real_rig import ROSTER, SITE
+    from rig.sim.grbl import GrblEmulator
+    from tests.conftest import REAL_ROSTER as ROSTER
+    from tests.conftest import REAL_SITE as SITE
 
     scene = cv2.cvtColor(astronaut(), cv2.COLOR_RGB2BGR)
     writer = cv2.VideoWriter(str(tmp_path / "desk.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 10, (320, 180))

@@ -18,7 +18,7 @@ from rig.gimbals.grbl import GrblGimbal
 from rig.gimbals.grbl_codes import GRBL_ALARMS, GRBL_ERRORS, GrblAlarm, GrblError
 from rig.gimbals.grbl_status import parse_status
 from rig.problems import BadInput
-from rig.sim.grbl_emulator import GrblEmulator
+from rig.sim.grbl import GrblEmulator
 
 pytestmark = pytest.mark.timeout(60)
 

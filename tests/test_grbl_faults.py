@@ -13,7 +13,7 @@ import serial
 from rig.gimbals.base import GimbalError, GimbalGone, GimbalLimits, LimitError
 from rig.gimbals.grbl import GrblGimbal
 from rig.gimbals.grbl_codes import GrblAlarm
-from rig.sim.grbl_emulator import GrblEmulator
+from rig.sim.grbl import GrblEmulator
 
 pytestmark = pytest.mark.timeout(60)
 

@@ -16,7 +16,7 @@ import pytest
 from rig.gimbals.grbl import GrblGimbal
 from rig.rig import Rig
 from rig.sim.devices import SimCamera
-from rig.sim.grbl_emulator import GrblEmulator
+from rig.sim.grbl import GrblEmulator
 from scheduler.captures import CaptureStore
 from scheduler.night import NightWatcher, PlantResult
 from scheduler.rigs import build_rig

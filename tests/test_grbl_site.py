@@ -10,7 +10,7 @@ import logging
 import pytest
 
 from rig.calibration import Calibration
-from rig.sim.grbl_emulator import GrblEmulator
+from rig.sim.grbl import GrblEmulator
 from scheduler.cli import main
 from tests.conftest import REAL_SITE, write_video
 

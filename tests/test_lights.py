@@ -43,7 +43,7 @@ def with_lights(site_path: Path, table: str) -> Path:
 
 
 def test_grbl_lamp_is_the_coolant_output_and_comes_back_after_a_power_cut(tmp_path):
-    from rig.sim.grbl_emulator import GrblEmulator
+    from rig.sim.grbl import GrblEmulator
 
     with GrblEmulator(tmp_path / "ttyGRBL", speedup=50, boot_delay=0.2) as emulator:
         gimbal = GrblGimbal(emulator.port, reconnect_timeout=5.0)

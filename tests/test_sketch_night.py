@@ -8,9 +8,9 @@ import time
 
 import pytest
 
+from rig.gimbals.sketch import SketchGimbal
 from rig.rig import Rig
 from rig.sim.devices import SimCamera
-from rig.gimbals.sketch import SketchGimbal
 from scheduler.night import NightWatcher, PlantResult
 from scheduler.rigs import build_rig
 from scheduler.runner import NightHooks
