@@ -102,7 +102,8 @@ class Matches:
 def estimate_offset(centred_bgr: np.ndarray, offset_bgr: np.ndarray, *,
                     method: str = "homography",
                     settings: OffsetSettings = OffsetSettings()) -> OffsetEstimate:
-    """The offset label of ``offset_bgr`` against ``centred_bgr`` (docs/conventions.md, Labels CSV and Public contracts).
+    """The offset label of ``offset_bgr`` against ``centred_bgr`` (docs/conventions.md, Labels CSV
+    and Public contracts).
     The two images may differ in resolution and aspect ratio (phone and rig)."""
     if method not in METHODS:
         raise ValueError(f"unknown offset method {method!r}; allowed: {', '.join(METHODS)}")

@@ -27,7 +27,7 @@ from typing import Protocol
 
 import numpy as np
 
-from rig.gimbal import GimbalLimits
+from rig.gimbals.base import GimbalLimits
 from rig.offsets import Features, OffsetEstimate, OffsetSettings, detect_features, estimate_from_matches, match_features
 from rig.rig import Pose, Rig
 from selfcam_data.labels import LabelRow

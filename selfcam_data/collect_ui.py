@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 
 from rig.files import atomic_write_image
-from rig.gimbal import LimitError
+from rig.gimbals.base import LimitError
 from rig.rig import Pose, Rig
 from rig.zoom import Z_MAX, window_fraction
 from selfcam_data.collect import Centring, CollectionAborted

@@ -188,9 +188,9 @@ def read_labels(path: str | Path) -> list[LabelRow]:
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
-        raise bad_input(path, "labels CSV not found")
+        raise bad_input(path, "labels CSV not found") from None
     except UnicodeDecodeError as error:
-        raise bad_input(path, f"is not UTF-8 text ({error.reason} at byte {error.start})")
+        raise bad_input(path, f"is not UTF-8 text ({error.reason} at byte {error.start})") from None
     return parse_labels(text, str(path))
 
 

@@ -30,7 +30,7 @@ import numpy as np
 from rig.calibration import geometry
 from rig.clock import SimClock
 from rig.files import atomic_write_text
-from rig.gimbal import GimbalLimits, StepSize
+from rig.gimbals.base import GimbalLimits, StepSize
 from rig.rig import Rig
 from rig.sim import textures
 from rig.sim.devices import SimCamera, SimGimbal, SimZoom

@@ -136,13 +136,15 @@ def _draw_scene(recipe: SynthRecipe, index: int) -> ScenePlan:
         clutter=int(rng.integers(10, 71)) if cluttered else 0, rig_height_m=float(rng.uniform(0.35, 1.1)),
         day=int(rng.integers(0, recipe.max_day + 1)), lighting=_lighting(rng, cluttered),
         jpeg_quality=int(rng.integers(55, 96)) if rng.random() < 0.5 else 0,
-        zoom_targets=tuple(int(z) for z in rng.integers(0, Z_MAX + 1, size=int(rng.integers(1, recipe.max_subjects + 1)))))
+        zoom_targets=tuple(int(z) for z in rng.integers(0, Z_MAX + 1,
+                                                       size=int(rng.integers(1, recipe.max_subjects + 1)))))
 
 
 def _lighting(rng: np.random.Generator, cluttered: bool) -> Lighting:
     """Wide for cluttered scenes; the plain ones had 'a strong overhead lamp' (thesis 3.1.4.1)."""
     if not cluttered:
-        return Lighting(gain=float(rng.uniform(0.9, 1.2)), white_balance=tuple(float(v) for v in rng.uniform(0.95, 1.05, 3)),
+        return Lighting(gain=float(rng.uniform(0.9, 1.2)),
+                        white_balance=tuple(float(v) for v in rng.uniform(0.95, 1.05, 3)),
                         vignette=float(rng.uniform(0.0, 0.15)), blur_sigma=float(rng.choice([0.0, 0.0, 1.0])),
                         noise_sigma=float(rng.uniform(0.5, 3.0)))
     return Lighting(gain=float(rng.uniform(0.45, 1.5)), white_balance=tuple(float(v) for v in rng.uniform(0.7, 1.3, 3)),

@@ -14,7 +14,7 @@ import pytest
 
 from rig.calibration import fit, geometry, recentring, sweep
 from rig.calibration.model import Calibration, CalibrationMismatch
-from rig.gimbal import StepSize
+from rig.gimbals.base import StepSize
 from scheduler.cli import main
 from validation.problems import BadInput
 

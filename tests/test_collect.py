@@ -21,7 +21,8 @@ from scheduler.rigs import build_rig
 from scheduler.roster import load_roster
 from scheduler.site import load_site
 from selfcam_data.check import check_dataset
-from selfcam_data.collect import CollectionAborted, CollectSettings, ObjectInfo, OffsetBounds, SiftLabeller, collect_object
+from selfcam_data.collect import (CollectionAborted, CollectSettings, ObjectInfo, OffsetBounds, SiftLabeller,
+                                  collect_object)
 from selfcam_data.collect_ui import LineKeys, TerminalKeys, TerminalOperator, keys_from
 from selfcam_data.labels import read_labels, write_labels
 from selfcam_data.layout import Layout, mask_name
@@ -211,7 +212,7 @@ def test_collect_command_on_a_real_rig_grbl_and_a_camera(tmp_path, monkeypatch, 
     from skimage.data import astronaut
 
     from rig.calibration.model import Calibration
-    from rig.sim.grbl_emulator import GrblEmulator
+    from rig.sim.grbl import GrblEmulator
     from tests.conftest import REAL_ROSTER as ROSTER
     from tests.conftest import REAL_SITE as SITE
 

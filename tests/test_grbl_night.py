@@ -13,10 +13,10 @@ from pathlib import Path
 
 import pytest
 
-from rig.grbl import GrblGimbal
+from rig.gimbals.grbl import GrblGimbal
 from rig.rig import Rig
 from rig.sim.devices import SimCamera
-from rig.sim.grbl_emulator import GrblEmulator
+from rig.sim.grbl import GrblEmulator
 from scheduler.captures import CaptureStore
 from scheduler.night import NightWatcher, PlantResult
 from scheduler.rigs import build_rig

@@ -10,7 +10,7 @@ import logging
 import pytest
 
 from rig.calibration.model import Calibration
-from rig.sim.grbl_emulator import GrblEmulator
+from rig.sim.grbl import GrblEmulator
 from scheduler.cli import main
 from tests.conftest import REAL_SITE, write_video
 
@@ -36,7 +36,7 @@ def line_of(site, text: str) -> int:
 def test_gimbal_settings_are_written_to_grbl_where_they_differ_and_logged(tmp_path, capsys, caplog):
     with GrblEmulator(tmp_path / "tty", speedup=50, boot_delay=0.2, settings=RIG) as emu:
         site = write_site(tmp_path, emu, settings='110 = 1500\n"$121" = 30\n1 = 255\n')
-        with caplog.at_level(logging.INFO, logger="rig.grbl"):
+        with caplog.at_level(logging.INFO, logger="rig.gimbals.grbl"):
             assert main(["rig", "check", "--site", str(site)]) == 0
         assert (emu.settings[110], emu.settings[121], emu.settings[1]) == (1500, 30, 255)
         assert emu.lines.count("$110=1500") == 1 and not any(line.startswith("$111=") for line in emu.lines)

@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 
 from rig.cameras.opencv import OpenCVCamera
-from rig.grbl import GrblGimbal
+from rig.gimbals.grbl import GrblGimbal
 from rig.lights import SerialRelay
 from rig.sim.devices import DARK_GAIN
 from scheduler.cli import main
@@ -43,7 +43,7 @@ def with_lights(site_path: Path, table: str) -> Path:
 
 
 def test_grbl_lamp_is_the_coolant_output_and_comes_back_after_a_power_cut(tmp_path):
-    from rig.sim.grbl_emulator import GrblEmulator
+    from rig.sim.grbl import GrblEmulator
 
     with GrblEmulator(tmp_path / "ttyGRBL", speedup=50, boot_delay=0.2) as emulator:
         gimbal = GrblGimbal(emulator.port, reconnect_timeout=5.0)

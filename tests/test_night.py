@@ -1,4 +1,5 @@
-"""A whole night on the simulated rig, and the capture files' contract (docs/conventions.md, Captures and file names)."""
+"""A whole night on the simulated rig, and the capture files' contract
+(docs/conventions.md, Captures and file names)."""
 
 from __future__ import annotations
 

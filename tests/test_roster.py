@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from rig.gimbal import GimbalLimits
+from rig.gimbals.base import GimbalLimits
 from scheduler import roster as roster_file
 from scheduler.cli import main
 from validation.problems import BadInput

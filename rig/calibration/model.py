@@ -135,9 +135,9 @@ class Calibration:
         try:
             data = json.loads(path.read_text(encoding="utf-8"))
         except FileNotFoundError:
-            raise bad_input(path, "calibration file not found; make one with `selfcam calibrate`")
+            raise bad_input(path, "calibration file not found; make one with `selfcam calibrate`") from None
         except json.JSONDecodeError as error:
-            raise bad_input(path, f"not valid JSON: {error.msg}", line=error.lineno)
+            raise bad_input(path, f"not valid JSON: {error.msg}", line=error.lineno) from None
         if not isinstance(data, dict):
             raise bad_input(path, "must be a JSON object as written by `selfcam calibrate`")
         return cls.from_json(data, source=str(path))

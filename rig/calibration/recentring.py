@@ -14,7 +14,7 @@ from rig.calibration import geometry
 from rig.calibration.fit import Pattern, Progress, View, no_progress
 from rig.calibration.model import METHODS, Calibration
 from rig.calibration.sweep import capture_view
-from rig.gimbal import StepSize
+from rig.gimbals.base import StepSize
 from rig.rig import Rig
 
 # Where in the frame conversions are judged, as normalised offsets (docs/conventions.md, Offsets).

@@ -39,7 +39,7 @@ class Camera(abc.ABC):
         width, height = self.resolution
         return {"backend": type(self).__name__, "width": width, "height": height}
 
-    def close(self) -> None:
+    def close(self) -> None:  # noqa: B027  (optional: a camera with nothing to release needs no close)
         """Release the device; the default has nothing to release."""
 
     def __enter__(self) -> Camera:
