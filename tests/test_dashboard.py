@@ -121,7 +121,7 @@ def test_roster_edit_is_saved_and_an_invalid_one_refused(server, browser):
     field(browser, "B3", "", "button").click()
     problems = browser.find_element("id", "problems").text
     browser.save_screenshot(str(ARTIFACTS / "roster-refused.png"))
-    assert "refused" in problems and "zoom = 99" in problems and "between 0 and 16" in problems
+    assert "refused" in problems and "zoom = 99" in problems and "must be in 0..16" in problems
     assert roster.read_text() == text, "a refused edit leaves the file as it was"
 
 

@@ -179,7 +179,7 @@ def test_bad_lights_settings_name_their_keys(sim_site):
         load_site(sim_site)
     text = "\n".join(str(p) for p in error.value.problems)
     assert "[lights] switch = 'lamp': must be one of: none, gimbal, relay" in text
-    assert "[lights] settle_s = -1: must be between 0.0 and 600.0" in text
+    assert "[lights] settle_s = -1: must be in 0..600" in text
     assert "[lights] relay_on = 'zz': must be bytes in hexadecimal" in text
 
 

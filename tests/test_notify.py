@@ -259,7 +259,7 @@ def test_a_simulated_night_sends_its_summary(webhook, sim_site):
      'smtp_password_env = "A"\nsmtp_password_file = "b"\n',
      ["[notify] smtp_host: e-mail to ['lab@example.org'] needs smtp_host", "email_from",
       "[notify] webhook_url = 'ftp://x': must start with http:// or https://",
-      "[notify] retries = 99: must be between 0 and 10", "not both"]),
+      "[notify] retries = 99: must be in 0..10", "not both"]),
     ('email_to = ["lab@example.org", "room 12"]\n',
      ["[notify] email_to = ['lab@example.org', 'room 12']: must be a list of e-mail addresses"]),
 ])
