@@ -218,4 +218,4 @@ def _leftovers(store: CaptureStore, night: dt.date) -> list[str]:
 
 
 def _utc_now() -> str:
-    return dt.datetime.now(dt.timezone.utc).isoformat(timespec="milliseconds")
+    return dt.datetime.now(dt.UTC).isoformat(timespec="milliseconds")

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import datetime as dt
 import errno
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -400,7 +401,7 @@ def image_night(ctx: NightContext, plants: list[Plant], truth: Callable[[str], d
             return _stop(progress, "signal", f"asked to stop before {plant.id}")
         try:
             check_free_space(ctx)
-            result = image_plant(ctx, plant, truth, lambda step, action: watcher.step(plant, step, action))
+            result = image_plant(ctx, plant, truth, functools.partial(watcher.step, plant))
         except DiskFull as error:
             return _stop(progress, "disk", f"{error}; free some space and run the night again to finish it")
         progress.results.append(result)
@@ -466,7 +467,7 @@ def _record(ctx: NightContext, result: PlantResult, taken: dt.datetime) -> dict:
 
 
 def _sidecar(ctx: NightContext, result: PlantResult, taken: dt.datetime, image_name: str) -> dict:
-    plant, pose = result.plant, result.pose
+    plant = result.plant
     record = {key: value for key, value in _record(ctx, result, taken).items() if not key.startswith("truth_")}
     return {
         "image": image_name, **record, "name": plant.name, "species": plant.species,

@@ -19,20 +19,28 @@ from pathlib import Path
 
 from rig.cameras import CameraError
 from rig.gimbals.base import GimbalError
-from validation.problems import bad_input
 from scheduler.captures import CaptureStore
 from scheduler.journal import Journal, Recovery, Run, recover
-from scheduler.locks import RIG_LOCK, exclusive
 from scheduler.lighting import LightSettings, light_the_bench, switch_off
-from scheduler.night import (LoopSettings, NightContext, NightProgress, NightWatcher, PlantResult, RetrySettings,
-                             image_night, stopped_before_start)
+from scheduler.locks import RIG_LOCK, exclusive
+from scheduler.night import (
+    LoopSettings,
+    NightContext,
+    NightProgress,
+    NightWatcher,
+    PlantResult,
+    RetrySettings,
+    image_night,
+    stopped_before_start,
+)
 from scheduler.rigs import BuiltRig, build_rig, sim_start_time
 from scheduler.roster import Plant, Roster
 from scheduler.site import Site
-from validation.toml import resolve
 from selfcam_jax.action import DeadBands
 from selfcam_jax.classical import ClassicalPolicy
 from selfcam_jax.policy import Policy, load_policy
+from validation.problems import bad_input
+from validation.toml import resolve
 
 log = logging.getLogger("selfcam.night")
 

@@ -156,7 +156,7 @@ def scheduled_night(site_path: str, state: str, fire_time: str | None = None) ->
     """The job: run (or finish) the night the schedule fired for. Re-reads the
     site and roster, so their edits apply from the next night on. The lab is
     told how it went once the night's files are written."""
-    started = dt.datetime.now(dt.timezone.utc)
+    started = dt.datetime.now(dt.UTC)
     record: dict[str, Any] = {"started": started.isoformat(timespec="seconds"), "site": site_path}
     site: Site | None = None
     try:
@@ -213,7 +213,7 @@ def _outcome_record(outcome: NightOutcome) -> dict[str, Any]:
 
 
 def _write_last_job(state: Path, record: dict[str, Any]) -> None:
-    record["ended"] = dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")
+    record["ended"] = dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
     atomic_write_text(state / LAST_JOB, json.dumps(record, indent=2) + "\n")
 
 

@@ -267,7 +267,8 @@ class NotifySection:
 
 @dataclass(frozen=True)
 class ScheduleSection:
-    """[schedule]: when the service starts a night (cron fields), how late it may start, how long it waits for the rig."""
+    """[schedule]: when the service starts a night (cron fields), how late it may start, how long it
+    waits for the rig."""
 
     hour: int | str
     minute: int | str
@@ -424,7 +425,8 @@ def _check_cross_fields(sections: dict[str, dict[str, Any]], problems: ProblemLi
     for axis in ("pan", "tilt"):
         low, high = g.get(f"{axis}_min"), g.get(f"{axis}_max")
         if low is not None and high is not None and low >= high:
-            problems.add(f"{axis}_min must be below {axis}_max ({high})", line=lines.key_line("gimbal", 0, f"{axis}_min"),
+            problems.add(f"{axis}_min must be below {axis}_max ({high})",
+                         line=lines.key_line("gimbal", 0, f"{axis}_min"),
                          item="gimbal", key=f"{axis}_min", value=low)
     if g.get("backend") in ("grbl", "sketch") and not g.get("port"):
         problems.add(f"the {g['backend']} gimbal needs a serial port, e.g. port = \"/dev/ttyACM0\"",

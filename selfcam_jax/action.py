@@ -46,7 +46,7 @@ class Action:
 
     @classmethod
     def from_offsets(cls, dx: float, dy: float, dz: int, bands: DeadBands = DeadBands(),
-                     saliency_found: bool = True) -> "Action":
+                     saliency_found: bool = True) -> Action:
         pan_dir = bands.direction(dx, bands.x)
         tilt_dir = bands.direction(dy, bands.y)
         zoom_dir = bands.direction(float(dz), bands.zoom + 0.5)  # zoom steps are whole: |dz| <= zoom is "none"

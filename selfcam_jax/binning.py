@@ -12,8 +12,9 @@ Every function takes NumPy or JAX arrays (also traced ones, so it can run inside
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any
 
 import jax
 import jax.numpy as jnp

@@ -93,7 +93,7 @@ class TrainConfig:
     def as_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
-    def with_changes(self, **sections: dict[str, Any]) -> "TrainConfig":
+    def with_changes(self, **sections: dict[str, Any]) -> TrainConfig:
         """A copy with some keys of some sections replaced: ``data={"labels": ...}``."""
         changed = {name: dataclasses.replace(getattr(self, name), **values)
                    for name, values in sections.items()}

@@ -91,7 +91,7 @@ class Example:
     width: int  # pixels across, as stored
 
     @classmethod
-    def from_row(cls, csv_path: Path, row: LabelRow) -> "Example":
+    def from_row(cls, csv_path: Path, row: LabelRow) -> Example:
         image = resolve_image(csv_path, row.image)
         return cls(image=image, mask=resolve_image(csv_path, mask_name(row.image)), object_id=row.object_id,
                    scene_id=row.scene_id, subset=row.subset, is_plant=row.is_plant,

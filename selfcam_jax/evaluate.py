@@ -48,7 +48,7 @@ class Predictions:
     @classmethod
     def from_outputs(cls, outputs: Mapping[str, np.ndarray], dx: np.ndarray, dy: np.ndarray,
                      dz: np.ndarray, produced: np.ndarray, head_kind: str,
-                     bins: BinSpec = BinSpec()) -> "Predictions":
+                     bins: BinSpec = BinSpec()) -> Predictions:
         chosen = {k: np.asarray(v) for k, v in predictions(outputs, head_kind).items()}
         if head_kind == "regression":  # scalar magnitudes -> the bins they fall in
             chosen["pan_mag"] = magnitude_bin(chosen["pan_mag"], bins.x_bins)
@@ -58,7 +58,7 @@ class Predictions:
 
     @classmethod
     def from_actions(cls, actions: list[Action], dx: np.ndarray, dy: np.ndarray, dz: np.ndarray,
-                     produced: np.ndarray, bins: BinSpec = BinSpec()) -> "Predictions":
+                     produced: np.ndarray, bins: BinSpec = BinSpec()) -> Predictions:
         """The policy's Actions as head values: its directions, and the bins
         its moves fall in (a settled axis is direction "none", bin 0)."""
         def column(name: str) -> np.ndarray:
@@ -73,7 +73,7 @@ class Predictions:
     def __len__(self) -> int:
         return int(self.produced.shape[0])
 
-    def select(self, keep: np.ndarray) -> "Predictions":
+    def select(self, keep: np.ndarray) -> Predictions:
         keep = np.asarray(keep, bool)
         return Predictions({k: v[keep] for k, v in self.predicted.items()},
                            {k: v[keep] for k, v in self.true.items()}, self.produced[keep])

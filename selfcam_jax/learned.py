@@ -81,7 +81,7 @@ class LearnedPolicy:
         self._forward = jax.jit(self._outputs)
 
     @classmethod
-    def from_checkpoint(cls, folder: str | Path, settle: DeadBands = SETTLE_BANDS) -> "LearnedPolicy":
+    def from_checkpoint(cls, folder: str | Path, settle: DeadBands = SETTLE_BANDS) -> LearnedPolicy:
         folder = Path(folder)
         description = read_description(folder)
         model = model_from_description(description)

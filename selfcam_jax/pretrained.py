@@ -19,9 +19,10 @@ starts it at the mean of the three RGB slices instead.
 from __future__ import annotations
 
 import re
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator, Mapping
+from typing import Any
 
 import flax.linen as nn
 import jax

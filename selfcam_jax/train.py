@@ -28,7 +28,6 @@ Run folder::
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -51,8 +50,7 @@ from selfcam_jax.config import TrainConfig, config_from_toml_text, config_to_tom
 from selfcam_jax.data import Batches, Example, PipelineConfig, load_examples, object_split
 from selfcam_jax.evaluate import Predictions, direction_metrics
 from selfcam_jax.metrics_files import write_metrics
-from selfcam_jax.nets import (SaliencyAugmentedNet, build_frame_to_action, build_saliency,
-                              init_variables)
+from selfcam_jax.nets import SaliencyAugmentedNet, build_frame_to_action, build_saliency, init_variables
 from selfcam_jax.placement import Placement, check_batch_size, shard_of_process
 from selfcam_jax.pretrained import load_pretrained
 from validation.problems import bad_input

@@ -9,9 +9,17 @@ import numpy as np
 import pytest
 
 from selfcam_jax.action import Action, DeadBands
-from selfcam_jax.binning import (DIR_NEGATIVE, DIR_NONE, DIR_POSITIVE, BinSpec,
-                                 actions_from_outputs, decode, decode_outputs, encode,
-                                 regression_targets)
+from selfcam_jax.binning import (
+    DIR_NEGATIVE,
+    DIR_NONE,
+    DIR_POSITIVE,
+    BinSpec,
+    actions_from_outputs,
+    decode,
+    decode_outputs,
+    encode,
+    regression_targets,
+)
 
 BINS = BinSpec()
 

@@ -21,8 +21,14 @@ from scheduler.rigs import build_rig
 from scheduler.roster import load_roster
 from scheduler.site import load_site
 from selfcam_data.check import check_dataset
-from selfcam_data.collect import (CollectionAborted, CollectSettings, ObjectInfo, OffsetBounds, SiftLabeller,
-                                  collect_object)
+from selfcam_data.collect import (
+    CollectionAborted,
+    CollectSettings,
+    ObjectInfo,
+    OffsetBounds,
+    SiftLabeller,
+    collect_object,
+)
 from selfcam_data.collect_ui import LineKeys, TerminalKeys, TerminalOperator, keys_from
 from selfcam_data.labels import read_labels, write_labels
 from selfcam_data.layout import Layout, mask_name

@@ -4,17 +4,25 @@ the split is at object level, plants are oversampled, epochs are reproducible.""
 from __future__ import annotations
 
 import dataclasses
-from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
+from tiny_dataset import make_dataset
 
 from rig.zoom import window_fraction
 from selfcam_jax.binning import BinSpec
-from selfcam_jax.data import (EVAL_AUGMENT, AugmentConfig, Batches, PipelineConfig, colour_jitter,
-                              draw_labels, epoch_order, load_examples, make_sample, object_split)
-from tiny_dataset import make_dataset
+from selfcam_jax.data import (
+    EVAL_AUGMENT,
+    AugmentConfig,
+    Batches,
+    PipelineConfig,
+    colour_jitter,
+    draw_labels,
+    epoch_order,
+    load_examples,
+    make_sample,
+    object_split,
+)
 from validation.problems import BadInput
 
 BINS = BinSpec()

@@ -7,8 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from selfcam_jax.evaluate import (Predictions, confusion, direction_metrics, markdown, report,
-                                  write_report)
+from selfcam_jax.evaluate import Predictions, confusion, direction_metrics, markdown, report, write_report
 
 
 def one_hot_logits(classes: list[int], size: int) -> np.ndarray:

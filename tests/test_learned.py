@@ -8,12 +8,12 @@ import json
 import cv2
 import numpy as np
 import pytest
+from tiny_dataset import draw_frame, make_dataset
 
 from scheduler.cli import main
 from selfcam_jax import Action, load_policy
 from selfcam_jax.learned import LearnedPolicy
 from selfcam_jax.policy import SHIPPED_MODEL_DIR
-from tiny_dataset import draw_frame, make_dataset
 
 pytestmark = pytest.mark.skipif(not (SHIPPED_MODEL_DIR / "model.json").is_file(),
                                 reason="no model shipped in selfcam_jax/shipped/ yet")
@@ -68,7 +68,8 @@ def test_mirror_averaging_reads_the_mirror_back_through_the_flip():
               "tilt_dir": np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 3.0]]),
               "pan_mag": np.array([[1.0, 0.0], [1.0, 0.0]])}
     averaged = mirror_averaged(logits, "classification")
-    softmax = lambda z: np.exp(z) / np.exp(z).sum()
+    def softmax(z):
+        return np.exp(z) / np.exp(z).sum()
     np.testing.assert_allclose(np.exp(averaged["pan_dir"][0]), softmax(logits["pan_dir"][0]))
     np.testing.assert_allclose(np.exp(averaged["tilt_dir"][0]),
                                (softmax(logits["tilt_dir"][0]) + softmax(logits["tilt_dir"][1])) / 2)

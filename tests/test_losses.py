@@ -11,11 +11,17 @@ import optax
 import pytest
 
 from selfcam_data.labels import LabelRow, write_labels
-from validation.problems import BadInput
 from selfcam_jax.binning import HEAD_NAMES, BinSpec, encode, regression_targets
-from selfcam_jax.losses import (class_weights, class_weights_from_csv, classification_loss,
-                                edge_hold_loss, inverse_support_weights, regression_loss,
-                                weighted_cross_entropy)
+from selfcam_jax.losses import (
+    class_weights,
+    class_weights_from_csv,
+    classification_loss,
+    edge_hold_loss,
+    inverse_support_weights,
+    regression_loss,
+    weighted_cross_entropy,
+)
+from validation.problems import BadInput
 
 
 def test_inverse_support_weights_by_hand():

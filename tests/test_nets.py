@@ -10,9 +10,15 @@ import numpy as np
 import pytest
 
 from selfcam_jax.binning import BinSpec
-from selfcam_jax.nets import (ARCHITECTURES, SaliencyAugmentedNet, actions_from_outputs,
-                              build_frame_to_action, build_saliency, init_variables,
-                              threshold_saliency)
+from selfcam_jax.nets import (
+    ARCHITECTURES,
+    SaliencyAugmentedNet,
+    actions_from_outputs,
+    build_frame_to_action,
+    build_saliency,
+    init_variables,
+    threshold_saliency,
+)
 from selfcam_jax.nets.layers import resize_to
 from selfcam_jax.nets.pipeline import rgb_input
 

@@ -86,7 +86,7 @@ def real_series(folder: Path) -> Path:
     """The Danforth photos as selfcam captures: one plant, one image a day."""
     store = CaptureStore(folder)
     for photo in sorted(shared_data("arabidopsis-topview").glob("*.jpg")):
-        taken = dt.datetime.strptime(photo.name.split("_")[2], "%Y-%m-%d-%H-%M").replace(tzinfo=dt.timezone.utc)
+        taken = dt.datetime.strptime(photo.name.split("_")[2], "%Y-%m-%d-%H-%M").replace(tzinfo=dt.UTC)
         paths = store.paths(taken.date(), "arabidopsis-17", taken)
         sidecar = {"plant_id": "arabidopsis-17", "night": taken.date().isoformat(), "time": taken.isoformat(),
                    "status": "converged", "zoom": 0, "source": photo.name}
@@ -132,7 +132,7 @@ def test_a_frame_without_vegetation_has_no_plant():
 def test_the_series_keeps_the_last_image_of_a_night_and_skips_failures(tmp_path):
     store = CaptureStore(tmp_path)
     for minute, status in ((0, "converged"), (5, "converged"), (9, "failed")):
-        taken = dt.datetime(2026, 12, 8, 22, minute, tzinfo=dt.timezone.utc)
+        taken = dt.datetime(2026, 12, 8, 22, minute, tzinfo=dt.UTC)
         paths = store.paths(taken.date(), "A1", taken)
         sidecar = {"plant_id": "A1", "night": "2026-12-08", "time": taken.isoformat(), "status": status, "zoom": 4}
         image = store.relative(paths.image) if status != "failed" else ""

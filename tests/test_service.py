@@ -16,7 +16,6 @@ import time
 import zoneinfo
 from pathlib import Path
 
-import pytest
 from apscheduler.events import EVENT_JOB_ERROR, EVENT_JOB_EXECUTED, EVENT_JOB_MISSED
 from apscheduler.schedulers.background import BackgroundScheduler
 from apscheduler.triggers.cron import CronTrigger
@@ -26,8 +25,17 @@ from scheduler.cli import main
 from scheduler.journal import Journal, audit_night
 from scheduler.locks import RIG_LOCK, exclusive, holder
 from scheduler.runner import state_dir
-from scheduler.service import (JOB_ID, JOBS_DB, job_store, last_fire_time, missed_night, new_scheduler,
-                               night_trigger, register_night_job, stored_job)
+from scheduler.service import (
+    JOB_ID,
+    JOBS_DB,
+    job_store,
+    last_fire_time,
+    missed_night,
+    new_scheduler,
+    night_trigger,
+    register_night_job,
+    stored_job,
+)
 from scheduler.site import load_site
 from tests.conftest import REPO
 from tests.night_sites import SIX_PLANTS, small_frames

@@ -14,10 +14,10 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
-
-from selfcam_jax.config import config_to_toml, config_from_toml_text, load_config
-from selfcam_jax.train import RunOptions, lr_schedule, train
 from tiny_dataset import make_dataset
+
+from selfcam_jax.config import config_from_toml_text, config_to_toml, load_config
+from selfcam_jax.train import RunOptions, lr_schedule, train
 from validation.problems import BadInput
 
 REPO = Path(__file__).resolve().parents[1]
@@ -218,8 +218,9 @@ def test_ship_model_swaps_in_a_run_with_its_recipe_and_reports(tmp_path, labels)
     spec = importlib.util.spec_from_file_location("ship_model", REPO / "scripts" / "ship_model.py")
     ship_model = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(ship_model)
-    from selfcam_jax import load_policy
     import shutil
+
+    from selfcam_jax import load_policy
     data = tmp_path / "data"
     shutil.copytree(labels.parent, data)
     labels = data / labels.name

@@ -96,10 +96,10 @@ class Gimbal(abc.ABC):
         pan, tilt = self.position()
         return {"backend": type(self).__name__, "pan": pan, "tilt": tilt}
 
-    def close(self) -> None:
+    def close(self) -> None:  # noqa: B027  (optional: a gimbal with no port needs no close)
         """Release the port; the default has nothing to release."""
 
-    def __enter__(self) -> "Gimbal":
+    def __enter__(self) -> Gimbal:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -124,7 +124,7 @@ def _parse_centre(text: str | None) -> tuple[float, float] | None:
     try:
         pan, tilt = (float(v) for v in text.split(","))
     except ValueError:
-        raise bad_input("command line", "must be PAN,TILT in degrees, e.g. 0,-35", key="--centre", value=text)
+        raise bad_input("command line", "must be PAN,TILT in degrees, e.g. 0,-35", key="--centre", value=text) from None
     if not (math.isfinite(pan) and math.isfinite(tilt)):
         raise bad_input("command line", "must be finite degrees", key="--centre", value=text)
     return pan, tilt
@@ -137,7 +137,7 @@ def _lay_board(built: BuiltRig, pattern: fit.Pattern, centre: tuple[float, float
     try:
         camera.world = board_in_front(camera.world, board, *centre)
     except ValueError as error:
-        raise bad_input("command line", str(error), key="--centre", value=f"{centre[0]:g},{centre[1]:g}")
+        raise bad_input("command line", str(error), key="--centre", value=f"{centre[0]:g},{centre[1]:g}") from None
 
 
 def _print_truth(built: BuiltRig, calibration: Calibration) -> dict[str, list[dict]]:

@@ -11,8 +11,14 @@ import numpy as np
 from scheduler.rigs import BuiltRig, build_rig
 from scheduler.roster import load_roster
 from scheduler.site import load_site
-from selfcam_data.collect import (CollectionAborted, CollectSettings, ObjectInfo, ObjectResult, OffsetBounds,
-                                  collect_object)
+from selfcam_data.collect import (
+    CollectionAborted,
+    CollectSettings,
+    ObjectInfo,
+    ObjectResult,
+    OffsetBounds,
+    collect_object,
+)
 from selfcam_data.collect_ui import TerminalOperator, keys_from
 from selfcam_data.labels import ID_PATTERN, SUBSETS, append_labels, read_labels
 from selfcam_data.layout import PREVIEW_PNG, Layout

@@ -90,7 +90,7 @@ def _night_and_day(site, args) -> tuple[dt.date, int]:
     return night, day
 
 
-def _announce(site, request: NightRequest, outcome: NightOutcome, plants: list, watcher: "ProgressBar") -> None:
+def _announce(site, request: NightRequest, outcome: NightOutcome, plants: list, watcher: ProgressBar) -> None:
     taken_up = f"taking up run {outcome.run.id} ({len(outcome.already_done)} plants already imaged" + (
         f"; {outcome.recovery.describe()}" if outcome.recovery else "") + "), " if outcome.resumed else ""
     print(f"night {request.night} on {site.name} ({site.path}): {taken_up}{len(plants)} plants to image, "

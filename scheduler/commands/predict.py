@@ -27,11 +27,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from rig.files import atomic_write_image
-    from validation.problems import bad_input
     from selfcam_jax.data import read_image
-    from selfcam_jax.policy import load_policy
     from selfcam_jax.learned import LearnedPolicy
     from selfcam_jax.overlay import draw_prediction
+    from selfcam_jax.policy import load_policy
+    from validation.problems import bad_input
 
     if not args.image.is_file():
         raise bad_input(args.image, "image not found")

@@ -68,7 +68,7 @@ def _command_line_drops(args: argparse.Namespace, last_id: int) -> dict[int, str
     try:
         return review.parse_drop_line(" ".join(args.drop), last_id, args.reason) if args.drop else {}
     except ValueError as error:
-        raise BadInput([Problem("command line", str(error), key="--drop", value=" ".join(args.drop))])
+        raise BadInput([Problem("command line", str(error), key="--drop", value=" ".join(args.drop))]) from None
 
 
 def _draw(args: argparse.Namespace, rows: list[LabelRow], sheets_dir: Path) -> list[review.Tile]:

@@ -5,7 +5,8 @@ PyTorch running-average convention, and channel scaling for width multipliers.""
 from __future__ import annotations
 
 import functools
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import flax.linen as nn
 import jax

@@ -9,8 +9,7 @@ import jax
 import jax.numpy as jnp
 
 from selfcam_jax.nets.heads import ActionHeads
-from selfcam_jax.nets.layers import (ConvNormAct, Dtype, ModuleDef, make_conv, make_depthwise_conv,
-                                     make_norm)
+from selfcam_jax.nets.layers import ConvNormAct, Dtype, ModuleDef, make_conv, make_depthwise_conv, make_norm
 from selfcam_jax.nets.resnet import check_channels
 
 # (expansion t, output channels c, repeats n, first stride s), the paper's Table 2.

@@ -11,14 +11,22 @@ channel attention, Conv1×1 + BN + ReLU, up to C1's size.
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from selfcam_jax.nets.layers import (ConvNormAct, Dtype, ModuleDef, make_conv, make_norm,
-                                     resize_to, scaled_channels, torch_padding)
+from selfcam_jax.nets.layers import (
+    ConvNormAct,
+    Dtype,
+    ModuleDef,
+    make_conv,
+    make_norm,
+    resize_to,
+    scaled_channels,
+    torch_padding,
+)
 from selfcam_jax.nets.resnet import RESNETS, ResNetBackbone
 
 CPFE_RATES = (3, 5, 7)

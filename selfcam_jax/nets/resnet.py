@@ -6,15 +6,23 @@ heads on the pooled last tap (thesis 4.1.3)."""
 
 from __future__ import annotations
 
-from typing import ClassVar, Sequence
+from collections.abc import Sequence
+from typing import ClassVar
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
 from selfcam_jax.nets.heads import ActionHeads
-from selfcam_jax.nets.layers import (Dtype, ModuleDef, global_average_pool, make_conv,
-                                     make_norm, scaled_channels, torch_padding)
+from selfcam_jax.nets.layers import (
+    Dtype,
+    ModuleDef,
+    global_average_pool,
+    make_conv,
+    make_norm,
+    scaled_channels,
+    torch_padding,
+)
 
 
 class BasicBlock(nn.Module):
