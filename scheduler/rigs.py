@@ -80,7 +80,9 @@ def sim_world(site: Site, roster: Roster) -> World:
     its stored position, among clutter; the same world every night (its seed)."""
     sim = site["sim"]
     config = WorldConfig(focal_px=float(sim["focal_px"]), rig_height_m=float(sim["rig_height_m"]),
-                         cluttered=bool(sim["cluttered"]), reference_width=int(site["camera"]["width"]))
+                         cluttered=bool(sim["cluttered"]), reference_width=int(site["camera"]["width"]),
+                         # plant_sources is set only by benchmarks (test-only plants), never by a site file
+                         kind=sim["world"], plant_sources=sim.get("plant_sources", "train"))
     return World.for_roster([(p.id, p.pan, p.tilt) for p in roster.plants], seed=int(sim["seed"]), config=config)
 
 

@@ -94,6 +94,7 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "focal_px": Field((int, float), default=4800.0, check=_positive),
         "rig_height_m": Field((int, float), default=0.7, check=_positive),
         "cluttered": Field((bool,), default=True),
+        "world": Field((str,), default="procedural", check=one_of("procedural", "photo")),
         "start": Field((str,), default="22:00", check=_time_problem),
     },
     "policy": {

@@ -13,6 +13,11 @@ import numpy as np
 from rig.sim import textures
 
 KINDS = ("pot", "label", "tool", "tray", "box", "ball", "glove", "cable")
+# Green things that are not plants, for the photo world: a vegetation index
+# finds them all, so a policy must tell them apart by shape, texture and colour.
+GREEN_KINDS = ("fruit", "moss", "plastic", "card", "glove")
+# Props that stand upright on the bench (seen from the side), for side-view plants.
+UPRIGHT_KINDS = ("side-pot", "stake")
 
 
 @dataclass(frozen=True)
@@ -29,10 +34,14 @@ class Prop:
         kind = kind or str(rng.choice(KINDS))
         low, high = {"pot": (0.09, 0.16), "label": (0.03, 0.07), "tool": (0.12, 0.25),
                      "tray": (0.15, 0.3), "box": (0.06, 0.18), "ball": (0.04, 0.1),
-                     "glove": (0.1, 0.18), "cable": (0.2, 0.5)}[kind]
+                     "glove": (0.1, 0.18), "cable": (0.2, 0.5), "fruit": (0.05, 0.09), "moss": (0.1, 0.25),
+                     "plastic": (0.08, 0.2), "card": (0.08, 0.15), "side-pot": (0.09, 0.14),
+                     "stake": (0.008, 0.015)}[kind]
         width = float(rng.uniform(low, high))
         aspect = {"pot": 1.0, "ball": 1.0, "label": rng.uniform(1.5, 3), "tool": rng.uniform(0.15, 0.3),
-                  "cable": rng.uniform(0.05, 0.15), "glove": rng.uniform(1.2, 1.6)}.get(kind, rng.uniform(0.5, 1.5))
+                  "cable": rng.uniform(0.05, 0.15), "glove": rng.uniform(1.2, 1.6), "fruit": rng.uniform(1.1, 1.4),
+                  "card": rng.uniform(1.3, 1.6), "side-pot": rng.uniform(1.0, 1.3),
+                  "stake": rng.uniform(0.05, 0.1)}.get(kind, rng.uniform(0.5, 1.5))
         return cls(kind=kind, seed=int(rng.integers(2**31)), size_m=(width, width / float(aspect)))
 
 
@@ -43,7 +52,8 @@ def _sprite(prop: Prop) -> np.ndarray:
     scale = 256 / max(w_m, h_m)
     size = (max(8, int(h_m * scale)), max(8, int(w_m * scale)))
     draw = {"pot": _pot, "label": _label, "tool": _tool, "tray": _tray, "box": _box,
-            "ball": _ball, "glove": _glove, "cable": _cable}[prop.kind]
+            "ball": _ball, "glove": _glove, "cable": _cable, "fruit": _fruit, "moss": _moss,
+            "plastic": _plastic, "card": _card, "side-pot": _side_pot, "stake": _stake}[prop.kind]
     return draw(rng, size)
 
 
@@ -136,6 +146,77 @@ def _cable(rng, size):
     ys = h / 2 + np.sin(xs / w * rng.uniform(3, 9)) * h * 0.3
     cv2.polylines(alpha, [np.stack([xs, ys], 1).astype(np.int32)], False, 255, max(2, h // 6), cv2.LINE_AA)
     return _with_alpha(colour, alpha)
+
+
+def _green(rng: np.random.Generator) -> np.ndarray:
+    """A plant-like green (BGR): yellow-green to blue-green, light or dark."""
+    return np.array([rng.uniform(20, 90), rng.uniform(110, 200), rng.uniform(30, 130)])
+
+
+def _fruit(rng, size):
+    """A lime or green apple: a smooth, glossy, almost perfectly convex green blob."""
+    colour = textures.tinted_noise(rng, size, _green(rng), 0.08, scales=(32, 8)).astype(np.float32)
+    h, w = size
+    yy, xx = np.mgrid[0:h, 0:w]
+    shade = 0.75 + 0.45 * np.exp(-(((xx - w * 0.35) ** 2 + (yy - h * 0.3) ** 2) / (0.06 * w * h)))
+    return _with_alpha(colour * shade[..., None], _ellipse_alpha(size))
+
+
+def _moss(rng, size):
+    """A foliage-coloured textile or moss mat: green and strongly textured, but a full rectangle."""
+    colour = textures.tinted_noise(rng, size, _green(rng) * 0.8, 0.7, scales=(24, 6, 2))
+    return _with_alpha(colour.astype(np.float32), np.full(size, 255, np.uint8))
+
+
+def _plastic(rng, size):
+    """A green plastic lid, tray insert or watering can: one flat green, rounded corners."""
+    colour = np.ones(size + (3,), np.float32) * _green(rng) * rng.uniform(0.8, 1.1)
+    h, w = size
+    alpha = np.zeros((h, w), np.uint8)
+    r = max(2, int(min(h, w) * 0.12))
+    cv2.rectangle(alpha, (r, 0), (w - r - 1, h - 1), 255, -1)
+    cv2.rectangle(alpha, (0, r), (w - 1, h - r - 1), 255, -1)
+    for cx, cy in ((r, r), (w - r - 1, r), (r, h - r - 1), (w - r - 1, h - r - 1)):
+        cv2.circle(alpha, (cx, cy), r, 255, -1, cv2.LINE_AA)
+    return _with_alpha(colour, alpha)
+
+
+def _card(rng, size):
+    """A colour-checker card: a grid of flat patches on black, some of them green."""
+    h, w = size
+    colour = np.full((h, w, 3), 25, np.float32)
+    rows, cols = 4, 6
+    for r in range(rows):
+        for c in range(cols):
+            patch = _green(rng) if rng.random() < 0.25 else rng.uniform(20, 240, 3)
+            y0, x0 = int(h * (r + 0.12) / rows), int(w * (c + 0.12) / cols)
+            colour[y0:int(h * (r + 0.88) / rows), x0:int(w * (c + 0.88) / cols)] = patch
+    return _with_alpha(colour, np.full((h, w), 255, np.uint8))
+
+
+def _side_pot(rng, size):
+    """A pot seen from the side (it stands upright facing the rig): a tapered body under a rim."""
+    h, w = size
+    base = rng.choice([np.array([60, 90, 170.0]), np.array([35, 35, 35.0]), np.array([50, 130, 60.0]),
+                       np.array([220, 220, 220.0]), np.array([40, 120, 220.0])])
+    colour = textures.tinted_noise(rng, size, base * rng.uniform(0.8, 1.1), 0.1).astype(np.float32)
+    xx = np.arange(w, dtype=np.float32)[None, :] / max(w - 1, 1)
+    colour *= (0.75 + 0.5 * np.clip(np.sin(np.pi * xx), 0, 1) ** 0.5)[..., None]  # a round body is darker at its sides
+    alpha = np.zeros((h, w), np.uint8)
+    rim = max(2, h // 8)
+    cv2.rectangle(alpha, (0, 0), (w - 1, rim), 255, -1)
+    inset = int(w * 0.12)
+    cv2.fillPoly(alpha, [np.array([[inset // 2, rim], [w - 1 - inset // 2, rim], [w - 1 - inset, h - 1],
+                                   [inset, h - 1]], np.int32)], 255, cv2.LINE_AA)
+    return _with_alpha(colour, alpha)
+
+
+def _stake(rng, size):
+    """A plant stake or label stick standing in the pot: white, yellow, bamboo or green."""
+    base = [np.array([235, 240, 240.0]), np.array([40, 200, 230.0]), np.array([90, 160, 200.0]), _green(rng)][
+        int(rng.integers(4))]
+    colour = textures.tinted_noise(rng, size, base, 0.1).astype(np.float32)
+    return _with_alpha(colour, np.full(size, 255, np.uint8))
 
 
 @dataclass(frozen=True)

@@ -22,8 +22,12 @@ import numpy as np
 
 from rig import geometry, zoom
 from rig.sim import textures
+from rig.sim.photo_plants import PhotoPlant, PhotoPrint
 from rig.sim.plants import Genome, Plant
-from rig.sim.props import EverydayObject, Prop
+from rig.sim.props import GREEN_KINDS, KINDS, EverydayObject, Prop
+
+WORLD_KINDS = ("procedural", "photo")
+SIDE_POT_SINK = 1.0  # a side-view plant stands on its pot: its stem starts at the rim, in full view
 
 
 class Thing(Protocol):
@@ -44,6 +48,14 @@ class WorldConfig:
     clutter: int = 40  # props scattered over the bench
     cluttered: bool = True
     fill: float = 0.8  # the framing rule: a framed subject fills this share of the frame
+    # "procedural": drawn plants; "photo": real plant photographs among real photos
+    # and green non-plants (see docs/real-plants.md).
+    kind: str = "procedural"
+    plant_sources: str = "train"  # the photo world's plants: "train", "test" (test-only sources) or "all"
+
+    def __post_init__(self) -> None:
+        if self.kind not in WORLD_KINDS:
+            raise ValueError(f"world kind must be one of {', '.join(WORLD_KINDS)}, got {self.kind!r}")
 
 
 @dataclass(frozen=True)
@@ -62,6 +74,7 @@ class Lighting:
     vignette: float = 0.2
     blur_sigma: float = 0.0
     noise_sigma: float = 2.0
+    jpeg_quality: int = 0  # 0: frames are not JPEG-compressed
 
     @classmethod
     def random(cls, rng: np.random.Generator) -> "Lighting":
@@ -70,10 +83,17 @@ class Lighting:
                    vignette=float(rng.uniform(0.0, 0.4)), blur_sigma=float(rng.choice([0, 0, 0.7, 1.2])),
                    noise_sigma=float(rng.uniform(1.0, 5.0)))
 
+    @classmethod
+    def random_photo(cls, rng: np.random.Generator) -> "Lighting":
+        """As ``random``, and the frames JPEG-compressed as a web camera's are."""
+        return replace(cls.random(rng), jpeg_quality=int(rng.integers(60, 95)))
+
 
 @dataclass
 class Placed:
-    """A thing lying on the bench at (x, y) metres, turned by ``angle`` radians."""
+    """A thing lying on the bench at (x, y) metres, turned by ``angle`` radians;
+    or, ``upright``, standing at (x, y) on ``base_m`` (a pot's height) and facing
+    the rig, like a plant photographed from the side."""
 
     id: str
     thing: Thing
@@ -81,12 +101,14 @@ class Placed:
     y: float
     angle: float = 0.0
     is_subject: bool = False
-    layer: int = 1  # drawn in increasing layer order
+    layer: int = 1  # drawn in increasing layer order (upright things: farthest first)
+    upright: bool = False
+    base_m: float = 0.0
     _pyramids: dict = field(default_factory=dict, repr=False)
 
     @property
     def is_plant(self) -> bool:
-        return isinstance(self.thing, Plant)
+        return isinstance(self.thing, (Plant, PhotoPlant))
 
     def sprite_levels(self, day: int) -> list[np.ndarray]:
         """The sprite and its pyramid of halvings, so minified sprites don't alias."""
@@ -102,11 +124,20 @@ class Placed:
         """World origin and per-pixel axes of the sprite's top-left corner on the bench."""
         image, (w_m, h_m) = self.thing.sprite(day)
         h_px, w_px = image.shape[:2]
+        if self.upright:
+            # Across the line of sight from the rig, and straight down from the top edge.
+            across = np.array([self.y, -self.x, 0.0]) / max(math.hypot(self.x, self.y), 1e-9)
+            axis_u, axis_v = across * (w_m / w_px), np.array([0.0, 0.0, -h_m / h_px])
+            return np.array([self.x, self.y, self.base_m + h_m]) - axis_u * w_px / 2, axis_u, axis_v
         c, s = math.cos(self.angle), math.sin(self.angle)
         axis_u = np.array([c, s, 0.0]) * (w_m / w_px)
         axis_v = np.array([s, -c, 0.0]) * (h_m / h_px)
         origin = np.array([self.x, self.y, 0.0]) - axis_u * w_px / 2 - axis_v * h_px / 2
         return origin, axis_u, axis_v
+
+    def draw_order(self) -> tuple[int, float]:
+        """Painter's order: by layer, and upright things from the farthest in."""
+        return self.layer, -math.hypot(self.x, self.y) if self.upright else 0.0
 
 
 @dataclass(frozen=True)
@@ -127,12 +158,13 @@ class World:
     def __init__(self, config: WorldConfig, seed: int, things: list[Placed], lighting: Lighting):
         self.config = config
         self.seed = seed
-        self.things = sorted(things, key=lambda p: p.layer)
+        self.things = sorted(things, key=Placed.draw_order)
         self.lighting = lighting
         self.centre = np.array([0.0, 0.0, config.rig_height_m])
         rng = np.random.default_rng([seed, 1])
         self.bench = _bench_texture(rng, config)
-        self.wall = _wall_texture(rng, config)
+        self.wall = textures.photo_mosaic(rng, _wall_size(config)) if config.kind == "photo" else \
+            _wall_texture(rng, config)
         self._by_id = {p.id: p for p in things}
 
     # -- building worlds ---------------------------------------------------------------
@@ -143,14 +175,18 @@ class World:
         """A bench holding the roster's plants, each in a pot that sits a little
         away from where the stored (pan, tilt) points, among clutter."""
         rng = np.random.default_rng([seed, 2])
+        aims = {plant_id: _aim_point(config, pan, tilt) for plant_id, pan, tilt in plants}
         placed: list[Placed] = []
         for plant_id, pan, tilt in plants:
-            x, y = _aim_point(config, pan, tilt)
             own = np.random.default_rng([seed, zlib.crc32(plant_id.encode())])
+            if config.kind == "photo":
+                placed += _photo_roster_plant(own, config, plant_id, pan, tilt, _behind_another(aims, plant_id))
+                continue
+            x, y = aims[plant_id]
             x, y = x + own.normal(0, config.pot_nudge_m), y + own.normal(0, config.pot_nudge_m)
             placed += _potted_plant(own, plant_id, x, y)
         placed += _clutter(rng, config, placed)
-        return cls(config, seed, placed, Lighting.random(rng) if config.cluttered else Lighting())
+        return cls(config, seed, placed, _lighting(rng, config))
 
     @classmethod
     def random_scene(cls, seed: int, config: WorldConfig = WorldConfig(), subjects: int = 3,
@@ -162,12 +198,14 @@ class World:
         for index in range(subjects):
             x, y = _free_spot(rng, config, placed, spacing=0.25)
             if rng.random() < plant_share:
-                placed += _potted_plant(rng, f"s{seed}-{index}", x, y)
+                placed += _photo_potted_plant(rng, f"s{seed}-{index}", *_photo_plant_and_pot(rng, config, False),
+                                              x, y) if config.kind == "photo" else \
+                    _potted_plant(rng, f"s{seed}-{index}", x, y)
             else:
                 placed.append(Placed(f"s{seed}-{index}", EverydayObject.random(rng), x, y,
                                      float(rng.uniform(0, 2 * math.pi)), is_subject=True, layer=2))
         placed += _clutter(rng, config, placed)
-        return cls(config, seed, placed, Lighting.random(rng))
+        return cls(config, seed, placed, Lighting.random_photo(rng) if config.kind == "photo" else Lighting.random(rng))
 
     # -- geometry ------------------------------------------------------------------------
 
@@ -191,6 +229,14 @@ class World:
         origin, axis_u, axis_v = placed.plane_frame(day)
         hull = _alpha_hull(placed.sprite_levels(day)[0])
         return origin + hull[:, :1] * axis_u + hull[:, 1:] * axis_v
+
+    def leaf_area_m2(self, subject_id: str, day: int) -> float:
+        """A plant's true projected leaf area: its mask's pixels times the area
+        one sprite pixel covers on the plane it lies (or stands) on."""
+        placed = self.subject(subject_id)
+        _, axis_u, axis_v = placed.plane_frame(day)
+        pixels = np.count_nonzero(placed.sprite_levels(day)[0][..., 3] > 127)
+        return float(pixels * np.linalg.norm(np.cross(axis_u, axis_v)))
 
     def truth(self, view: View, day: int, subject_id: str) -> SubjectTruth:
         """The subject's centre is the centre of its bounding box in the image:
@@ -274,12 +320,12 @@ class World:
 
 # -- helpers: placing things ------------------------------------------------------------
 
-def _aim_point(config: WorldConfig, pan: float, tilt: float) -> tuple[float, float]:
-    """Where the optical axis at (pan, tilt) meets the bench."""
+def _aim_point(config: WorldConfig, pan: float, tilt: float, height_m: float = 0.0) -> tuple[float, float]:
+    """Where the optical axis at (pan, tilt) meets the bench, or the level ``height_m`` above it."""
     direction = geometry.camera_to_world(pan, tilt)[:, 2]
     if direction[2] >= -1e-3:
         raise ValueError(f"pan {pan}°, tilt {tilt}° looks above the bench; tilt must point down")
-    t = config.rig_height_m / -direction[2]
+    t = (config.rig_height_m - height_m) / -direction[2]
     return float(direction[0] * t), float(direction[1] * t)
 
 
@@ -293,6 +339,65 @@ def _potted_plant(rng: np.random.Generator, plant_id: str, x: float, y: float) -
             Placed(f"{plant_id}/label", label, x + reach * math.cos(offset), y + reach * math.sin(offset),
                    float(rng.uniform(0, math.pi)), layer=1),
             Placed(plant_id, plant, x, y, float(rng.uniform(0, 2 * math.pi)), is_subject=True, layer=2)]
+
+
+def _behind_another(aims: dict[str, tuple[float, float]], plant_id: str) -> bool:
+    """Whether another roster plant stands in front of this one as the rig sees
+    it (nearer by a pot or more, at nearly the same bearing): a side-view plant
+    there would be hidden behind its neighbour's leaves."""
+    x, y = aims[plant_id]
+    return any(math.hypot(ox, oy) < math.hypot(x, y) - 0.1 and abs(math.atan2(ox, oy) - math.atan2(x, y)) < 0.14
+               for other, (ox, oy) in aims.items() if other != plant_id)
+
+
+def _photo_plant_and_pot(rng: np.random.Generator, config: WorldConfig, top_only: bool) -> tuple[PhotoPlant, Prop]:
+    """A real plant photo, seen from above or (half the time, unless ``top_only``)
+    from the side, and a pot seen the same way."""
+    plant = PhotoPlant.random(rng, config.plant_sources, "top" if top_only or rng.random() < 0.5 else "side")
+    return plant, Prop.random(rng, "pot" if plant.view == "top" else "side-pot")
+
+
+def _photo_roster_plant(rng: np.random.Generator, config: WorldConfig, plant_id: str, pan: float, tilt: float,
+                        top_only: bool) -> list[Placed]:
+    """A roster plant of the photo world, where its stored position points at
+    its middle (a side view's middle stands above the bench), nudged a little."""
+    plant, pot = _photo_plant_and_pot(rng, config, top_only)
+    middle = 0.0 if plant.view == "top" else pot.size_m[1] * SIDE_POT_SINK + plant.sprite(0)[1][1] / 2
+    x, y = _aim_point(config, pan, tilt, middle)
+    x, y = x + rng.normal(0, config.pot_nudge_m), y + rng.normal(0, config.pot_nudge_m)
+    return _photo_potted_plant(rng, plant_id, plant, pot, x, y)
+
+
+def _photo_potted_plant(rng: np.random.Generator, plant_id: str, plant: PhotoPlant, pot: Prop, x: float,
+                        y: float) -> list[Placed]:
+    """A real plant photo in a pot: a top view lies on the bench in a pot seen
+    from above; a side view stands upright on a pot seen from the side, with a
+    stake beside it now and then. A label lies by the pot."""
+    label = Prop.random(rng, "label")
+    offset = rng.uniform(0, 2 * math.pi)
+    if plant.view == "top":
+        reach = pot.size_m[0] * 0.55 + 0.02
+        return [Placed(f"{plant_id}/pot", pot, x, y, layer=1),
+                Placed(f"{plant_id}/label", label, x + reach * math.cos(offset), y + reach * math.sin(offset),
+                       float(rng.uniform(0, math.pi)), layer=1),
+                Placed(plant_id, plant, x, y, float(rng.uniform(0, 2 * math.pi)), is_subject=True, layer=2)]
+    height = pot.size_m[1]
+    things = [Placed(f"{plant_id}/pot", pot, x, y, layer=3, upright=True),
+              Placed(f"{plant_id}/label", label, x + 0.08 * math.cos(offset), y - 0.07, float(rng.uniform(0, math.pi)),
+                     layer=1),
+              Placed(plant_id, plant, x, y + 1e-3, is_subject=True, layer=3, upright=True,
+                     base_m=height * SIDE_POT_SINK)]
+    if rng.random() < 0.4:
+        side = pot.size_m[0] * rng.uniform(-0.35, 0.35)
+        things.append(Placed(f"{plant_id}/stake", Prop.random(rng, "stake"), x + side, y + 2e-3, layer=3,
+                             upright=True, base_m=height * 0.5))
+    return things
+
+
+def _lighting(rng: np.random.Generator, config: WorldConfig) -> Lighting:
+    if not config.cluttered:
+        return Lighting()
+    return Lighting.random_photo(rng) if config.kind == "photo" else Lighting.random(rng)
 
 
 def _free_spot(rng: np.random.Generator, config: WorldConfig, placed: list[Placed],
@@ -315,8 +420,19 @@ def _clutter(rng: np.random.Generator, config: WorldConfig, placed: list[Placed]
     props = []
     for index in range(config.clutter):
         x, y = _free_spot(rng, config, placed, spacing=0.16)
-        props.append(Placed(f"prop-{index}", Prop.random(rng), x, y, float(rng.uniform(0, 2 * math.pi)), layer=0))
+        thing = _photo_prop(rng) if config.kind == "photo" else Prop.random(rng)
+        props.append(Placed(f"prop-{index}", thing, x, y, float(rng.uniform(0, 2 * math.pi)), layer=0))
     return props
+
+
+def _photo_prop(rng: np.random.Generator) -> Thing:
+    """The photo world's clutter: a third green non-plants, a third real photos, a third everyday props."""
+    draw = rng.random()
+    if draw < 1 / 3:
+        return Prop.random(rng, str(rng.choice(GREEN_KINDS)))
+    if draw < 2 / 3:
+        return PhotoPrint.random(rng)
+    return Prop.random(rng, str(rng.choice(KINDS)))
 
 
 def _bench_texture(rng: np.random.Generator, config: WorldConfig) -> np.ndarray:
@@ -325,10 +441,13 @@ def _bench_texture(rng: np.random.Generator, config: WorldConfig) -> np.ndarray:
     return textures.surface(rng, (depth, width), config.cluttered)
 
 
+def _wall_size(config: WorldConfig) -> tuple[int, int]:
+    return (int(config.wall_height_m / config.wall_texel_m),
+            int((config.bench_x_m[1] - config.bench_x_m[0]) / config.wall_texel_m))
+
+
 def _wall_texture(rng: np.random.Generator, config: WorldConfig) -> np.ndarray:
-    width = int((config.bench_x_m[1] - config.bench_x_m[0]) / config.wall_texel_m)
-    height = int(config.wall_height_m / config.wall_texel_m)
-    return textures.surface(rng, (height, width), config.cluttered)
+    return textures.surface(rng, _wall_size(config), config.cluttered)
 
 
 def _alpha_hull(sprite: np.ndarray) -> np.ndarray:
@@ -394,7 +513,11 @@ def _expose(image: np.ndarray, lighting: Lighting, rng: np.random.Generator | No
     if rng is not None and lighting.noise_sigma:
         noise = rng.standard_normal(size=image.shape, dtype=np.float32)
         image += noise * np.float32(lighting.noise_sigma)
-    return np.clip(image, 0, 255).astype(np.uint8)
+    frame = np.clip(image, 0, 255).astype(np.uint8)
+    if lighting.jpeg_quality:
+        _, encoded = cv2.imencode(".jpg", frame, [cv2.IMWRITE_JPEG_QUALITY, lighting.jpeg_quality])
+        frame = cv2.imdecode(encoded, cv2.IMREAD_COLOR)
+    return frame
 
 
 @functools.lru_cache(maxsize=8)
