@@ -4,15 +4,23 @@ It is the baseline the thesis asked for in its future work, and the fallback
 of the nightly run when a learned model misbehaves:
 
 1. Saliency from the excess-green vegetation index (2g − r − b on chromatic
-   coordinates), thresholded by Otsu's method; where nothing green is found,
-   the spectral-residual saliency of Hou & Zhang (2007) instead.
-2. Nearby leaves are merged into plants (their boxes are grown together), and the plant
-   whose area, weighted by closeness to the image centre, is largest is the
-   subject: the stored position points roughly at it.
-3. The offset of its bounding-box centre gives (dx, dy); its extent gives the
+   coordinates) on green, saturated pixels, grown by hysteresis into fainter
+   green pixels that touch them, so thin leaves and leaf edges stay whole;
+   where nothing green is found, the spectral-residual saliency of Hou &
+   Zhang (2007) instead.
+2. Green regions that are not plants are dropped by their shape, texture and
+   colour: a box-like region that fills its rotated rectangle (a tray, a mat,
+   a colour card's patch) and a smooth, convex blob (a lime, a green ball, a
+   plastic lid) are not leaves.
+3. Nearby leaves are merged into plants (dilated together), and the subject
+   is the plant nearest the image centre: the camera starts at the stored
+   position, which points at the plant, so a bigger or greener neighbour is
+   not the subject.
+4. The offset of its bounding-box centre gives (dx, dy); its extent gives the
    zoom level that frames it (rig.zoom.framing_level, the same rule the
-   simulator's truth uses). It zooms only once the subject is near the centre
-   (the thesis's gate on zoom labels) and zooms out when the subject is cut off.
+   simulator's truth uses). It zooms in only once the subject is near the
+   centre (the thesis's gate on zoom labels), and zooms out whenever the
+   subject's pixels touch the frame's edge, so it does not end on a cut plant.
 """
 
 from __future__ import annotations
@@ -35,13 +43,21 @@ class ClassicalConfig:
     min_saturation: int = 50
     min_value: int = 40
     min_exg: float = 0.15  # pale green surfaces (trays, walls) sit around 0.1
-    border_penalty: float = 0.02  # regions cut by the frame edge are mostly background surfaces
-    centre_sigma: float = 0.25  # the centre weighting, in half-widths: the stored position is close
+    faint_exg: float = 0.06  # hysteresis: fainter green joined to a plant (thin leaves, blended edges)
+    faint_saturation: int = 25
+    faint_contrast: float = 0.04  # ... and at least this much greener than the median around it
     min_area: float = 0.0005  # smaller regions (share of the frame) are specks of noise
-    grow_fraction: float = 0.02  # leaves this close (share of the width) to the plant belong to it
+    grow_fraction: float = 0.01  # leaves this close (share of the width) to the plant belong to it
+    body_share: float = 0.002  # a plant is as near the centre as this many of its pixels (share of the frame)
     zoom_gate: tuple[float, float] = (0.25, 0.5)  # zoom only when |dx|, |dy| are below these
-    overflow_extent: float = 0.5  # a region cut by the edge overflows the frame if at least this large
+    edge_zoom_out: int = 2  # levels out per step while the subject touches the frame's edge
     fill: float = 0.72  # a little under the framing rule's 0.8: the mask misses faint leaf edges
+    # Green non-plants (judged on regions of at least shape_area of the frame):
+    shape_area: float = 0.002
+    max_rect_fill: float = 0.86  # leaves never fill their rotated bounding rectangle this well
+    max_solidity: float = 0.93  # ... nor their convex hull, unless textured like a leaf
+    min_texture: float = 0.05  # leaf-like texture: mean gradient over mean brightness
+    max_hollowness: float = 2.0  # a region whose outline holds this many times its area is a ring
 
 
 @dataclass(frozen=True)
@@ -58,7 +74,7 @@ class Subject:
 
 class ClassicalPolicy:
     name = "classical"
-    model_id = "classical-exg-v1"
+    model_id = "classical-exg-v2"
 
     # Framing is judged to a level either way: a one-level zoom step would
     # chase the segmentation's noise, so it is inside the dead-band.
@@ -71,11 +87,15 @@ class ClassicalPolicy:
         subject = find_subject(frame_bgr, self.config)
         if subject is None:
             return Action.from_offsets(0.0, 0.0, 0, self.bands, saliency_found=False)
-        return Action.from_offsets(subject.dx, subject.dy, self._zoom_step(subject, level), self.bands)
+        dz = self._zoom_step(subject, level)
+        if subject.cut_off and dz < 0:
+            # Past the zoom dead-band on purpose: a cut plant is never "framed".
+            return Action.from_offsets(subject.dx, subject.dy, min(dz, -(self.bands.zoom + 1)), self.bands)
+        return Action.from_offsets(subject.dx, subject.dy, dz, self.bands)
 
     def _zoom_step(self, subject: Subject, level: int) -> int:
         if subject.cut_off:
-            return clamp_level(level - 2) - level
+            return clamp_level(level - self.config.edge_zoom_out) - level
         gate_x, gate_y = self.config.zoom_gate
         if abs(subject.dx) > gate_x or abs(subject.dy) > gate_y:
             return 0
@@ -84,27 +104,18 @@ class ClassicalPolicy:
 
 def find_subject(frame_bgr: np.ndarray, config: ClassicalConfig = ClassicalConfig()) -> Subject | None:
     small = normalise_exposure(_downscale(frame_bgr))
-    strength = excess_green(small)
-    mask, source = vegetation_mask(small, config), "vegetation"
+    mask, source = plant_mask(small, config), "vegetation"
     if np.count_nonzero(mask) < config.min_green_share * mask.size:
         mask, source = spectral_residual_mask(small), "spectral-residual"
-        strength = np.ones(mask.shape, np.float32)
-    box = _best_region(mask, strength, config)
-    if box is None:
+    region = nearest_plant(mask, config)
+    if region is None:
         return None
-    x, y, w, h = box
     height, width = mask.shape
-    return Subject(dx=((x + w / 2) - width / 2) / (width / 2), dy=-((y + h / 2) - height / 2) / (height / 2),
-                   extent_w=w / width, extent_h=h / height,
-                   cut_off=_overflows(x, w, width, config.overflow_extent) or
-                   _overflows(y, h, height, config.overflow_extent), source=source)
-
-
-def _overflows(start: int, size: int, frame: int, least: float) -> bool:
-    """A region runs out of the frame along an axis when it touches an edge
-    and is large along it; a small region at the edge is a neighbour's leaf or
-    a speck, not a plant too big for the frame."""
-    return (start <= 0 or start + size >= frame) and size >= least * frame
+    ys, xs = np.nonzero(region)
+    x0, x1, y0, y1 = xs.min(), xs.max() + 1, ys.min(), ys.max() + 1
+    cut = bool(x0 <= 0 or y0 <= 0 or x1 >= width or y1 >= height)
+    return Subject(dx=((x0 + x1) / 2 - width / 2) / (width / 2), dy=-((y0 + y1) / 2 - height / 2) / (height / 2),
+                   extent_w=(x1 - x0) / width, extent_h=(y1 - y0) / height, cut_off=cut, source=source)
 
 
 def excess_green(image_bgr: np.ndarray) -> np.ndarray:
@@ -121,11 +132,14 @@ def vegetation_mask(image_bgr: np.ndarray, config: ClassicalConfig = ClassicalCo
     """uint8 0/255 mask of vegetation: green hues (yellow-green to blue-green,
     light or dark) that are saturated enough not to be a grey surface, and with
     some excess green so that cyan and teal objects stay out."""
-    hsv = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2HSV)
+    return _vegetation(cv2.cvtColor(image_bgr, cv2.COLOR_BGR2HSV), excess_green(image_bgr), config)
+
+
+def _vegetation(hsv: np.ndarray, exg: np.ndarray, config: ClassicalConfig) -> np.ndarray:
     hue_low, hue_high = config.green_hues
     hue_ok = (hsv[..., 0] >= hue_low) & (hsv[..., 0] <= hue_high)
     vivid = (hsv[..., 1] >= config.min_saturation) & (hsv[..., 2] >= config.min_value)
-    mask = (hue_ok & vivid & (excess_green(image_bgr) > config.min_exg)).astype(np.uint8) * 255
+    mask = (hue_ok & vivid & (exg > config.min_exg)).astype(np.uint8) * 255
     return cv2.morphologyEx(mask, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
 
 
@@ -142,46 +156,107 @@ def spectral_residual_mask(image_bgr: np.ndarray) -> np.ndarray:
     return (saliency > 3 * saliency.mean()).astype(np.uint8) * 255
 
 
-def _best_region(mask: np.ndarray, strength: np.ndarray,
-                 config: ClassicalConfig) -> tuple[int, int, int, int] | None:
-    """The bounding box of the component with the most saliency (summed
-    ``strength``), weighted by closeness to the centre and whether it is cut off."""
-    count, labels, stats, centroids = cv2.connectedComponentsWithStats(mask, connectivity=8)
-    if count <= 1:
+def plant_mask(image_bgr: np.ndarray, config: ClassicalConfig = ClassicalConfig()) -> np.ndarray:
+    """The vegetation mask grown by hysteresis into faint green that touches it,
+    with the green regions that are not plants removed."""
+    hsv = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2HSV)
+    exg = excess_green(image_bgr)
+    strong = _vegetation(hsv, exg, config)
+    hue_low, hue_high = config.green_hues
+    # Faint green must also stand out from its surroundings: a thin leaf does,
+    # a pale green bench or wall (as faint, but everywhere) does not.
+    exg_u8 = np.clip(exg * 255, 0, 255).astype(np.uint8)
+    local = cv2.medianBlur(exg_u8, 2 * max(1, image_bgr.shape[1] // 40) + 1).astype(np.float32) / 255
+    faint = ((hsv[..., 0] >= hue_low) & (hsv[..., 0] <= hue_high) & (hsv[..., 1] >= config.faint_saturation)
+             & (exg > config.faint_exg) & (exg > local + config.faint_contrast)) | (strong > 0)
+    count, labels = cv2.connectedComponents(faint.astype(np.uint8), connectivity=8)
+    anchored = np.zeros(count, bool)
+    anchored[np.unique(labels[strong > 0])] = True
+    anchored[0] = False
+    return _drop_made_cores(_drop_non_plants(anchored[labels].astype(np.uint8) * 255, image_bgr, config), config)
+
+
+def _drop_made_cores(mask: np.ndarray, config: ClassicalConfig) -> np.ndarray:
+    """Cut box-like solid parts out of a region: a green pot or tray that a
+    stem or leaf touches joins the plant's region, but its solid core (what
+    survives an opening wider than any leaf is thin) still fills its rotated
+    rectangle, which a rosette's round core does not."""
+    side = 2 * max(1, mask.shape[1] // 128) + 1
+    core = cv2.morphologyEx(mask, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (side, side)))
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(core, connectivity=8)
+    made = np.zeros(mask.shape, np.uint8)
+    for index in np.flatnonzero(stats[:, cv2.CC_STAT_AREA] >= config.shape_area * mask.size)[1:]:
+        (_, _), (rw, rh), _ = cv2.minAreaRect(cv2.findNonZero((labels == index).astype(np.uint8)))
+        if stats[index, cv2.CC_STAT_AREA] >= config.max_rect_fill * rw * rh:
+            made[labels == index] = 255
+    if not made.any():
+        return mask
+    return cv2.bitwise_and(mask, cv2.bitwise_not(cv2.dilate(made, np.ones((side, side), np.uint8))))
+
+
+def _drop_non_plants(mask: np.ndarray, image_bgr: np.ndarray, config: ClassicalConfig) -> np.ndarray:
+    """Remove specks, and green regions whose shape and texture say they are
+    objects: leaves are neither rectangles nor smooth convex blobs."""
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    areas = stats[:, cv2.CC_STAT_AREA]
+    keep = areas >= config.min_area * mask.size
+    keep[0] = False
+    gray = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2GRAY).astype(np.float32)
+    gradient = np.abs(cv2.Sobel(gray, cv2.CV_32F, 1, 0)) + np.abs(cv2.Sobel(gray, cv2.CV_32F, 0, 1))
+    inner = cv2.erode(mask, np.ones((3, 3), np.uint8)) > 0  # the outline's own gradient is not texture
+    for index in np.flatnonzero(keep & (areas >= config.shape_area * mask.size)):
+        x, y, w, h = stats[index, :4]
+        region = labels[y:y + h, x:x + w] == index
+        if _looks_made(region, gray[y:y + h, x:x + w], gradient[y:y + h, x:x + w], inner[y:y + h, x:x + w],
+                       config):
+            keep[index] = False
+    return keep[labels].astype(np.uint8) * 255
+
+
+def _looks_made(region: np.ndarray, gray: np.ndarray, gradient: np.ndarray, inner: np.ndarray,
+                config: ClassicalConfig) -> bool:
+    """A made object: it fills its rotated bounding rectangle (a tray, a mat, a
+    card's patch), it is a hollow ring (a green pot's rim around the soil), or
+    it is convex and smooth (a lime, a ball, a plastic lid)."""
+    points = cv2.findNonZero(region.astype(np.uint8))
+    area = float(np.count_nonzero(region))
+    (_, _), (rw, rh), _ = cv2.minAreaRect(points)
+    if area >= config.max_rect_fill * rw * rh:
+        return True
+    outline, _ = cv2.findContours(region.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    if sum(cv2.contourArea(c) for c in outline) >= config.max_hollowness * area:
+        return True
+    hull_area = cv2.contourArea(cv2.convexHull(points)) + 1.0
+    inside = region & inner
+    if area < config.max_solidity * hull_area or not inside.any():
+        return False
+    texture = float(gradient[inside].mean()) / (float(gray[inside].mean()) + 1.0)
+    return texture < config.min_texture
+
+
+def nearest_plant(mask: np.ndarray, config: ClassicalConfig = ClassicalConfig()) -> np.ndarray | None:
+    """The pixels of the plant nearest the frame's centre: regions within the
+    grow margin of each other are one plant, and a plant's nearness is that of
+    its ``body_share`` nearest pixels (of the frame; a quarter of a thin plant's),
+    so the tip of a neighbour's leaf reaching the centre does not make the
+    neighbour nearest."""
+    grow = max(1, int(round(config.grow_fraction * mask.shape[1])))
+    joined = cv2.dilate(mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * grow + 1, 2 * grow + 1)))
+    count, plants = cv2.connectedComponents(joined, connectivity=8)
+    ys, xs = np.nonzero(mask)
+    if count <= 1 or ys.size == 0:
         return None
     height, width = mask.shape
-    mass = np.bincount(labels.ravel(), weights=np.clip(strength, 0, None).ravel(), minlength=count)[1:]
-    offsets = (centroids[1:] - [width / 2, height / 2]) / [width / 2, height / 2]
-    weight = np.exp(-(offsets ** 2).sum(axis=1) / (2 * config.centre_sigma ** 2))
-    x, y, w, h = (stats[1:, i] for i in range(4))
-    cut = (x <= 0) | (y <= 0) | (x + w >= width) | (y + h >= height)
-    big_enough = stats[1:, cv2.CC_STAT_AREA] >= config.min_area * width * height
-    scores = mass * weight * np.where(cut, config.border_penalty, 1.0) * big_enough
-    best = int(np.argmax(scores))
-    if not big_enough[best]:
-        return None
-    # Specks of noise never join a plant, nor do background surfaces cut by the
-    # frame edge join a plant that is not.
-    joinable = big_enough & (~cut | cut[best])
-    return _grow(stats[1:, :4], best, config.grow_fraction * width, joinable)
-
-
-def _grow(boxes: np.ndarray, seed: int, margin: float, joinable: np.ndarray) -> tuple[int, int, int, int]:
-    """Union the seed's box with every joinable box within ``margin`` of it,
-    repeatedly: the leaves of one plant, seen close up, lie apart but near each other."""
-    x0, y0 = boxes[seed, 0], boxes[seed, 1]
-    x1, y1 = x0 + boxes[seed, 2], y0 + boxes[seed, 3]
-    taken = ~joinable
-    taken[seed] = True
-    while True:
-        near = (~taken & (boxes[:, 0] - margin <= x1) & (boxes[:, 0] + boxes[:, 2] + margin >= x0)
-                & (boxes[:, 1] - margin <= y1) & (boxes[:, 1] + boxes[:, 3] + margin >= y0))
-        if not near.any():
-            return int(x0), int(y0), int(x1 - x0), int(y1 - y0)
-        taken |= near
-        x0, y0 = min(x0, boxes[near, 0].min()), min(y0, boxes[near, 1].min())
-        x1 = max(x1, (boxes[near, 0] + boxes[near, 2]).max())
-        y1 = max(y1, (boxes[near, 1] + boxes[near, 3]).max())
+    # Distances in half-frame units, so the shorter axis of a wide frame is not undercounted.
+    distance = ((xs - width / 2) / (width / 2)) ** 2 + ((ys - height / 2) / (height / 2)) ** 2
+    owner = plants[ys, xs]
+    body = max(1, int(config.body_share * mask.size))
+    nearness = {}
+    for plant in np.unique(owner):
+        mine = distance[owner == plant]
+        k = min(body, max(1, mine.size // 4))  # a thin plant's body is a quarter of its pixels at most
+        nearness[plant] = float(np.partition(mine, k - 1)[k - 1])
+    return (plants == min(nearness, key=nearness.get)) & (mask > 0)
 
 
 def normalise_exposure(image_bgr: np.ndarray) -> np.ndarray:
@@ -192,7 +267,9 @@ def normalise_exposure(image_bgr: np.ndarray) -> np.ndarray:
     pixels = image_bgr.astype(np.float32)
     means = pixels.reshape(-1, 3).mean(axis=0) + 1e-3
     pixels *= np.clip(means.mean() / means, 0.8, 1.25)
-    bright = np.percentile(pixels.max(axis=2), 98) + 1e-3
+    brightest = pixels.max(axis=2).ravel()
+    rank = int(0.98 * (brightest.size - 1))
+    bright = float(np.partition(brightest, rank)[rank]) + 1e-3  # the 98th percentile, without a full sort
     return np.clip(pixels * (230.0 / bright), 0, 255).astype(np.uint8)
 
 
