@@ -1,0 +1,238 @@
+"""Closed-loop framing on real plant photographs (the simulator's photo world).
+
+    python bench/photo_loop.py [--world photo|procedural] [--plants test|train] [--policies classical learned]
+                               [--seeds 101 102 103] [--days 0 7 14] [--size 1280x720] [--views 6]
+
+Runs whole nights of the roster (its plants at the roster's spacing, so
+neighbours are in view) on a world built from the test-only plant sources by
+default, at a camera size other than the one the policies were trained at,
+and judges where each policy left the camera against the world's exact truth:
+
+- centred: |dx| and |dy| at most 0.05 (normalised);
+- framed: the whole plant inside the frame with a margin of at least 3 % of
+  the frame on every side, and its box filling 40–80 % of the frame's limiting
+  dimension, or the zoom at the end of its range (at 0 and still over 80 %,
+  at the top level and still under 40 %);
+- leaf cut: plant pixels on the frame's edge, counted over the plants that fit
+  the frame (with the margin) at zoom 0, where a cut is never necessary;
+- wrong subject: the frame ended off this plant's centre and nearer another's;
+- moves: the policy's moves for that plant.
+
+It also prints single-frame direction accuracy (model = pan or tilt direction
+right, X = pan, Y = tilt, against the truth through the dead-bands) on random
+views around each plant. Output: Markdown tables (docs/real-plants.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import statistics
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from rig import zoom
+from rig.sim.world import View, World
+from scheduler.closed_loop import run_nights, with_seed
+from scheduler.night import PlantResult
+from scheduler.rigs import sim_world
+from scheduler.roster import Roster, load_roster
+from scheduler.site import Site, load_site
+from selfcam_jax.action import DeadBands
+from selfcam_jax.policy import load_policy
+
+CENTRED_WITHIN = 0.05
+MARGIN = 0.03
+FILL_RANGE = (0.4, 0.8)
+WRONG_SUBJECT_WITHIN = 0.15  # ended this near (normalised) another plant's centre, and nearer than its own
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """How one plant's final frame measures up."""
+
+    centred: bool
+    framed: bool
+    leaf_cut: bool
+    fits_at_zero: bool
+    wrong_subject: bool
+    moves: int
+
+    @property
+    def success(self) -> bool:
+        return self.centred and self.framed
+
+
+def box_fill(bbox: tuple[float, float, float, float], width: int, height: int) -> float:
+    """The share of the frame's limiting dimension the box fills."""
+    x0, y0, x1, y1 = bbox
+    return max((x1 - x0) / width, (y1 - y0) / height)
+
+
+def is_framed(bbox: tuple[float, float, float, float], width: int, height: int, level: int) -> bool:
+    x0, y0, x1, y1 = bbox
+    inside = (x0 >= MARGIN * width and y0 >= MARGIN * height and x1 <= (1 - MARGIN) * width
+              and y1 <= (1 - MARGIN) * height)
+    fill = box_fill(bbox, width, height)
+    at_range_end = (level == zoom.Z_MAX and fill < FILL_RANGE[0]) or (level == 0 and fill > FILL_RANGE[1])
+    return inside and (FILL_RANGE[0] <= fill <= FILL_RANGE[1] or at_range_end)
+
+
+def touches_edge(mask: np.ndarray) -> bool:
+    """Plant pixels on the frame's edge: the saved image cuts the plant."""
+    return bool(mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any())
+
+
+def fits_at_zero(extent: tuple[float, float], level: int) -> bool:
+    """Whether the plant, seen at zoom 0, fits inside the frame's margins."""
+    keep = zoom.window_fraction(level)
+    return max(extent[0] * keep, extent[1] * keep) <= 1 - 2 * MARGIN
+
+
+def is_wrong_subject(offsets: dict[str, tuple[float, float]], plant_id: str) -> bool:
+    """``offsets``: every plant's (dx, dy) in the final frame."""
+    own = float(np.hypot(*offsets[plant_id]))
+    if max(abs(v) for v in offsets[plant_id]) <= CENTRED_WITHIN:
+        return False  # centred on its own plant, however near a neighbour's centre is
+    return any(float(np.hypot(*d)) < min(own, WRONG_SUBJECT_WITHIN) for other, d in offsets.items() if other != plant_id)
+
+
+def judge(world: World, view: View, day: int, plant_id: str, moves: int) -> Outcome:
+    truth = world.truth(view, day, plant_id)
+    plants = [p.id for p in world.subjects() if p.is_plant]
+    offsets = {other: (t.dx, t.dy) for other in plants for t in [world.truth(view, day, other)]}
+    return Outcome(centred=abs(truth.dx) <= CENTRED_WITHIN and abs(truth.dy) <= CENTRED_WITHIN,
+                   framed=is_framed(truth.bbox_px, view.width, view.height, view.zoom),
+                   leaf_cut=touches_edge(world.saliency_mask(view, day, [plant_id])),
+                   fits_at_zero=fits_at_zero(truth.extent, view.zoom),
+                   wrong_subject=is_wrong_subject(offsets, plant_id), moves=moves)
+
+
+def closed_loop(site: Site, roster: Roster, policy, days: list[int], max_steps: int,
+                pictures: Path | None = None) -> list[Outcome]:
+    """Every plant of every night, judged; with ``pictures``, each failure's
+    final frame is written there with the plant's true box drawn in red."""
+    world = sim_world(site, roster)
+    width, height = int(site["camera"]["width"]), int(site["camera"]["height"])
+    outcomes = []
+    for day in days:
+        for result in run_nights(site, roster, policy, [day], max_steps):
+            outcome = _judge_result(world, result, day, width, height)
+            outcomes.append(outcome)
+            if pictures and result.pose and not (outcome.success and outcome.moves <= 4):
+                _picture(world, result, day, (width, height), pictures / f"{site['sim']['seed']}-d{day}-{result.plant.id}.jpg")
+    return outcomes
+
+
+def _picture(world: World, result: PlantResult, day: int, size: tuple[int, int], path: Path) -> None:
+    view = View(result.pose.pan, result.pose.tilt, result.pose.zoom, *size)
+    frame = world.render(view, day)
+    x0, y0, x1, y1 = (int(round(v)) for v in world.truth(view, day, result.plant.id).bbox_px)
+    cv2.rectangle(frame, (x0, y0), (x1, y1), (0, 0, 255), 2)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), cv2.resize(frame, (size[0] // 2, size[1] // 2), interpolation=cv2.INTER_AREA),
+                [cv2.IMWRITE_JPEG_QUALITY, 80])
+
+
+def _judge_result(world: World, result: PlantResult, day: int, width: int, height: int) -> Outcome:
+    if result.pose is None:  # the plant failed: nothing saved counts as nothing framed
+        return Outcome(False, False, False, True, False, result.steps)
+    view = View(result.pose.pan, result.pose.tilt, result.pose.zoom, width, height)
+    return judge(world, view, day, result.plant.id, result.steps)
+
+
+def single_frame(site: Site, roster: Roster, policy, day: int, views: int, seed: int) -> np.ndarray:
+    """Per random view around each plant: whether the policy's pan and tilt
+    directions match the truth's (rows: pan right, tilt right)."""
+    world = sim_world(site, roster)
+    width, height = int(site["camera"]["width"]), int(site["camera"]["height"])
+    bands, rng = DeadBands(), np.random.default_rng(seed)
+    right = []
+    for plant in roster.enabled:
+        pan0, tilt0 = world.centring_pose(plant.id, day)
+        for _ in range(views):
+            view = View(pan0 + rng.uniform(-3, 3), tilt0 + rng.uniform(-2, 2), int(rng.integers(0, 9)), width, height)
+            truth = world.truth(view, day, plant.id)
+            action = policy(world.render(view, day, rng), view.zoom)
+            right.append((action.pan_dir == bands.direction(truth.dx, bands.x),
+                          action.tilt_dir == bands.direction(truth.dy, bands.y)))
+    return np.array(right, bool).T
+
+
+def bench_site(site: Site, world: str, plants: str, size: tuple[int, int], seed: int) -> Site:
+    """The site with another camera size (the same lens: focal length in
+    proportion), the chosen world and plant sources, and the seed."""
+    width, height = size
+    scale = width / int(site["camera"]["width"])
+    sim = {**site["sim"], "world": world, "plant_sources": plants, "focal_px": float(site["sim"]["focal_px"]) * scale}
+    camera = {**site["camera"], "width": width, "height": height}
+    return with_seed(dataclasses.replace(site, sections={**site.sections, "sim": sim, "camera": camera}), seed)
+
+
+def share(outcomes: list[Outcome], test) -> float:
+    return sum(map(test, outcomes)) / max(len(outcomes), 1)
+
+
+LOOP_HEADER = ("| policy / world | plants | centred | framed | both | both within 4 moves | leaf cut (fits at zoom 0) "
+               "| wrong subject | median moves |\n|---|---|---|---|---|---|---|---|---|")
+FRAME_HEADER = "| policy / world | frames | model | X | Y |\n|---|---|---|---|---|"
+
+
+def loop_row(label: str, outcomes: list[Outcome]) -> str:
+    fitting = [o for o in outcomes if o.fits_at_zero]
+    return (f"| {label} | {len(outcomes)} | {share(outcomes, lambda o: o.centred):.0%} | "
+            f"{share(outcomes, lambda o: o.framed):.0%} | {share(outcomes, lambda o: o.success):.0%} | "
+            f"{share(outcomes, lambda o: o.success and o.moves <= 4):.0%} | "
+            f"{share(fitting, lambda o: o.leaf_cut):.0%} of {len(fitting)} | "
+            f"{share(outcomes, lambda o: o.wrong_subject):.0%} | {statistics.median(o.moves for o in outcomes):g} |")
+
+
+def frame_row(label: str, right: np.ndarray) -> str:
+    pan, tilt = right
+    return f"| {label} | {pan.size} | {np.mean(pan | tilt):.0%} | {np.mean(pan):.0%} | {np.mean(tilt):.0%} |"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--site", default="configs/site.example.toml")
+    parser.add_argument("--world", choices=("photo", "procedural"), default="photo")
+    parser.add_argument("--plants", choices=("test", "train"), default="test",
+                        help="the photo world's plant sources: the test-only ones (default) or the training ones")
+    parser.add_argument("--policies", nargs="+", default=["classical", "learned"])
+    parser.add_argument("--seeds", nargs="+", type=int, default=[101, 102, 103])
+    parser.add_argument("--days", nargs="+", type=int, default=[0, 7, 14])
+    parser.add_argument("--size", default="1280x720", help="camera width x height")
+    parser.add_argument("--views", type=int, default=6, help="single-frame views per plant and seed (0: none)")
+    parser.add_argument("--max-steps", type=int, default=8)
+    parser.add_argument("--pictures", type=Path, help="write each failure's final frame here")
+    args = parser.parse_args()
+    site = load_site(args.site)
+    roster = load_roster(site.roster_path, site.limits)
+    size = tuple(int(v) for v in args.size.lower().split("x"))
+    world = args.world if args.world == "procedural" else f"photo ({args.plants} plants)"
+    loops, frames = [], []
+    for name in args.policies:
+        policy = load_policy(None if name == "learned" else name)
+        outcomes, right, started = [], [], time.perf_counter()
+        for seed in args.seeds:
+            seeded = bench_site(site, args.world, args.plants, size, seed)
+            pictures = args.pictures / name if args.pictures else None
+            outcomes += closed_loop(seeded, roster, policy, args.days, args.max_steps, pictures)
+            if args.views:
+                right.append(single_frame(seeded, roster, policy, args.days[len(args.days) // 2], args.views, seed))
+        label = f"{name} / {world}, {args.size}"
+        loops.append(loop_row(label, outcomes) + f" <!-- {time.perf_counter() - started:.0f} s -->")
+        if right:
+            frames.append(frame_row(label, np.concatenate(right, axis=1)))
+        print(loops[-1], flush=True)
+    print("\n" + LOOP_HEADER + "\n" + "\n".join(loops))
+    if frames:
+        print("\n" + FRAME_HEADER + "\n" + "\n".join(frames))
+
+
+if __name__ == "__main__":
+    main()
