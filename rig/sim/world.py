@@ -27,7 +27,6 @@ from rig.sim.plants import Genome, Plant
 from rig.sim.props import GREEN_KINDS, KINDS, EverydayObject, Prop
 
 WORLD_KINDS = ("procedural", "photo")
-SIDE_POT_SINK = 1.0  # a side-view plant stands on its pot: its stem starts at the rim, in full view
 
 
 class Thing(Protocol):
@@ -198,9 +197,7 @@ class World:
         for index in range(subjects):
             x, y = _free_spot(rng, config, placed, spacing=0.25)
             if rng.random() < plant_share:
-                placed += _photo_potted_plant(rng, f"s{seed}-{index}", *_photo_plant_and_pot(rng, config, False),
-                                              x, y) if config.kind == "photo" else \
-                    _potted_plant(rng, f"s{seed}-{index}", x, y)
+                placed += _scene_plant(rng, config, f"s{seed}-{index}", x, y)
             else:
                 placed.append(Placed(f"s{seed}-{index}", EverydayObject.random(rng), x, y,
                                      float(rng.uniform(0, 2 * math.pi)), is_subject=True, layer=2))
@@ -341,6 +338,12 @@ def _potted_plant(rng: np.random.Generator, plant_id: str, x: float, y: float) -
             Placed(plant_id, plant, x, y, float(rng.uniform(0, 2 * math.pi)), is_subject=True, layer=2)]
 
 
+def _scene_plant(rng: np.random.Generator, config: WorldConfig, plant_id: str, x: float, y: float) -> list[Placed]:
+    if config.kind == "photo":
+        return _photo_potted_plant(rng, plant_id, *_photo_plant_and_pot(rng, config, False), x, y)
+    return _potted_plant(rng, plant_id, x, y)
+
+
 def _behind_another(aims: dict[str, tuple[float, float]], plant_id: str) -> bool:
     """Whether another roster plant stands in front of this one as the rig sees
     it (nearer by a pot or more, at nearly the same bearing): a side-view plant
@@ -362,7 +365,7 @@ def _photo_roster_plant(rng: np.random.Generator, config: WorldConfig, plant_id:
     """A roster plant of the photo world, where its stored position points at
     its middle (a side view's middle stands above the bench), nudged a little."""
     plant, pot = _photo_plant_and_pot(rng, config, top_only)
-    middle = 0.0 if plant.view == "top" else pot.size_m[1] * SIDE_POT_SINK + plant.sprite(0)[1][1] / 2
+    middle = 0.0 if plant.view == "top" else pot.size_m[1] + plant.sprite(0)[1][1] / 2
     x, y = _aim_point(config, pan, tilt, middle)
     x, y = x + rng.normal(0, config.pot_nudge_m), y + rng.normal(0, config.pot_nudge_m)
     return _photo_potted_plant(rng, plant_id, plant, pot, x, y)
@@ -386,7 +389,7 @@ def _photo_potted_plant(rng: np.random.Generator, plant_id: str, plant: PhotoPla
               Placed(f"{plant_id}/label", label, x + 0.08 * math.cos(offset), y - 0.07, float(rng.uniform(0, math.pi)),
                      layer=1),
               Placed(plant_id, plant, x, y + 1e-3, is_subject=True, layer=3, upright=True,
-                     base_m=height * SIDE_POT_SINK)]
+                     base_m=height)]  # on the rim, in full view
     if rng.random() < 0.4:
         side = pot.size_m[0] * rng.uniform(-0.35, 0.35)
         things.append(Placed(f"{plant_id}/stake", Prop.random(rng, "stake"), x + side, y + 2e-3, layer=3,
