@@ -16,8 +16,6 @@ KINDS = ("pot", "label", "tool", "tray", "box", "ball", "glove", "cable")
 # Green things that are not plants, for the photo world: a vegetation index
 # finds them all, so a policy must tell them apart by shape, texture and colour.
 GREEN_KINDS = ("fruit", "moss", "plastic", "card", "glove")
-# Props that stand upright on the bench (seen from the side), for side-view plants.
-UPRIGHT_KINDS = ("side-pot", "stake")
 
 
 @dataclass(frozen=True)
@@ -38,11 +36,19 @@ class Prop:
                      "plastic": (0.08, 0.2), "card": (0.08, 0.15), "side-pot": (0.09, 0.14),
                      "stake": (0.008, 0.015)}[kind]
         width = float(rng.uniform(low, high))
-        aspect = {"pot": 1.0, "ball": 1.0, "label": rng.uniform(1.5, 3), "tool": rng.uniform(0.15, 0.3),
-                  "cable": rng.uniform(0.05, 0.15), "glove": rng.uniform(1.2, 1.6), "fruit": rng.uniform(1.1, 1.4),
-                  "card": rng.uniform(1.3, 1.6), "side-pot": rng.uniform(1.0, 1.3),
-                  "stake": rng.uniform(0.05, 0.1)}.get(kind, rng.uniform(0.5, 1.5))
+        aspect = _aspect(rng, kind)
         return cls(kind=kind, seed=int(rng.integers(2**31)), size_m=(width, width / float(aspect)))
+
+
+def _aspect(rng: np.random.Generator, kind: str) -> float:
+    """Width over height. The bench's kinds draw exactly as they always did, so
+    that a seed gives the same procedural bench as before the photo world's kinds."""
+    if kind in KINDS:
+        return {"pot": 1.0, "ball": 1.0, "label": rng.uniform(1.5, 3), "tool": rng.uniform(0.15, 0.3),
+                "cable": rng.uniform(0.05, 0.15), "glove": rng.uniform(1.2, 1.6)}.get(kind, rng.uniform(0.5, 1.5))
+    low, high = {"fruit": (1.1, 1.4), "card": (1.3, 1.6), "side-pot": (1.0, 1.3), "stake": (0.05, 0.1)}.get(
+        kind, (0.5, 1.5))
+    return rng.uniform(low, high)
 
 
 @functools.lru_cache(maxsize=512)
