@@ -44,13 +44,17 @@ class LoopScore:
     median_zoom_error: float
 
     def row(self, label: str) -> str:
-        return (f"| {label} | {self.plants} | {self.converged:.0%} | {self.success:.0%} | "
-                f"{self.success_within_4:.0%} | {self.median_steps:g} | {self.median_abs_dx:.4f} | "
-                f"{self.median_abs_dy:.4f} | {self.median_zoom_error:g} |")
+        return (
+            f"| {label} | {self.plants} | {self.converged:.0%} | {self.success:.0%} | "
+            f"{self.success_within_4:.0%} | {self.median_steps:g} | {self.median_abs_dx:.4f} | "
+            f"{self.median_abs_dy:.4f} | {self.median_zoom_error:g} |"
+        )
 
 
-HEADER = ("| policy / world | plants | converged | centred+framed | within 4 moves | median moves | "
-          "median abs dx | median abs dy | median zoom error |\n|---|---|---|---|---|---|---|---|---|")
+HEADER = (
+    "| policy / world | plants | converged | centred+framed | within 4 moves | median moves | "
+    "median abs dx | median abs dy | median zoom error |\n|---|---|---|---|---|---|---|---|---|"
+)
 
 
 def with_seed(site: Site, seed: int) -> Site:
@@ -66,15 +70,22 @@ def run_nights(site: Site, roster: Roster, policy: Policy, days: list[int], max_
     return results
 
 
-def run_day(site: Site, roster: Roster, policy: Policy, store: CaptureStore, day: int,
-            max_steps: int) -> list[PlantResult]:
+def run_day(
+    site: Site, roster: Roster, policy: Policy, store: CaptureStore, day: int, max_steps: int
+) -> list[PlantResult]:
     """One simulated night; each plant's result carries the world's truth."""
     built = build_rig(site, roster, day)
     night = dt.date.fromisoformat(site.sim.planted) + dt.timedelta(days=day)
     start, zero = sim_start_time(site, night), built.rig.clock.now()
-    ctx = NightContext(built.rig, built.calibration, policy, store, night,
-                       clock_to_time=lambda t: start + dt.timedelta(seconds=t - zero),
-                       settings=LoopSettings(max_steps=max_steps, conversion=site.policy.conversion))
+    ctx = NightContext(
+        built.rig,
+        built.calibration,
+        policy,
+        store,
+        night,
+        clock_to_time=lambda t: start + dt.timedelta(seconds=t - zero),
+        settings=LoopSettings(max_steps=max_steps, conversion=site.policy.conversion),
+    )
     camera = built.rig.camera
 
     def truth(plant_id: str) -> dict:
@@ -87,17 +98,25 @@ def run_day(site: Site, roster: Roster, policy: Policy, store: CaptureStore, day
 def score(results: list[PlantResult]) -> LoopScore:
     def good(r: PlantResult) -> bool:
         t = r.truth
-        return bool(t) and abs(t["dx"]) < CENTRED_WITHIN and abs(t["dy"]) < CENTRED_WITHIN and \
-            abs(t["optimal_zoom"] - t["zoom"]) <= FRAMED_WITHIN
+        return (
+            bool(t)
+            and abs(t["dx"]) < CENTRED_WITHIN
+            and abs(t["dy"]) < CENTRED_WITHIN
+            and abs(t["optimal_zoom"] - t["zoom"]) <= FRAMED_WITHIN
+        )
+
     truths = [r.truth for r in results if r.truth]
     n = len(results)
     return LoopScore(
-        plants=n, converged=sum(r.converged for r in results) / n, success=sum(map(good, results)) / n,
+        plants=n,
+        converged=sum(r.converged for r in results) / n,
+        success=sum(map(good, results)) / n,
         success_within_4=sum(good(r) and r.steps <= 4 for r in results) / n,
         median_steps=statistics.median(r.steps for r in results),
         median_abs_dx=statistics.median(abs(t["dx"]) for t in truths),
         median_abs_dy=statistics.median(abs(t["dy"]) for t in truths),
-        median_zoom_error=statistics.median(abs(t["optimal_zoom"] - t["zoom"]) for t in truths))
+        median_zoom_error=statistics.median(abs(t["optimal_zoom"] - t["zoom"]) for t in truths),
+    )
 
 
 def main() -> None:

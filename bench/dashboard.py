@@ -38,10 +38,13 @@ REPO = Path(__file__).resolve().parents[1]
 def make_site(folder: Path, width: int) -> Path:
     height = width * 9 // 16
     text = (REPO / "configs" / "site.example.toml").read_text()
-    text = (text.replace('roster = "roster.example.toml"', 'roster = "roster.toml"')
-            .replace('output = "../captures"', 'output = "captures"')
-            .replace("width = 1920", f"width = {width}").replace("height = 1080", f"height = {height}")
-            .replace("focal_px = 4800.0", f"focal_px = {4800.0 * width / 1920}"))
+    text = (
+        text.replace('roster = "roster.example.toml"', 'roster = "roster.toml"')
+        .replace('output = "../captures"', 'output = "captures"')
+        .replace("width = 1920", f"width = {width}")
+        .replace("height = 1080", f"height = {height}")
+        .replace("focal_px = 4800.0", f"focal_px = {4800.0 * width / 1920}")
+    )
     (folder / "site.toml").write_text(text)
     (folder / "roster.toml").write_text((REPO / "configs" / "roster.example.toml").read_text())
     return folder / "site.toml"
@@ -59,17 +62,27 @@ def pages(site_path: Path) -> list[str]:
     store = CaptureStore(load_site(site_path).output)
     rows = [row for row in store.rows() if row.get("image")]
     last = rows[-1]
-    return ["/", "/nights", f"/nights/{last['night']}", f"/nights/{last['night']}/report",
-            f"/plants/{last['plant_id']}", f"/plants/{last['plant_id']}/growth.png", "/roster",
-            f"/thumbs/{last['image']}"]
+    return [
+        "/",
+        "/nights",
+        f"/nights/{last['night']}",
+        f"/nights/{last['night']}/report",
+        f"/plants/{last['plant_id']}",
+        f"/plants/{last['plant_id']}/growth.png",
+        "/roster",
+        f"/thumbs/{last['image']}",
+    ]
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--nights", type=int, default=30)
     parser.add_argument("--width", type=int, default=320)
-    parser.add_argument("--warm", action="store_true", help="make the growth plots first, as `selfcam serve` "
-                                                            "does in the background when it starts")
+    parser.add_argument(
+        "--warm",
+        action="store_true",
+        help="make the growth plots first, as `selfcam serve` does in the background when it starts",
+    )
     args = parser.parse_args()
     from werkzeug.serving import make_server
 

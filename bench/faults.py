@@ -90,8 +90,12 @@ class FaultPlan:
             return self._fail("dropout", now, f"{self.device} did not answer")
         if fault.kind == "unplug":
             self._gone_until = now + fault.seconds
-            return self._fail("unplug", now, f"{self.device} was unplugged" +
-                              (" for good" if math.isinf(fault.seconds) else f" for {fault.seconds:g} s"))
+            return self._fail(
+                "unplug",
+                now,
+                f"{self.device} was unplugged"
+                + (" for good" if math.isinf(fault.seconds) else f" for {fault.seconds:g} s"),
+            )
         self.fired.append(Fired(self.device, fault.kind, self.calls, now, fault.kind))
         return fault.kind
 

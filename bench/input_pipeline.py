@@ -96,16 +96,18 @@ def main() -> None:
     model = SaliencyAugmentedNet(network, saliency)
     optimizer = sgd(config.train.lr, config.train.momentum, 1, 100, 0.5, 0.1)
     variables = init_variables(network, key, model.in_channels, config.data.image_size)
-    weights = losses.class_weights(np.asarray(batch["dx"]), np.asarray(batch["dy"]),
-                                   np.asarray(batch["dz"]), bins)
+    weights = losses.class_weights(np.asarray(batch["dx"]), np.asarray(batch["dy"]), np.asarray(batch["dz"]), bins)
     step, _ = action_steps(model, optimizer, config.network.head_kind, weights, bins)
-    times = time_step(step, placement.put_state(new_state(variables, optimizer)),
-                      (saliency_vars, batch, key), args.batches)
+    times = time_step(
+        step, placement.put_state(new_state(variables, optimizer)), (saliency_vars, batch, key), args.batches
+    )
     label = "frame-to-action train step" + (" (+ saliency forward)" if saliency is not None else "")
     rows.append((label, median_rate(times, batch_size)))
 
-    print(f"preset {config.name}: {config.data.image_size}px, batch {batch_size}, "
-          f"{config.data.workers} pipeline threads, {placement.devices} {jax.devices()[0].platform} device(s)")
+    print(
+        f"preset {config.name}: {config.data.image_size}px, batch {batch_size}, "
+        f"{config.data.workers} pipeline threads, {placement.devices} {jax.devices()[0].platform} device(s)"
+    )
     print("| what | images/s (median) | pipeline / this |\n|---|---|---|")
     for name, rate in rows:
         print(f"| {name} | {rate:.1f} | {rows[0][1] / rate:.2f} |")

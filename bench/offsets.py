@@ -44,10 +44,12 @@ def contenders(pair: rp.Pair) -> dict[str, Callable[[], object]]:
     return {
         "SIFT detection only, both images, full size": lambda: sift_both(pair),
         "thesis: full-size SIFT + ratio test + mean": lambda: estimate_offset(
-            pair.centred, pair.offset, method="mean", settings=FULL_RESOLUTION),
+            pair.centred, pair.offset, method="mean", settings=FULL_RESOLUTION
+        ),
         "selfcam: homography (default settings)": lambda: estimate_offset(pair.centred, pair.offset),
         "selfcam: homography at full size": lambda: estimate_offset(
-            pair.centred, pair.offset, settings=FULL_RESOLUTION),
+            pair.centred, pair.offset, settings=FULL_RESOLUTION
+        ),
     }
 
 
@@ -74,21 +76,27 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     cv2.setNumThreads(1)
     times = time_interleaved(contenders(test_pair(args.seed)), args.runs)
-    medians = {name: {clock: statistics.median(values) for clock, values in clocks.items()}
-               for name, clocks in times.items()}
+    medians = {
+        name: {clock: statistics.median(values) for clock, values in clocks.items()} for name, clocks in times.items()
+    }
     reference = medians["thesis: full-size SIFT + ratio test + mean"]
     print(f"1920×1080 pair, cv2.setNumThreads(1), median of {args.runs} runs (OpenCV {cv2.__version__})")
     print(f"{'':46s} {'CPU s':>7s} {'vs thesis':>9s} {'wall s':>7s} {'vs thesis':>9s}")
     for name, median in medians.items():
-        print(f"{name:46s} {median['cpu']:7.3f} {median['cpu'] / reference['cpu']:8.2f}× "
-              f"{median['wall']:7.3f} {median['wall'] / reference['wall']:8.2f}×")
+        print(
+            f"{name:46s} {median['cpu']:7.3f} {median['cpu'] / reference['cpu']:8.2f}× "
+            f"{median['wall']:7.3f} {median['wall'] / reference['wall']:8.2f}×"
+        )
     ours = medians["selfcam: homography (default settings)"]["cpu"]
-    print(f"target < {TARGET_S:g} s on one core for selfcam's default: {'met' if ours < TARGET_S else 'NOT met'} "
-          f"({ours:.3f} CPU s; the thesis's budget was 20 s)")
+    print(
+        f"target < {TARGET_S:g} s on one core for selfcam's default: {'met' if ours < TARGET_S else 'NOT met'} "
+        f"({ours:.3f} CPU s; the thesis's budget was 20 s)"
+    )
     if args.json:
         with open(args.json, "w", encoding="utf-8") as handle:
-            json.dump({"runs": args.runs, "median_s": medians, "reference": "thesis", "times_s": times},
-                      handle, indent=2)
+            json.dump(
+                {"runs": args.runs, "median_s": medians, "reference": "thesis", "times_s": times}, handle, indent=2
+            )
     return 0
 
 

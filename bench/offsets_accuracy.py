@@ -69,20 +69,30 @@ class RowResult:
         return len(self.errors) + self.failures
 
     def summary(self) -> dict:
-        return {"source": self.source, "setup": self.setup, "scene": self.scene, "pairs": self.pairs,
-                "failure_rate": self.failures / self.pairs if self.pairs else math.nan,
-                **_stats("", self.errors), "wrong": sum(e > WRONG_PX for e in self.errors),
-                **_stats("mean_", self.mean_errors),
-                "mean_failures": self.mean_failures, "skipped": self.skipped,
-                "seconds_per_pair": self.seconds / max(self.pairs, 1)}
+        return {
+            "source": self.source,
+            "setup": self.setup,
+            "scene": self.scene,
+            "pairs": self.pairs,
+            "failure_rate": self.failures / self.pairs if self.pairs else math.nan,
+            **_stats("", self.errors),
+            "wrong": sum(e > WRONG_PX for e in self.errors),
+            **_stats("mean_", self.mean_errors),
+            "mean_failures": self.mean_failures,
+            "skipped": self.skipped,
+            "seconds_per_pair": self.seconds / max(self.pairs, 1),
+        }
 
 
 def _stats(prefix: str, errors: list[float]) -> dict:
     if not errors:
         return {f"{prefix}median_px": None, f"{prefix}p95_px": None, f"{prefix}max_px": None}
     values = np.asarray(errors)
-    return {f"{prefix}median_px": float(np.median(values)), f"{prefix}p95_px": float(np.percentile(values, 95)),
-            f"{prefix}max_px": float(values.max())}
+    return {
+        f"{prefix}median_px": float(np.median(values)),
+        f"{prefix}p95_px": float(np.percentile(values, 95)),
+        f"{prefix}max_px": float(values.max()),
+    }
 
 
 def photo_pairs(setup_name: str, scene: str, count: int, seed: int) -> Iterator[rp.Pair]:
@@ -91,8 +101,7 @@ def photo_pairs(setup_name: str, scene: str, count: int, seed: int) -> Iterator[
         yield rp.make_pair(rp.SETUPS[setup_name], scene, rng, library)
 
 
-def sim_pairs(setup_name: str, scene: str, count: int, seed: int,
-              skipped: list[str]) -> Iterator[rp.Pair]:
+def sim_pairs(setup_name: str, scene: str, count: int, seed: int, skipped: list[str]) -> Iterator[rp.Pair]:
     """Pairs framing each subject of random simulated scenes; pan ±8°, tilt ±5°."""
     view = rp.SETUPS[setup_name].centred
     rng = np.random.default_rng([seed, 7])
@@ -124,11 +133,13 @@ def _sim_subjects(world_seed: int, scene: str, skipped: list[str]):
     return [(subject.id, world) for subject in world.subjects()]
 
 
-def measure_row(source: str, setup_name: str, scene: str, count: int, seed: int,
-                settings: OffsetSettings) -> RowResult:
+def measure_row(source: str, setup_name: str, scene: str, count: int, seed: int, settings: OffsetSettings) -> RowResult:
     result = RowResult(source, setup_name, scene)
-    pairs = photo_pairs(setup_name, scene, count, seed) if source == "photos" else \
-        sim_pairs(setup_name, scene, count, seed, result.skipped)
+    pairs = (
+        photo_pairs(setup_name, scene, count, seed)
+        if source == "photos"
+        else sim_pairs(setup_name, scene, count, seed, result.skipped)
+    )
     start = time.perf_counter()
     for pair in tqdm(pairs, total=count, desc=f"{source} {setup_name} {scene}", leave=False):
         score_pair(pair, settings, result)
@@ -137,8 +148,7 @@ def measure_row(source: str, setup_name: str, scene: str, count: int, seed: int,
 
 
 def score_pair(pair: rp.Pair, settings: OffsetSettings, result: RowResult) -> None:
-    matches = match_features(detect_features(pair.centred, settings), detect_features(pair.offset, settings),
-                             settings)
+    matches = match_features(detect_features(pair.centred, settings), detect_features(pair.offset, settings), settings)
     true_x, true_y = pair.truth
     estimate = estimate_from_matches(matches, settings=settings)
     if estimate.ok:
@@ -157,14 +167,18 @@ def markdown(summaries: list[dict]) -> str:
     def px(value: float | None) -> str:
         return "–" if value is None else f"{value:.2f}"
 
-    lines = ["| source | cameras | scene | pairs | failed | median px | p95 px | max px | > 2 px "
-             "| thesis mean: median px | p95 px | max px |",
-             "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    lines = [
+        "| source | cameras | scene | pairs | failed | median px | p95 px | max px | > 2 px "
+        "| thesis mean: median px | p95 px | max px |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
     for s in summaries:
-        lines.append(f"| {s['source']} | {s['setup']} | {s['scene']} | {s['pairs']} | "
-                     f"{100 * s['failure_rate']:.1f} % | {px(s['median_px'])} | {px(s['p95_px'])} | "
-                     f"{px(s['max_px'])} | {s['wrong']} | {px(s['mean_median_px'])} | "
-                     f"{px(s['mean_p95_px'])} | {px(s['mean_max_px'])} |")
+        lines.append(
+            f"| {s['source']} | {s['setup']} | {s['scene']} | {s['pairs']} | "
+            f"{100 * s['failure_rate']:.1f} % | {px(s['median_px'])} | {px(s['p95_px'])} | "
+            f"{px(s['max_px'])} | {s['wrong']} | {px(s['mean_median_px'])} | "
+            f"{px(s['mean_p95_px'])} | {px(s['mean_max_px'])} |"
+        )
     return "\n".join(lines)
 
 
@@ -173,14 +187,14 @@ def target_verdict(summaries: list[dict]) -> str:
     rows = [s for s in summaries if s["setup"] == "rig 1280×720" and s["scene"] == "cluttered"]
     if not rows:
         return "target (1280×720 cluttered): not measured in this run"
-    ok = all(s["pairs"] and s["failure_rate"] == 0 and s["median_px"] <= 0.5 and s["max_px"] <= 2.0
-             for s in rows)
+    ok = all(s["pairs"] and s["failure_rate"] == 0 and s["median_px"] <= 0.5 and s["max_px"] <= 2.0 for s in rows)
     return f"target (1280×720 cluttered: median <= 0.5 px, max <= 2 px, no failures): {'met' if ok else 'NOT met'}"
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--quick", action="store_true", help="5 pairs a row")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--only", default="", help="run only rows whose cameras contain this text")

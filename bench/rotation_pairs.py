@@ -35,8 +35,20 @@ from rig.calibration import geometry
 
 SCENES = ("cluttered", "plain", "blank")
 SHARED_PLANTS = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "arabidopsis-topview"
-PHOTO_NAMES = ("astronaut", "coffee", "chelsea", "rocket", "retina", "immunohistochemistry",
-               "hubble_deep_field", "coins", "page", "camera", "moon", "clock")
+PHOTO_NAMES = (
+    "astronaut",
+    "coffee",
+    "chelsea",
+    "rocket",
+    "retina",
+    "immunohistochemistry",
+    "hubble_deep_field",
+    "coins",
+    "page",
+    "camera",
+    "moon",
+    "clock",
+)
 GROUND_NAMES = ("brick", "gravel", "grass")
 
 
@@ -73,7 +85,7 @@ class View:
         """Pixels of an ideal pinhole (N×2) -> where this lens images them."""
         K = self.camera_matrix()
         ideal = (np.asarray(points, float) - K[:2, 2]) / self.focal_px
-        radial = 1.0 + self.k1 * np.sum(ideal ** 2, axis=1, keepdims=True)
+        radial = 1.0 + self.k1 * np.sum(ideal**2, axis=1, keepdims=True)
         return ideal * radial * self.focal_px + K[:2, 2]
 
     def undistort(self, points: np.ndarray) -> np.ndarray:
@@ -83,7 +95,7 @@ class View:
         seen = (np.asarray(points, float) - K[:2, 2]) / self.focal_px
         ideal = seen.copy()
         for _ in range(20 if self.k1 else 0):
-            ideal = seen / (1.0 + self.k1 * np.sum(ideal ** 2, axis=1, keepdims=True))
+            ideal = seen / (1.0 + self.k1 * np.sum(ideal**2, axis=1, keepdims=True))
         return ideal * self.focal_px + K[:2, 2]
 
 
@@ -103,7 +115,7 @@ def true_landing(centred: View, offset: View) -> tuple[float, float]:
     """Where the centred view's centre lands in the offset view (edge-based px),
     through both lenses."""
     u, v, w = homography_between(centred, offset) @ np.array([*centred.undistort([centred.centre])[0], 1.0])
-    (u, v), = offset.distort([[u / w, v / w]])
+    ((u, v),) = offset.distort([[u / w, v / w]])
     return float(u), float(v)
 
 
@@ -149,23 +161,24 @@ def render(canvas_image: np.ndarray, canvas: View, view: View) -> np.ndarray:
     """What ``view`` sees of the scene painted on ``canvas`` (a pinhole canvas)."""
     if not view.k1:
         homography = edge_to_opencv(homography_between(canvas, view))
-        return cv2.warpPerspective(canvas_image, homography, (view.width, view.height),
-                                   flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+        return cv2.warpPerspective(
+            canvas_image, homography, (view.width, view.height), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT
+        )
     # Through a lens: each pixel's centre, undistorted, then carried onto the canvas.
     xs, ys = np.meshgrid(np.arange(view.width) + 0.5, np.arange(view.height) + 0.5)
     ideal = view.undistort(np.c_[xs.ravel(), ys.ravel()])
     mapped = np.c_[ideal, np.ones(len(ideal))] @ homography_between(view, canvas).T
     source = (mapped[:, :2] / mapped[:, 2:3] - 0.5).astype(np.float32).reshape(view.height, view.width, 2)
-    return cv2.remap(canvas_image, source[..., 0], source[..., 1], cv2.INTER_LINEAR,
-                     borderMode=cv2.BORDER_REFLECT)
+    return cv2.remap(canvas_image, source[..., 0], source[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
 
 
 def expose(image: np.ndarray, rng: np.random.Generator, jpeg_quality: int = 92) -> np.ndarray:
     """One exposure: gain and offset drift, sensor noise, JPEG compression."""
     gain, bias = rng.uniform(0.88, 1.12), rng.uniform(-8.0, 8.0)
     noisy = image.astype(np.float32) * gain + bias + rng.normal(0.0, 2.0, image.shape).astype(np.float32)
-    ok, encoded = cv2.imencode(".jpg", np.clip(noisy, 0, 255).astype(np.uint8),
-                               [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
+    ok, encoded = cv2.imencode(
+        ".jpg", np.clip(noisy, 0, 255).astype(np.uint8), [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality]
+    )
     assert ok, "OpenCV could not encode a JPEG"
     return cv2.imdecode(encoded, cv2.IMREAD_COLOR)
 
@@ -184,8 +197,11 @@ class PhotoLibrary:
 
         self.photos = [bgr(getattr(data, name)()) for name in PHOTO_NAMES]
         self.grounds = [bgr(getattr(data, name)()) for name in GROUND_NAMES]
-        self.plants = [image for image in (cv2.imread(str(path)) for path in
-                                           sorted(SHARED_PLANTS.glob("*.jpg"))) if image is not None]
+        self.plants = [
+            image
+            for image in (cv2.imread(str(path)) for path in sorted(SHARED_PLANTS.glob("*.jpg")))
+            if image is not None
+        ]
 
     def objects(self) -> list[tuple[np.ndarray, np.ndarray]]:
         """(image, mask) subjects: plants cut from their black padding, photos,
@@ -206,7 +222,7 @@ def _bottle(label: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """A shaded cylinder, 360×140 px, with a strip of printed text as its label."""
     height, width = 360, 140
     xs = np.linspace(-1.0, 1.0, width, dtype=np.float32)
-    shade = 0.55 + 0.45 * np.sqrt(1.0 - xs ** 2)
+    shade = 0.55 + 0.45 * np.sqrt(1.0 - xs**2)
     bottle = (np.tile(shade[None, :, None], (height, 1, 1)) * (60.0, 140.0, 40.0)).astype(np.uint8)
     bottle[150:230, 10:130] = cv2.resize(label[40:120, 100:250], (120, 80), interpolation=cv2.INTER_AREA)
     mask = np.zeros((height, width), np.uint8)
@@ -215,8 +231,9 @@ def _bottle(label: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return bottle, mask
 
 
-def paste(canvas: np.ndarray, image: np.ndarray, mask: np.ndarray, centre: tuple[float, float],
-          scale: float, angle: float) -> None:
+def paste(
+    canvas: np.ndarray, image: np.ndarray, mask: np.ndarray, centre: tuple[float, float], scale: float, angle: float
+) -> None:
     """Paste ``image`` (where ``mask``) onto ``canvas``, turned and scaled about its centre."""
     h, w = image.shape[:2]
     matrix = cv2.getRotationMatrix2D((w / 2.0, h / 2.0), angle, scale)
@@ -234,20 +251,27 @@ def paste(canvas: np.ndarray, image: np.ndarray, mask: np.ndarray, centre: tuple
     region[:] = (region * (1 - alpha) + warped * alpha).astype(np.uint8)
 
 
-def cluttered_canvas(library: PhotoLibrary, size: tuple[int, int], subject: tuple[float, float],
-                     rng: np.random.Generator) -> np.ndarray:
+def cluttered_canvas(
+    library: PhotoLibrary, size: tuple[int, int], subject: tuple[float, float], rng: np.random.Generator
+) -> np.ndarray:
     """A textured ground covered with photographs at random places, sizes and
     turns. Nothing repeats (no tiling, each photo once): real clutter does not,
     and repeats would hand the thesis's mean method false matches."""
     width, height = size
     ground = library.grounds[rng.integers(len(library.grounds))]
-    canvas = cv2.resize(ground[:, ::rng.choice([-1, 1])], size, interpolation=cv2.INTER_CUBIC)
+    canvas = cv2.resize(ground[:, :: rng.choice([-1, 1])], size, interpolation=cv2.INTER_CUBIC)
     count = min(len(library.photos), max(6, int(width * height / 250_000)))
     for index in rng.permutation(len(library.photos))[:count]:
         photo = library.photos[index]
         centre = (rng.uniform(0, width), rng.uniform(0, height))
-        paste(canvas, photo, np.full(photo.shape[:2], 255, np.uint8), centre,
-              rng.uniform(0.6, 1.6), rng.uniform(-180, 180))
+        paste(
+            canvas,
+            photo,
+            np.full(photo.shape[:2], 255, np.uint8),
+            centre,
+            rng.uniform(0.6, 1.6),
+            rng.uniform(-180, 180),
+        )
     image, mask = library.objects()[rng.integers(len(library.objects()))]
     paste(canvas, image, mask, subject, rng.uniform(0.6, 1.2), rng.uniform(-180, 180))
     return canvas
@@ -262,8 +286,13 @@ def blank_canvas(size: tuple[int, int], rng: np.random.Generator) -> np.ndarray:
     return (shade[..., None] * colour).clip(0, 255).astype(np.uint8)
 
 
-def plain_canvas(library: PhotoLibrary, size: tuple[int, int], subject: tuple[float, float],
-                 subject_px: float, rng: np.random.Generator) -> np.ndarray:
+def plain_canvas(
+    library: PhotoLibrary,
+    size: tuple[int, int],
+    subject: tuple[float, float],
+    subject_px: float,
+    rng: np.random.Generator,
+) -> np.ndarray:
     """One object (about ``subject_px`` across) on a smooth, nearly uniform surface."""
     canvas = blank_canvas(size, rng)
     image, mask = library.objects()[rng.integers(len(library.objects()))]
@@ -299,21 +328,42 @@ def phone_view(width: int, height: int, equivalent_mm: float = 26.0) -> View:
 SETUPS = {
     "rig 1280×720": Setup("rig 1280×720", rig_view(1280, 720), rig_view(1280, 720)),
     "rig 1920×1080": Setup("rig 1920×1080", rig_view(1920, 1080), rig_view(1920, 1080)),
-    "rig 1280×720, lens k1 = -0.2": Setup("rig 1280×720, lens k1 = -0.2", replace(rig_view(1280, 720), k1=-0.2),
-                                          replace(rig_view(1280, 720), k1=-0.2)),
-    "phone 2048×1536": Setup("phone 2048×1536", phone_view(2048, 1536), phone_view(2048, 1536),
-                             max_pan=15.0, max_tilt=10.0, max_roll=3.0, base_tilt=(-45.0, 0.0)),
-    "phone 1000×750": Setup("phone 1000×750", phone_view(1000, 750), phone_view(1000, 750),
-                            max_pan=15.0, max_tilt=10.0, max_roll=3.0, base_tilt=(-45.0, 0.0)),
+    "rig 1280×720, lens k1 = -0.2": Setup(
+        "rig 1280×720, lens k1 = -0.2", replace(rig_view(1280, 720), k1=-0.2), replace(rig_view(1280, 720), k1=-0.2)
+    ),
+    "phone 2048×1536": Setup(
+        "phone 2048×1536",
+        phone_view(2048, 1536),
+        phone_view(2048, 1536),
+        max_pan=15.0,
+        max_tilt=10.0,
+        max_roll=3.0,
+        base_tilt=(-45.0, 0.0),
+    ),
+    "phone 1000×750": Setup(
+        "phone 1000×750",
+        phone_view(1000, 750),
+        phone_view(1000, 750),
+        max_pan=15.0,
+        max_tilt=10.0,
+        max_roll=3.0,
+        base_tilt=(-45.0, 0.0),
+    ),
     "phone 2048×1536 → phone 1000×750": Setup(
-        "phone 2048×1536 → phone 1000×750", phone_view(2048, 1536), phone_view(1000, 750),
-        max_pan=15.0, max_tilt=10.0, max_roll=3.0, base_tilt=(-45.0, 0.0)),
+        "phone 2048×1536 → phone 1000×750",
+        phone_view(2048, 1536),
+        phone_view(1000, 750),
+        max_pan=15.0,
+        max_tilt=10.0,
+        max_roll=3.0,
+        base_tilt=(-45.0, 0.0),
+    ),
     "phone 2048×1536 (2× tele) → rig 1920×1080": Setup(
-        "phone 2048×1536 (2× tele) → rig 1920×1080", phone_view(2048, 1536, 52.0), rig_view(1920, 1080),
-        max_roll=3.0),
+        "phone 2048×1536 (2× tele) → rig 1920×1080", phone_view(2048, 1536, 52.0), rig_view(1920, 1080), max_roll=3.0
+    ),
     "rig 1920×1080 → phone 1000×750 (2× tele)": Setup(
-        "rig 1920×1080 → phone 1000×750 (2× tele)", rig_view(1920, 1080), phone_view(1000, 750, 52.0),
-        max_roll=3.0),
+        "rig 1920×1080 → phone 1000×750 (2× tele)", rig_view(1920, 1080), phone_view(1000, 750, 52.0), max_roll=3.0
+    ),
 }
 
 
@@ -321,21 +371,22 @@ def make_pair(setup: Setup, scene: str, rng: np.random.Generator, library: Photo
     """A random pair of views, as ``setup`` allows, of a fresh random scene."""
     pan0, tilt0 = rng.uniform(-20.0, 20.0), rng.uniform(*setup.base_tilt)
     centred = replace(setup.centred, pan=pan0, tilt=tilt0, roll=rng.uniform(-1, 1) * setup.max_roll)
-    offset = replace(setup.offset, pan=pan0 + rng.uniform(-1, 1) * setup.max_pan,
-                     tilt=tilt0 + rng.uniform(-1, 1) * setup.max_tilt,
-                     roll=rng.uniform(-1, 1) * setup.max_roll)
+    offset = replace(
+        setup.offset,
+        pan=pan0 + rng.uniform(-1, 1) * setup.max_pan,
+        tilt=tilt0 + rng.uniform(-1, 1) * setup.max_tilt,
+        roll=rng.uniform(-1, 1) * setup.max_roll,
+    )
     return render_pair(centred, offset, scene, rng, library)
 
 
-def render_pair(centred: View, offset: View, scene: str, rng: np.random.Generator,
-                library: PhotoLibrary) -> Pair:
+def render_pair(centred: View, offset: View, scene: str, rng: np.random.Generator, library: PhotoLibrary) -> Pair:
     """Two exposures of a fresh random scene, seen by ``centred`` and ``offset``."""
     centred_image, offset_image = render_views([centred, offset], scene, rng, library)
     return Pair(centred_image, offset_image, centred, offset, scene)
 
 
-def render_views(views: list[View], scene: str, rng: np.random.Generator,
-                 library: PhotoLibrary) -> list[np.ndarray]:
+def render_views(views: list[View], scene: str, rng: np.random.Generator, library: PhotoLibrary) -> list[np.ndarray]:
     """One exposure per view of one fresh random scene; the subject sits at
     the centre of the first view (the centred one)."""
     if scene not in SCENES:
@@ -354,8 +405,9 @@ def render_views(views: list[View], scene: str, rng: np.random.Generator,
     return [expose(render(canvas_image, canvas, view), rng) for view in views]
 
 
-def sim_world_pair(world, subject_id: str, day: int, pan: float, tilt: float, width: int, height: int,
-                   rng: np.random.Generator) -> Pair:
+def sim_world_pair(
+    world, subject_id: str, day: int, pan: float, tilt: float, width: int, height: int, rng: np.random.Generator
+) -> Pair:
     """The centred view frames ``subject_id`` (the world's own centring pose);
     the offset view is turned by (pan, tilt) degrees from it. The world's
     camera matrix puts the principal point at (W/2, H/2) of OpenCV's
@@ -367,8 +419,13 @@ def sim_world_pair(world, subject_id: str, day: int, pan: float, tilt: float, wi
     for view_pan, view_tilt in ((pan0, tilt0), (pan0 + pan, tilt0 + tilt)):
         seen = WorldView(view_pan, view_tilt, 0, width, height)
         K = world.camera_matrix(seen)
-        views.append((world.render(seen, day, rng),
-                      View(width, height, float(K[0, 0]), view_pan, view_tilt,
-                           cx=float(K[0, 2]) + 0.5, cy=float(K[1, 2]) + 0.5)))
+        views.append(
+            (
+                world.render(seen, day, rng),
+                View(
+                    width, height, float(K[0, 0]), view_pan, view_tilt, cx=float(K[0, 2]) + 0.5, cy=float(K[1, 2]) + 0.5
+                ),
+            )
+        )
     scene = "cluttered" if world.config.cluttered else "plain"
     return Pair(views[0][0], views[1][0], views[0][1], views[1][1], f"sim {scene}")

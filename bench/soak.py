@@ -83,11 +83,13 @@ class NightFaults:
     power_cut_at: int | None = None  # the durable write (fsync or rename) at which the power goes
 
     def kinds(self) -> list[str]:
-        return ([f"camera {f.kind}" + _length(f) for f in self.camera] + [f"gimbal {f.kind}" + _length(f)
-                for f in self.gimbal] + ([f"policy {self.policy}" + (" + fallback" if self.fallback_too else "")]
-                                         if self.policy else [])
-                + (["disk full"] if self.disk_full_after is not None else [])
-                + (["power cut"] if self.power_cut_at is not None else []))
+        return (
+            [f"camera {f.kind}" + _length(f) for f in self.camera]
+            + [f"gimbal {f.kind}" + _length(f) for f in self.gimbal]
+            + ([f"policy {self.policy}" + (" + fallback" if self.fallback_too else "")] if self.policy else [])
+            + (["disk full"] if self.disk_full_after is not None else [])
+            + (["power cut"] if self.power_cut_at is not None else [])
+        )
 
 
 def _length(fault: Fault) -> str:
@@ -125,18 +127,25 @@ def _device_fault(rng: random.Random, kinds: tuple[str, ...], calls: int) -> Fau
     return Fault(kind, at)
 
 
-def faulty_rigs(camera: list[Fault], gimbal: list[Fault], plans: list[FaultPlan]
-                ) -> Callable[[Site, Roster, int], BuiltRig]:
+def faulty_rigs(
+    camera: list[Fault], gimbal: list[Fault], plans: list[FaultPlan]
+) -> Callable[[Site, Roster, int], BuiltRig]:
     """A rig builder whose camera and gimbal suffer these faults; each rig it
     builds appends its two fault plans (what fired) to ``plans``."""
+
     def build(site: Site, roster: Roster, day: int) -> BuiltRig:
         built = build_rig(site, roster, day)
         rig = built.rig
         camera_plan, gimbal_plan = FaultPlan("camera", list(camera)), FaultPlan("gimbal", list(gimbal))
         plans.extend([camera_plan, gimbal_plan])
-        faulty = Rig(FaultyCamera(rig.camera, rig.clock, camera_plan), FaultyGimbal(rig.gimbal, rig.clock, gimbal_plan),
-                     rig.zoom, rig.clock)
+        faulty = Rig(
+            FaultyCamera(rig.camera, rig.clock, camera_plan),
+            FaultyGimbal(rig.gimbal, rig.clock, gimbal_plan),
+            rig.zoom,
+            rig.clock,
+        )
         return dataclasses.replace(built, rig=faulty)
+
     return build
 
 
@@ -222,13 +231,14 @@ class Soak:
     def _run(self, night: dt.date, faults: NightFaults, plans: list[FaultPlan]) -> NightOutcome | None:
         self.counts["runs"] += 1
         request = NightRequest(self.site, self.roster, night, sim_day(self.site, night), out=self.out)
-        hooks = NightHooks(build_rig=faulty_rigs(faults.camera, faults.gimbal, plans),
-                           wrap_policy=(lambda p: MisbehavingPolicy(p, faults.policy)) if faults.policy else
-                           (lambda p: p),
-                           wrap_fallback=(lambda p: MisbehavingPolicy(p, faults.policy, name=p.name))
-                           if faults.fallback_too else (lambda p: p),
-                           free_bytes=DiskGauge(faults.disk_full_after) if faults.disk_full_after is not None
-                           else None)
+        hooks = NightHooks(
+            build_rig=faulty_rigs(faults.camera, faults.gimbal, plans),
+            wrap_policy=(lambda p: MisbehavingPolicy(p, faults.policy)) if faults.policy else (lambda p: p),
+            wrap_fallback=(lambda p: MisbehavingPolicy(p, faults.policy, name=p.name))
+            if faults.fallback_too
+            else (lambda p: p),
+            free_bytes=DiskGauge(faults.disk_full_after) if faults.disk_full_after is not None else None,
+        )
         cut = power_cut_at(faults.power_cut_at, self.rng) if faults.power_cut_at else contextlib.nullcontext()
         try:
             with cut:
@@ -241,8 +251,9 @@ class Soak:
         folder = self.out / night.isoformat()
         return {f"{night.isoformat()}/{p.name}" for p in folder.glob("*.png")} if folder.is_dir() else set()
 
-    def _audit(self, night: dt.date, faults: NightFaults, plans: list[FaultPlan], outcomes: list,
-               seen_images: set[str]) -> None:
+    def _audit(
+        self, night: dt.date, faults: NightFaults, plans: list[FaultPlan], outcomes: list, seen_images: set[str]
+    ) -> None:
         store = CaptureStore(self.out)
         journal = Journal(self.out, night)
         problems = audit_night(store, night)
@@ -262,8 +273,9 @@ class Soak:
         problems += self._unrecorded(faults, plans, journal, rows, outcomes)
         self.problems += [f"{night}: {p}" for p in problems]
 
-    def _unrecorded(self, faults: NightFaults, plans: list[FaultPlan], journal: Journal, rows: list[dict],
-                    outcomes: list) -> list[str]:
+    def _unrecorded(
+        self, faults: NightFaults, plans: list[FaultPlan], journal: Journal, rows: list[dict], outcomes: list
+    ) -> list[str]:
         """Each fault that struck must be in the record: every device error
         (each ends a try) is a retry in the journal or a failed manifest row;
         every plant a broken model was asked about shows a fallback and why;
@@ -272,8 +284,9 @@ class Soak:
         events = journal.events()
         struck = sum(len(plan.fired) for plan in plans)
         retries = sum(e["event"] == "retry" for e in events)
-        failed = sum(r["status"] == "failed" and ("injected" in r["error"] or "expected a uint8" in r["error"])
-                     for r in rows)
+        failed = sum(
+            r["status"] == "failed" and ("injected" in r["error"] or "expected a uint8" in r["error"]) for r in rows
+        )
         self.counts["device errors injected"] += struck
         self.counts["device errors recorded as retries"] += retries
         self.counts["device errors recorded as failed plants"] += failed
@@ -298,21 +311,28 @@ class Soak:
         return problems
 
     def summary(self) -> dict:
-        return {"counts": dict(self.counts), "faults injected": dict(sorted(self.faults.items())),
-                "problems": self.problems}
+        return {
+            "counts": dict(self.counts),
+            "faults injected": dict(sorted(self.faults.items())),
+            "problems": self.problems,
+        }
 
 
 def soak_site(site_path: Path, width: int = 320, height: int = 180, plants: int = 3) -> tuple[Site, Roster]:
     """The example bench at a small frame size with its first few plants."""
     site = load_site(site_path)
-    site = dataclasses.replace(site, camera=dataclasses.replace(site.camera, width=width, height=height),
-                               sim=dataclasses.replace(site.sim, focal_px=4800.0 * width / 1920))
+    site = dataclasses.replace(
+        site,
+        camera=dataclasses.replace(site.camera, width=width, height=height),
+        sim=dataclasses.replace(site.sim, focal_px=4800.0 * width / 1920),
+    )
     roster = load_roster(site.roster_path, site.limits)
     return site, Roster(roster.path, roster.plants[:plants])
 
 
-def soak(nights: int = 30, seed: int = 1, out: Path | None = None, site_path: Path = EXAMPLE_SITE,
-         plants: int = 3) -> dict:
+def soak(
+    nights: int = 30, seed: int = 1, out: Path | None = None, site_path: Path = EXAMPLE_SITE, plants: int = 3
+) -> dict:
     site, roster = soak_site(site_path, plants=plants)
     with tempfile.TemporaryDirectory(prefix="selfcam-soak-") as scratch:
         out = Path(out or scratch)

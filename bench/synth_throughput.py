@@ -31,10 +31,15 @@ def measure(recipe: SynthRecipe, workers: int) -> dict[str, float]:
         report = synthesise(recipe, Path(folder) / "set", workers=workers)
         wall = time.perf_counter() - started
     per_scene = [s.cpu_seconds / s.images for s in report.scenes if s.images]
-    return {"workers": workers, "images": report.images, "wall_s": wall, "images_per_s": report.images / wall,
-            "cpu_s_per_image": statistics.median(per_scene),
-            "minutes_for_10000_wall": 10000 / (report.images / wall) / 60,
-            "minutes_for_10000_free_cores": 10000 * statistics.median(per_scene) / workers / 60}
+    return {
+        "workers": workers,
+        "images": report.images,
+        "wall_s": wall,
+        "images_per_s": report.images / wall,
+        "cpu_s_per_image": statistics.median(per_scene),
+        "minutes_for_10000_wall": 10000 / (report.images / wall) / 60,
+        "minutes_for_10000_free_cores": 10000 * statistics.median(per_scene) / workers / 60,
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -49,15 +54,21 @@ def main(argv: list[str] | None = None) -> int:
     recipe = SynthRecipe(images=args.images, seed=args.seed, width=args.width, height=args.height)
     rows = [measure(recipe, workers) for workers in args.workers]
     reference = rows[0]
-    print(f"selfcam synth, {args.images} images stored at {args.width}×{args.height} "
-          f"(rendered and labelled at {recipe.capture_width}×{recipe.capture_height}), seed {args.seed}")
-    print(f"{'workers':>7} {'images':>6} {'wall s':>7} {'images/s':>8} {'speed-up':>8} "
-          f"{'CPU s/image':>11} {'10k min (wall)':>14} {'10k min (free cores)':>20}")
+    print(
+        f"selfcam synth, {args.images} images stored at {args.width}×{args.height} "
+        f"(rendered and labelled at {recipe.capture_width}×{recipe.capture_height}), seed {args.seed}"
+    )
+    print(
+        f"{'workers':>7} {'images':>6} {'wall s':>7} {'images/s':>8} {'speed-up':>8} "
+        f"{'CPU s/image':>11} {'10k min (wall)':>14} {'10k min (free cores)':>20}"
+    )
     for row in rows:
         row["speedup_vs_first"] = row["images_per_s"] / reference["images_per_s"]
-        print(f"{row['workers']:>7} {row['images']:>6} {row['wall_s']:>7.0f} {row['images_per_s']:>8.2f} "
-              f"{row['speedup_vs_first']:>7.2f}× {row['cpu_s_per_image']:>11.3f} "
-              f"{row['minutes_for_10000_wall']:>14.0f} {row['minutes_for_10000_free_cores']:>20.0f}")
+        print(
+            f"{row['workers']:>7} {row['images']:>6} {row['wall_s']:>7.0f} {row['images_per_s']:>8.2f} "
+            f"{row['speedup_vs_first']:>7.2f}× {row['cpu_s_per_image']:>11.3f} "
+            f"{row['minutes_for_10000_wall']:>14.0f} {row['minutes_for_10000_free_cores']:>20.0f}"
+        )
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1) + "\n")
     return 0

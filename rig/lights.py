@@ -74,7 +74,7 @@ class BoardLamp(Lights):
     def __init__(self, board: LampOutput):
         super().__init__()
         if not hasattr(board, "switch_lamp"):
-            raise LightsError(f"the {type(board).__name__} has no lamp output: use switch = \"relay\" or \"none\"")
+            raise LightsError(f'the {type(board).__name__} has no lamp output: use switch = "relay" or "none"')
         self.board = board
 
     def _switch(self, on: bool) -> None:
@@ -100,8 +100,9 @@ class SerialRelay(Lights):
         try:
             self._serial = serial.Serial(port, baud, timeout=timeout, write_timeout=timeout)
         except serial.SerialException as error:
-            raise BadInput([Problem("lights", f"cannot open the relay's port: {error}", key="relay_port",
-                                    value=port)]) from None
+            raise BadInput(
+                [Problem("lights", f"cannot open the relay's port: {error}", key="relay_port", value=port)]
+            ) from None
 
     def _switch(self, on: bool) -> None:
         try:

@@ -99,9 +99,13 @@ class Matches:
     offset_scale: float = 1.0  # full-size pixels per matched pixel of the offset image
 
 
-def estimate_offset(centred_bgr: np.ndarray, offset_bgr: np.ndarray, *,
-                    method: str = "homography",
-                    settings: OffsetSettings = OffsetSettings()) -> OffsetEstimate:
+def estimate_offset(
+    centred_bgr: np.ndarray,
+    offset_bgr: np.ndarray,
+    *,
+    method: str = "homography",
+    settings: OffsetSettings = OffsetSettings(),
+) -> OffsetEstimate:
     """The offset label of ``offset_bgr`` against ``centred_bgr`` (docs/conventions.md, Labels CSV
     and Public contracts).
     The two images may differ in resolution and aspect ratio (phone and rig)."""
@@ -112,8 +116,9 @@ def estimate_offset(centred_bgr: np.ndarray, offset_bgr: np.ndarray, *,
     return estimate_from_matches(match_features(centred, offset, settings), method=method, settings=settings)
 
 
-def estimate_from_matches(matches: Matches, *, method: str = "homography",
-                          settings: OffsetSettings = OffsetSettings()) -> OffsetEstimate:
+def estimate_from_matches(
+    matches: Matches, *, method: str = "homography", settings: OffsetSettings = OffsetSettings()
+) -> OffsetEstimate:
     """The label from matches already found (e.g. one centred image's features
     matched against many offset images)."""
     if method == "mean":
@@ -124,14 +129,18 @@ def estimate_from_matches(matches: Matches, *, method: str = "homography",
 
 
 def check_image(image: np.ndarray, name: str) -> None:
-    if not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.ndim not in (2, 3) \
-            or (image.ndim == 3 and image.shape[2] not in (1, 3)) or min(image.shape[:2]) < 16:
+    if (
+        not isinstance(image, np.ndarray)
+        or image.dtype != np.uint8
+        or image.ndim not in (2, 3)
+        or (image.ndim == 3 and image.shape[2] not in (1, 3))
+        or min(image.shape[:2]) < 16
+    ):
         shape = getattr(image, "shape", None), getattr(image, "dtype", None)
         raise ValueError(f"{name}: expected a uint8 BGR or grey image of at least 16×16 pixels, got {shape}")
 
 
-def detect_features(image: np.ndarray, settings: OffsetSettings = OffsetSettings(),
-                    name: str = "image") -> Features:
+def detect_features(image: np.ndarray, settings: OffsetSettings = OffsetSettings(), name: str = "image") -> Features:
     """SIFT keypoints and descriptors; images longer than ``settings.max_side``
     are reduced first (SIFT doubles its input, so this bounds the time)."""
     check_image(image, name)
@@ -150,12 +159,18 @@ def detect_features(image: np.ndarray, settings: OffsetSettings = OffsetSettings
     return Features(points * (scale_x, scale_y), descriptors, (image.shape[1], image.shape[0]), scale_x)
 
 
-def match_features(centred: Features, offset: Features,
-                   settings: OffsetSettings = OffsetSettings()) -> Matches:
+def match_features(centred: Features, offset: Features, settings: OffsetSettings = OffsetSettings()) -> Matches:
     """The matches passing Lowe's ratio test."""
+
     def matched(index_c: list[int], index_o: list[int]) -> Matches:
-        return Matches(centred.points[index_c].reshape(-1, 2), offset.points[index_o].reshape(-1, 2),
-                       (len(centred.points), len(offset.points)), centred.size, offset.size, offset.scale)
+        return Matches(
+            centred.points[index_c].reshape(-1, 2),
+            offset.points[index_o].reshape(-1, 2),
+            (len(centred.points), len(offset.points)),
+            centred.size,
+            offset.size,
+            offset.scale,
+        )
 
     if len(centred.points) < 2 or len(offset.points) < 2:
         return matched([], [])
@@ -170,33 +185,56 @@ def match_features(centred: Features, offset: Features,
 def _failed(reason: str, matches: Matches, method: str, inliers: int = 0) -> OffsetEstimate:
     nan = math.nan
     width, height = matches.offset_size
-    return OffsetEstimate(nan, nan, nan, nan, len(matches.centred), inliers, False, reason,
-                          width, height, matches.keypoints, None, method)
+    return OffsetEstimate(
+        nan, nan, nan, nan, len(matches.centred), inliers, False, reason, width, height, matches.keypoints, None, method
+    )
 
 
-def _labelled(point: np.ndarray, matches: Matches, inliers: int, homography: np.ndarray | None,
-              method: str) -> OffsetEstimate:
+def _labelled(
+    point: np.ndarray, matches: Matches, inliers: int, homography: np.ndarray | None, method: str
+) -> OffsetEstimate:
     """The estimate for a landing point, or a failure if it is off the image."""
     width, height = matches.offset_size
     x_px, y_px = float(point[0] - width / 2.0), float(height / 2.0 - point[1])
     dx, dy = x_px / (0.5 * width), y_px / (0.5 * height)
     if abs(dx) > 1.0 or abs(dy) > 1.0:
-        return _failed(f"the centred image's centre lands outside the offset image "
-                       f"(dx = {dx:+.2f}, dy = {dy:+.2f}; labels lie in [-1, 1])",
-                       matches, method, inliers)
-    return OffsetEstimate(x_px, y_px, dx, dy, len(matches.centred), inliers, True, "",
-                          width, height, matches.keypoints, homography, method)
+        return _failed(
+            f"the centred image's centre lands outside the offset image "
+            f"(dx = {dx:+.2f}, dy = {dy:+.2f}; labels lie in [-1, 1])",
+            matches,
+            method,
+            inliers,
+        )
+    return OffsetEstimate(
+        x_px,
+        y_px,
+        dx,
+        dy,
+        len(matches.centred),
+        inliers,
+        True,
+        "",
+        width,
+        height,
+        matches.keypoints,
+        homography,
+        method,
+    )
 
 
 def _too_few(matches: Matches, settings: OffsetSettings) -> str:
     """Why the matches cannot carry a label, or "" if they might."""
     found_c, found_o = matches.keypoints
     if min(found_c, found_o) < settings.min_matches:
-        return (f"too few features: {found_c} keypoints in the centred image, {found_o} in the "
-                f"offset image (a plain or blurred view?)")
+        return (
+            f"too few features: {found_c} keypoints in the centred image, {found_o} in the "
+            f"offset image (a plain or blurred view?)"
+        )
     if len(matches.centred) < settings.min_matches:
-        return (f"too few matches: {len(matches.centred)} pass the ratio test, "
-                f"{settings.min_matches} needed (different scenes, or too little overlap?)")
+        return (
+            f"too few matches: {len(matches.centred)} pass the ratio test, "
+            f"{settings.min_matches} needed (different scenes, or too little overlap?)"
+        )
     return ""
 
 
@@ -214,17 +252,21 @@ def _homography_estimate(matches: Matches, settings: OffsetSettings) -> OffsetEs
     reason = _fit_problem(homography, inliers, len(matches.centred), centre, settings)
     if reason:
         return _failed(reason, matches, "homography", inliers)
-    return _labelled(apply_homography(homography, np.array([centre]))[0], matches, inliers,
-                     homography, "homography")
+    return _labelled(apply_homography(homography, np.array([centre]))[0], matches, inliers, homography, "homography")
 
 
 def _fit_homography(matches: Matches, settings: OffsetSettings) -> tuple[np.ndarray | None, np.ndarray | None]:
     """MAGSAC++ over the matches, then least squares over its inliers (MAGSAC's
     own polish weights points by residual; an unweighted refit is steadier at
     the centre). The threshold is in the matched images' pixels."""
-    homography, mask = cv2.findHomography(matches.centred, matches.offset, cv2.USAC_MAGSAC,
-                                          settings.ransac_px * matches.offset_scale,
-                                          maxIters=5000, confidence=0.9999)
+    homography, mask = cv2.findHomography(
+        matches.centred,
+        matches.offset,
+        cv2.USAC_MAGSAC,
+        settings.ransac_px * matches.offset_scale,
+        maxIters=5000,
+        confidence=0.9999,
+    )
     if homography is None or mask is None:
         return None, None
     mask = mask.ravel().astype(bool)
@@ -235,23 +277,30 @@ def _fit_homography(matches: Matches, settings: OffsetSettings) -> tuple[np.ndar
     return homography / homography[2, 2], mask
 
 
-def _fit_problem(homography: np.ndarray | None, inliers: int, matches: int,
-                 centre: tuple[float, float], settings: OffsetSettings) -> str:
+def _fit_problem(
+    homography: np.ndarray | None, inliers: int, matches: int, centre: tuple[float, float], settings: OffsetSettings
+) -> str:
     """Why a fitted homography cannot be trusted at the centre, or ""."""
     if homography is None:
         return f"no homography fits the {matches} matches"
     if inliers < settings.min_inliers:
         return f"too few inliers: {inliers} of {matches} matches agree, {settings.min_inliers} needed"
     if inliers < settings.min_inlier_share * matches:
-        return (f"the matches disagree: only {inliers} of {matches} fit one homography "
-                f"(repeated patterns, or a moving subject?)")
+        return (
+            f"the matches disagree: only {inliers} of {matches} fit one homography "
+            f"(repeated patterns, or a moving subject?)"
+        )
     rotation, anisotropy, scale = local_distortion(homography, centre)
     if abs(rotation) > settings.max_rotation_deg:
-        return (f"the offset image is turned {rotation:+.0f}° against the centred image "
-                f"(more than {settings.max_rotation_deg:g}°; portrait against landscape?)")
+        return (
+            f"the offset image is turned {rotation:+.0f}° against the centred image "
+            f"(more than {settings.max_rotation_deg:g}°; portrait against landscape?)"
+        )
     if anisotropy > settings.max_anisotropy or not settings.scale_range[0] <= scale <= settings.scale_range[1]:
-        return (f"implausible fit at the centre: scale {scale:.2f}, stretch {anisotropy:.2f} "
-                f"(a camera turning on a head gives neither)")
+        return (
+            f"implausible fit at the centre: scale {scale:.2f}, stretch {anisotropy:.2f} "
+            f"(a camera turning on a head gives neither)"
+        )
     return ""
 
 
@@ -263,8 +312,9 @@ def local_distortion(homography: np.ndarray, point: tuple[float, float]) -> tupl
     w = h[2, 0] * x + h[2, 1] * y + h[2, 2]
     u = (h[0, 0] * x + h[0, 1] * y + h[0, 2]) / w
     v = (h[1, 0] * x + h[1, 1] * y + h[1, 2]) / w
-    jacobian = np.array([[h[0, 0] - u * h[2, 0], h[0, 1] - u * h[2, 1]],
-                         [h[1, 0] - v * h[2, 0], h[1, 1] - v * h[2, 1]]]) / w
+    jacobian = (
+        np.array([[h[0, 0] - u * h[2, 0], h[0, 1] - u * h[2, 1]], [h[1, 0] - v * h[2, 0], h[1, 1] - v * h[2, 1]]]) / w
+    )
     determinant = float(np.linalg.det(jacobian))
     singular = np.linalg.svd(jacobian, compute_uv=False)
     if determinant <= 0 or singular[1] <= 0:
@@ -290,5 +340,4 @@ def _mean_estimate(matches: Matches, settings: OffsetSettings) -> OffsetEstimate
     if reason:
         return _failed(reason, matches, "mean")
     shift = np.mean(matches.offset - matches.centred, axis=0)
-    return _labelled(np.asarray(_centre(matches.centred_size)) + shift, matches, len(matches.centred),
-                     None, "mean")
+    return _labelled(np.asarray(_centre(matches.centred_size)) + shift, matches, len(matches.centred), None, "mean")

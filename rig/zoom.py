@@ -55,7 +55,7 @@ class DigitalZoom:
         keep = window_fraction(self.level)
         crop_w, crop_h = round(width * keep), round(height * keep)
         x0, y0 = (width - crop_w) // 2, (height - crop_h) // 2
-        return frame[y0:y0 + crop_h, x0:x0 + crop_w]
+        return frame[y0 : y0 + crop_h, x0 : x0 + crop_w]
 
     def apply(self, frame: np.ndarray) -> np.ndarray:
         """The window scaled back to the sensor's size: what a policy is shown."""

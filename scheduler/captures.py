@@ -40,9 +40,26 @@ log = logging.getLogger(__name__)
 TIMESTAMP_FORMAT = "%Y-%m-%d-%H-%M-%S"
 MANIFEST_NAME = "manifest.csv"
 MANIFEST_COLUMNS = (
-    "night", "plant_id", "status", "image", "sidecar", "time", "pan", "tilt", "zoom", "steps",
-    "converged", "policy", "model_id", "calibration_id", "rig_seconds", "fallback", "error",
-    "truth_dx", "truth_dy", "truth_zoom",
+    "night",
+    "plant_id",
+    "status",
+    "image",
+    "sidecar",
+    "time",
+    "pan",
+    "tilt",
+    "zoom",
+    "steps",
+    "converged",
+    "policy",
+    "model_id",
+    "calibration_id",
+    "rig_seconds",
+    "fallback",
+    "error",
+    "truth_dx",
+    "truth_dy",
+    "truth_zoom",
 )
 
 
@@ -132,8 +149,12 @@ def row_from_sidecar(sidecar: dict[str, Any], image: str, sidecar_path: str) -> 
     truth = sidecar.get("truth") or {}
     return {
         **{key: sidecar.get(key) for key in MANIFEST_COLUMNS if key in sidecar},
-        "plant_id": sidecar["plant_id"], "image": image, "sidecar": sidecar_path,
-        "truth_dx": truth.get("dx"), "truth_dy": truth.get("dy"), "truth_zoom": truth.get("optimal_zoom"),
+        "plant_id": sidecar["plant_id"],
+        "image": image,
+        "sidecar": sidecar_path,
+        "truth_dx": truth.get("dx"),
+        "truth_dy": truth.get("dy"),
+        "truth_zoom": truth.get("optimal_zoom"),
     }
 
 

@@ -40,15 +40,19 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     loads JAX. `selfcam --help` and a mistyped command see them all."""
     parser = argparse.ArgumentParser(
         prog="selfcam",
-        description="selfcam: an autonomous pan-tilt camera that frames and images "
-                    "each plant on a roster every night.")
+        description="selfcam: an autonomous pan-tilt camera that frames and images each plant on a roster every night.",
+    )
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for module_name in COMMAND_MODULES:
         if only is not None and _command_name(module_name) != only:
             continue
         module = importlib.import_module(module_name)
-        sub = subparsers.add_parser(module.NAME, help=_first_sentence(module.HELP), description=module.HELP,
-                                    formatter_class=argparse.RawDescriptionHelpFormatter)
+        sub = subparsers.add_parser(
+            module.NAME,
+            help=_first_sentence(module.HELP),
+            description=module.HELP,
+            formatter_class=argparse.RawDescriptionHelpFormatter,
+        )
         module.add_arguments(sub)
         sub.set_defaults(run=module.run)
     return parser
@@ -71,7 +75,7 @@ def _first_sentence(text: str) -> str:
     depth = 0
     for index, char in enumerate(paragraph):
         depth += {"(": 1, ")": -1}.get(char, 0)
-        if depth == 0 and char in ".:" and paragraph[index + 1:index + 2] in (" ", ""):
+        if depth == 0 and char in ".:" and paragraph[index + 1 : index + 2] in (" ", ""):
             paragraph = paragraph[:index]
             break
     return paragraph.replace("%", "%%")

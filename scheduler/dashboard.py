@@ -75,7 +75,7 @@ class Access:
 def offered_token() -> str | None:
     header = request.headers.get("Authorization", "")
     if header.startswith("Bearer "):
-        return header[len("Bearer "):]
+        return header[len("Bearer ") :]
     return request.form.get("token") or request.args.get("token") or request.cookies.get(TOKEN_COOKIE)
 
 
@@ -176,8 +176,13 @@ def live_jpeg(site: Site, grab: Callable[[Site], np.ndarray]) -> bytes:
         with exclusive(state_dir(site) / RIG_LOCK, "selfcam serve: live frame"):
             frame = grab(site)
     except Busy as error:
-        abort(Response(f"the rig is busy ({error}); the live frame comes back when the night is over\n",
-                       status=409, mimetype="text/plain"))
+        abort(
+            Response(
+                f"the rig is busy ({error}); the live frame comes back when the night is over\n",
+                status=409,
+                mimetype="text/plain",
+            )
+        )
     return cv2.imencode(".jpg", frame, [cv2.IMWRITE_JPEG_QUALITY, 85])[1].tobytes()
 
 
@@ -218,8 +223,9 @@ def create_app(site: Site, access: Access, grab: Callable[[Site], np.ndarray] = 
     def overview() -> str:
         nights = night_rows(store)
         latest = next(iter(nights.items()), ("", []))
-        return render_template("overview.html", status=format_status(service_status(site)), latest=latest,
-                               log_lines=last_log_lines(state))
+        return render_template(
+            "overview.html", status=format_status(service_status(site)), latest=latest, log_lines=last_log_lines(state)
+        )
 
     @app.get("/nights")
     def nights() -> str:
@@ -265,13 +271,20 @@ def create_app(site: Site, access: Access, grab: Callable[[Site], np.ndarray] = 
     @app.get("/thumbs/<path:image>")
     def thumb(image: str) -> Response:
         path = capture_path(store.root, image)
-        return Response(cache.get(file_key(path), ".jpg", lambda: thumbnail_jpeg(path)), mimetype="image/jpeg",
-                        headers={"Cache-Control": "private, max-age=86400"})
+        return Response(
+            cache.get(file_key(path), ".jpg", lambda: thumbnail_jpeg(path)),
+            mimetype="image/jpeg",
+            headers={"Cache-Control": "private, max-age=86400"},
+        )
 
     @app.get("/roster")
     def roster() -> str:
-        return render_template("roster.html", plants=load_roster(site.roster_path, site.limits).plants,
-                               problems=[], edited=request.args.get("edited"))
+        return render_template(
+            "roster.html",
+            plants=load_roster(site.roster_path, site.limits).plants,
+            problems=[],
+            edited=request.args.get("edited"),
+        )
 
     @app.post("/roster/<plant_id>")
     def roster_edit(plant_id: str) -> Response | tuple[str, int]:
@@ -279,8 +292,9 @@ def create_app(site: Site, access: Access, grab: Callable[[Site], np.ndarray] = 
             edit_plant(site.roster_path, site.limits, plant_id, form_changes(request.form))
         except BadInput as error:
             plants = load_roster(site.roster_path, site.limits).plants
-            return render_template("roster.html", plants=plants, problems=[str(p) for p in error.problems],
-                                   edited=None, refused=plant_id), 400
+            return render_template(
+                "roster.html", plants=plants, problems=[str(p) for p in error.problems], edited=None, refused=plant_id
+            ), 400
         return redirect(url_for("roster", edited=plant_id))
 
     @app.get("/live")
@@ -305,8 +319,12 @@ def serve(site: Site, host: str, port: int, token: str | None) -> int:
 
     access = Access.make(token)
     if not is_loopback(host) and not access.from_lab:
-        raise bad_input("command line", "serving beyond this computer needs the lab's token: set "
-                                        "SELFCAM_DASHBOARD_TOKEN or --token-file", key="--host", value=host)
+        raise bad_input(
+            "command line",
+            "serving beyond this computer needs the lab's token: set SELFCAM_DASHBOARD_TOKEN or --token-file",
+            key="--host",
+            value=host,
+        )
     shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
     print(f"selfcam dashboard for {site.name}: http://{shown}:{port}/?token={access.token}", flush=True)
     app = create_app(site, access)
@@ -322,7 +340,10 @@ def read_token(token_file: Path | None) -> str | None:
         if mode is None:
             raise bad_input(token_file, "no such token file", key="--token-file")
         if mode & 0o077:
-            raise bad_input(token_file, f"the token file can be read by others (mode {mode & 0o777:o}); "
-                                        "allowed: its owner only (chmod 600)", key="--token-file")
+            raise bad_input(
+                token_file,
+                f"the token file can be read by others (mode {mode & 0o777:o}); allowed: its owner only (chmod 600)",
+                key="--token-file",
+            )
         return token_file.read_text(encoding="utf-8").strip() or None
     return os.environ.get("SELFCAM_DASHBOARD_TOKEN") or None

@@ -73,9 +73,13 @@ def load_series(captures: str | Path) -> list[Capture]:
         if not row.get("image") or row.get("status") == "failed":
             continue
         latest[(row["plant_id"], row["night"])] = Capture(
-            row["plant_id"], dt.date.fromisoformat(row["night"]), dt.datetime.fromisoformat(row["time"]),
-            int(row["zoom"]) if row.get("zoom") else 0, captures / row["image"],
-            _sensor_width(captures / row["sidecar"]) if row.get("sidecar") else None)
+            row["plant_id"],
+            dt.date.fromisoformat(row["night"]),
+            dt.datetime.fromisoformat(row["time"]),
+            int(row["zoom"]) if row.get("zoom") else 0,
+            captures / row["image"],
+            _sensor_width(captures / row["sidecar"]) if row.get("sidecar") else None,
+        )
     return sorted(latest.values(), key=lambda c: (c.plant_id, c.night))
 
 
@@ -115,7 +119,7 @@ def _the_plant(mask: np.ndarray) -> np.ndarray:
         return np.zeros_like(mask)
     height, width = mask.shape
     offsets = (centroids[1:] - [width / 2, height / 2]) / [width / 2, height / 2]
-    score = stats[1:, cv2.CC_STAT_AREA] * np.exp(-(offsets ** 2).sum(axis=1) / (2 * CENTRE_SIGMA ** 2))
+    score = stats[1:, cv2.CC_STAT_AREA] * np.exp(-(offsets**2).sum(axis=1) / (2 * CENTRE_SIGMA**2))
     rings = np.array([_rings_the_centre(labels == label) for label in range(1, count)])
     if rings.all():
         return np.zeros_like(mask)
@@ -128,8 +132,14 @@ def _the_plant(mask: np.ndarray) -> np.ndarray:
         x0, y0 = boxes[chosen, 0].min() - margin, boxes[chosen, 1].min() - margin
         x1 = (boxes[chosen, 0] + boxes[chosen, 2]).max() + margin
         y1 = (boxes[chosen, 1] + boxes[chosen, 3]).max() + margin
-        near = ~chosen & ~rings & (boxes[:, 0] <= x1) & (boxes[:, 0] + boxes[:, 2] >= x0) & \
-            (boxes[:, 1] <= y1) & (boxes[:, 1] + boxes[:, 3] >= y0)
+        near = (
+            ~chosen
+            & ~rings
+            & (boxes[:, 0] <= x1)
+            & (boxes[:, 0] + boxes[:, 2] >= x0)
+            & (boxes[:, 1] <= y1)
+            & (boxes[:, 1] + boxes[:, 3] >= y0)
+        )
         if not near.any():
             break
         chosen |= near
@@ -156,7 +166,7 @@ def projected_area(image_bgr: np.ndarray, zoom: int = 0, sensor_width: int | Non
     optically zoomed view is)."""
     pixels = int(np.count_nonzero(plant_mask(image_bgr)))
     level0_pixels_per_pixel = window_fraction(zoom) * (sensor_width or image_bgr.shape[1]) / image_bgr.shape[1]
-    return pixels, pixels * level0_pixels_per_pixel ** 2
+    return pixels, pixels * level0_pixels_per_pixel**2
 
 
 def measure(series: list[Capture]) -> list[Area]:
@@ -177,7 +187,7 @@ def rank_correlation(values: list[float]) -> float | None:
     if n < 2:
         return None
     ranks = np.argsort(np.argsort(values))
-    return float(1 - 6 * np.sum((ranks - np.arange(n)) ** 2) / (n * (n ** 2 - 1)))
+    return float(1 - 6 * np.sum((ranks - np.arange(n)) ** 2) / (n * (n**2 - 1)))
 
 
 def growth_summary(areas: list[Area]) -> dict[str, dict]:
@@ -187,9 +197,13 @@ def growth_summary(areas: list[Area]) -> dict[str, dict]:
     for plant in sorted({a.plant_id for a in areas}):
         own = sorted((a for a in areas if a.plant_id == plant), key=lambda a: a.night)
         values = [a.area_px0 for a in own]
-        summary[plant] = {"nights": [a.night.isoformat() for a in own], "area_px0": values,
-                          "zoom": [a.zoom for a in own], "rank_correlation": rank_correlation(values),
-                          "growth": values[-1] / values[0] if values[0] > 0 else None}
+        summary[plant] = {
+            "nights": [a.night.isoformat() for a in own],
+            "area_px0": values,
+            "zoom": [a.zoom for a in own],
+            "rank_correlation": rank_correlation(values),
+            "growth": values[-1] / values[0] if values[0] > 0 else None,
+        }
     return summary
 
 
@@ -200,8 +214,9 @@ def contact_grid(series: list[Capture], thumb: int = 160, masks: bool = False):
 
     plants = sorted({c.plant_id for c in series})
     nights = sorted({c.night for c in series})
-    figure, axes = plt.subplots(len(plants), len(nights), squeeze=False,
-                                figsize=(1.3 * len(nights) + 0.5, 1.1 * len(plants) + 0.5))
+    figure, axes = plt.subplots(
+        len(plants), len(nights), squeeze=False, figsize=(1.3 * len(nights) + 0.5, 1.1 * len(plants) + 0.5)
+    )
     by_key = {(c.plant_id, c.night): c for c in series}
     for row, plant in enumerate(plants):
         for column, night in enumerate(nights):
@@ -245,10 +260,17 @@ def plot_growth(areas: list[Area]):
 
 def summary_html(summary: dict[str, dict]) -> str:
     """``growth_summary`` as an HTML table, for the notebook."""
+
     def cell(value: float | None, digits: int = 2) -> str:
         return "-" if value is None else f"{value:.{digits}f}"
-    rows = "".join(f"<tr><td>{html.escape(plant)}</td><td>{len(s['nights'])}</td><td>{cell(s['area_px0'][0], 0)}</td>"
-                   f"<td>{cell(s['area_px0'][-1], 0)}</td><td>{cell(s['growth'])}</td>"
-                   f"<td>{cell(s['rank_correlation'])}</td></tr>" for plant, s in summary.items())
-    return ("<table><tr><th>plant</th><th>nights</th><th>first area (px at zoom 0)</th><th>last area</th>"
-            "<th>last / first</th><th>rank correlation with time</th></tr>" + rows + "</table>")
+
+    rows = "".join(
+        f"<tr><td>{html.escape(plant)}</td><td>{len(s['nights'])}</td><td>{cell(s['area_px0'][0], 0)}</td>"
+        f"<td>{cell(s['area_px0'][-1], 0)}</td><td>{cell(s['growth'])}</td>"
+        f"<td>{cell(s['rank_correlation'])}</td></tr>"
+        for plant, s in summary.items()
+    )
+    return (
+        "<table><tr><th>plant</th><th>nights</th><th>first area (px at zoom 0)</th><th>last area</th>"
+        "<th>last / first</th><th>rank correlation with time</th></tr>" + rows + "</table>"
+    )

@@ -93,12 +93,14 @@ class Journal:
         fire = dt.datetime.fromisoformat(fire_time)
         runs = self.runs()
         return next((run for run in runs if fire_time in run.serves), None) or next(
-            (run for run in runs if dt.datetime.fromisoformat(run.started) >= fire), None)
+            (run for run in runs if dt.datetime.fromisoformat(run.started) >= fire), None
+        )
 
     def start_run(self, origin: str, plants: list[str], policy: str, scheduled_for: str | None) -> Run:
         run_id = uuid.uuid4().hex[:12]
-        self.append("run", run_id, origin=origin, scheduled_for=scheduled_for, plants=plants, policy=policy,
-                    pid=os.getpid())
+        self.append(
+            "run", run_id, origin=origin, scheduled_for=scheduled_for, plants=plants, policy=policy, pid=os.getpid()
+        )
         return self._run(run_id)
 
     def resume(self, run: Run, scheduled_for: str | None) -> Run:
@@ -113,8 +115,13 @@ def _fold(runs: dict[str, Run], record: dict[str, Any]) -> None:
     """Apply one journal event to the runs it describes."""
     event, run = record["event"], runs.get(record["run"])
     if event == "run":
-        runs[record["run"]] = Run(record["run"], record["origin"], record["time"], list(record["plants"]),
-                                  serves=[record["scheduled_for"]] if record.get("scheduled_for") else [])
+        runs[record["run"]] = Run(
+            record["run"],
+            record["origin"],
+            record["time"],
+            list(record["plants"]),
+            serves=[record["scheduled_for"]] if record.get("scheduled_for") else [],
+        )
         return
     if run is None:
         return  # a recovery note written before any run of this night
@@ -153,9 +160,11 @@ class Recovery:
         return bool(self.removed or self.rows_restored or self.adopted)
 
     def describe(self) -> str:
-        parts = [f"{len(self.removed)} unfinished file(s) removed" if self.removed else "",
-                 f"{len(self.rows_restored)} manifest row(s) restored" if self.rows_restored else "",
-                 f"{len(self.adopted)} capture(s) adopted" if self.adopted else ""]
+        parts = [
+            f"{len(self.removed)} unfinished file(s) removed" if self.removed else "",
+            f"{len(self.rows_restored)} manifest row(s) restored" if self.rows_restored else "",
+            f"{len(self.adopted)} capture(s) adopted" if self.adopted else "",
+        ]
         return ", ".join(p for p in parts if p)
 
 
@@ -172,14 +181,27 @@ def recover(store: CaptureStore, journal: Journal, run: Run | None) -> Recovery:
             recovery.rows_restored.append(image)
         plant = sidecar.get("plant_id")
         if run is not None and sidecar.get("run") == run.id and plant not in run.done:
-            journal.append("plant", run.id, plant=plant, status=sidecar.get("status"), image=image,
-                           fallback=sidecar.get("fallback", ""), error=sidecar.get("error", ""),
-                           attempts=sidecar.get("attempts", 1), adopted=True)
+            journal.append(
+                "plant",
+                run.id,
+                plant=plant,
+                status=sidecar.get("status"),
+                image=image,
+                fallback=sidecar.get("fallback", ""),
+                error=sidecar.get("error", ""),
+                attempts=sidecar.get("attempts", 1),
+                adopted=True,
+            )
             run.done[plant] = image
             recovery.adopted.append(plant)
     if recovery:
-        journal.append("recovered", run.id if run else "", removed=recovery.removed,
-                       rows_restored=recovery.rows_restored, adopted=recovery.adopted)
+        journal.append(
+            "recovered",
+            run.id if run else "",
+            removed=recovery.removed,
+            rows_restored=recovery.rows_restored,
+            adopted=recovery.adopted,
+        )
     return recovery
 
 
@@ -203,8 +225,11 @@ def audit_night(store: CaptureStore, night: dt.date, decode: bool = True) -> lis
         if decode and cv2.imread(str(paths.image), cv2.IMREAD_UNCHANGED) is None:
             problems.append(f"{image}: does not decode")
         per_run.setdefault((sidecar.get("run", ""), sidecar.get("plant_id", "")), []).append(image)
-    problems += [f"plant {plant} imaged {len(images)} times in run {run}: {', '.join(images)}"
-                 for (run, plant), images in per_run.items() if run and len(images) > 1]
+    problems += [
+        f"plant {plant} imaged {len(images)} times in run {run}: {', '.join(images)}"
+        for (run, plant), images in per_run.items()
+        if run and len(images) > 1
+    ]
     return problems
 
 

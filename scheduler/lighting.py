@@ -36,8 +36,12 @@ class LightSettings:
     @classmethod
     def of(cls, site: Site) -> LightSettings:
         lights = site.lights
-        return cls(switched=lights.switch != "none", settle_s=lights.settle_s,
-                   retry_settle_s=lights.retry_settle_s, dark_level=lights.dark_level)
+        return cls(
+            switched=lights.switch != "none",
+            settle_s=lights.settle_s,
+            retry_settle_s=lights.retry_settle_s,
+            dark_level=lights.dark_level,
+        )
 
 
 def mean_brightness(frame_bgr: np.ndarray) -> float:
@@ -59,11 +63,17 @@ def light_the_bench(lights: Lights, rig: Rig, settings: LightSettings) -> str:
         brightness = mean_brightness(rig.frame())
         if brightness >= settings.dark_level:
             return ""
-        log.warning("the first frame is too dark (mean %.1f < dark_level %.1f) %.1f s after the lamp went on",
-                    brightness, settings.dark_level, settle)
-    return (f"the first frame stayed too dark (mean brightness {brightness:.1f} < dark_level "
-            f"{settings.dark_level:g}) {settings.settle_s:g} s and again {settings.retry_settle_s:g} s after "
-            f"the lamp ({lights.name}) was switched on: check the lamp and its wiring")
+        log.warning(
+            "the first frame is too dark (mean %.1f < dark_level %.1f) %.1f s after the lamp went on",
+            brightness,
+            settings.dark_level,
+            settle,
+        )
+    return (
+        f"the first frame stayed too dark (mean brightness {brightness:.1f} < dark_level "
+        f"{settings.dark_level:g}) {settings.settle_s:g} s and again {settings.retry_settle_s:g} s after "
+        f"the lamp ({lights.name}) was switched on: check the lamp and its wiring"
+    )
 
 
 def switch_off(lights: Lights) -> None:

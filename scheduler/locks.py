@@ -30,8 +30,9 @@ class Busy(Exception):
 
 
 @contextlib.contextmanager
-def exclusive(path: Path, purpose: str, wait_s: float = 0.0, poll_s: float = 1.0,
-              give_up: Callable[[], bool] = lambda: False) -> Iterator[None]:
+def exclusive(
+    path: Path, purpose: str, wait_s: float = 0.0, poll_s: float = 1.0, give_up: Callable[[], bool] = lambda: False
+) -> Iterator[None]:
     """Hold an exclusive lock on ``path`` for the ``with`` block. Waits up to
     ``wait_s`` (polling, so ``give_up`` can end the wait), then raises Busy."""
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -39,8 +40,11 @@ def exclusive(path: Path, purpose: str, wait_s: float = 0.0, poll_s: float = 1.0
     try:
         _acquire(fd, path, wait_s, poll_s, give_up)
         os.ftruncate(fd, 0)
-        os.write(fd, f"pid {os.getpid()} since {dt.datetime.now().astimezone().isoformat(timespec='seconds')}: "
-                     f"{purpose}\n".encode())
+        os.write(
+            fd,
+            f"pid {os.getpid()} since {dt.datetime.now().astimezone().isoformat(timespec='seconds')}: "
+            f"{purpose}\n".encode(),
+        )
         try:
             yield
         finally:

@@ -151,8 +151,9 @@ class PolicyRun:
             self.best = (score, step, pose, action)
 
 
-def centre_plant(ctx: NightContext, plant: Plant, on_step: Callable[[int, Action], None] | None = None
-                 ) -> tuple[np.ndarray, PlantResult]:
+def centre_plant(
+    ctx: NightContext, plant: Plant, on_step: Callable[[int, Action], None] | None = None
+) -> tuple[np.ndarray, PlantResult]:
     """Drive the rig onto one plant; return the final frame and what happened."""
     started = ctx.rig.clock.now()
     if ctx.fallback_policy is None:
@@ -180,21 +181,38 @@ def _centre_with_fallbacks(ctx: NightContext, plant: Plant, on_step) -> tuple[np
         result = _result(plant, last, fallback="" if last.policy is ctx.policy else last.policy.name, error=reasons)
         frame = last.frame
     result.trace = [step for run in runs for step in run.trace]
-    result.policy_runs = [{"policy": r.policy.name, "model_id": r.policy.model_id, "outcome": r.outcome,
-                           "reason": r.reason, "steps": r.steps} for r in runs]
+    result.policy_runs = [
+        {
+            "policy": r.policy.name,
+            "model_id": r.policy.model_id,
+            "outcome": r.outcome,
+            "reason": r.reason,
+            "steps": r.steps,
+        }
+        for r in runs
+    ]
     return frame, result
 
 
 def _result(plant: Plant, run: PolicyRun, fallback: str, error: str = "") -> PlantResult:
     if run.best_step is not None:  # said in the manifest's fallback column as in the sidecar
         fallback = "+".join(part for part in (fallback, BEST_FRAME) if part)
-    return PlantResult(plant, status="converged" if run.outcome == "converged" else "not_converged",
-                       steps=run.steps, pose=run.pose, action=run.action, fallback=fallback, error=error,
-                       trace=list(run.trace), best_step=run.best_step)
+    return PlantResult(
+        plant,
+        status="converged" if run.outcome == "converged" else "not_converged",
+        steps=run.steps,
+        pose=run.pose,
+        action=run.action,
+        fallback=fallback,
+        error=error,
+        trace=list(run.trace),
+        best_step=run.best_step,
+    )
 
 
-def drive(ctx: NightContext, plant: Plant, policy: Policy, on_step: Callable[[int, Action], None] | None,
-          checked: bool) -> PolicyRun:
+def drive(
+    ctx: NightContext, plant: Plant, policy: Policy, on_step: Callable[[int, Action], None] | None, checked: bool
+) -> PolicyRun:
     """One policy's loop from the stored position. ``checked``: a misbehaving
     policy ends its run as "misbehaved" (else its ValueError fails the plant,
     and it may wander and oscillate until the step limit)."""
@@ -206,8 +224,16 @@ def drive(ctx: NightContext, plant: Plant, policy: Policy, on_step: Callable[[in
         action, problem = _ask(policy, run.frame, pose.zoom, checked)
         if problem:
             return _misbehaved(run, f"at move {step}: {problem}")
-        run.trace.append({"step": step, "policy": policy.name, "pan": pose.pan, "tilt": pose.tilt,
-                          "zoom": pose.zoom, **action.as_dict()})
+        run.trace.append(
+            {
+                "step": step,
+                "policy": policy.name,
+                "pan": pose.pan,
+                "tilt": pose.tilt,
+                "zoom": pose.zoom,
+                **action.as_dict(),
+            }
+        )
         run.action, run.steps = action, step
         run.consider(step, pose, action)
         if on_step:
@@ -289,17 +315,26 @@ def wander(plant: Plant, target: tuple[float, float, int], limit: float) -> str:
     away = max(abs(pan - plant.pan), abs(tilt - plant.tilt))
     if away <= limit:
         return ""
-    return (f"would move to pan {pan:.2f}°, tilt {tilt:.2f}°, {away:.1f}° from the stored position "
-            f"(more than max_wander_deg = {limit:g}°: another plant's place)")
+    return (
+        f"would move to pan {pan:.2f}°, tilt {tilt:.2f}°, {away:.1f}° from the stored position "
+        f"(more than max_wander_deg = {limit:g}°: another plant's place)"
+    )
 
 
 def next_pose(ctx: NightContext, frame: np.ndarray, pose: Pose, action: Action) -> tuple[float, float, int]:
     """Where an action sends the head: the offset through the calibration,
     kept inside the soft limits; the zoom kept inside its levels."""
     height, width = frame.shape[:2]
-    pan, tilt = ctx.calibration.offset_to_target(action.dx, action.dy, width=width, height=height,
-                                                 zoom_level=pose.zoom, pan=pose.pan, tilt=pose.tilt,
-                                                 method=ctx.settings.conversion)
+    pan, tilt = ctx.calibration.offset_to_target(
+        action.dx,
+        action.dy,
+        width=width,
+        height=height,
+        zoom_level=pose.zoom,
+        pan=pose.pan,
+        tilt=pose.tilt,
+        method=ctx.settings.conversion,
+    )
     pan, tilt = ctx.rig.gimbal.limits.clamp(pan, tilt)
     return pan, tilt, clamp_level(pose.zoom + action.dz)
 
@@ -309,8 +344,12 @@ def _check_action(action: Action) -> None:
         raise ValueError(f"policy returned a non-finite offset dx={action.dx}, dy={action.dy}, dz={action.dz}")
 
 
-def image_plant(ctx: NightContext, plant: Plant, truth: Callable[[str], dict] | None = None,
-                on_step: Callable[[int, Action], None] | None = None) -> PlantResult:
+def image_plant(
+    ctx: NightContext,
+    plant: Plant,
+    truth: Callable[[str], dict] | None = None,
+    on_step: Callable[[int, Action], None] | None = None,
+) -> PlantResult:
     """Centre one plant, save its image, sidecar and manifest row. A camera or
     gimbal failure is retried (``ctx.retry``), then recorded as a failed row;
     it does not stop the night. Raises DiskFull when the image cannot be saved
@@ -342,14 +381,15 @@ def image_plant(ctx: NightContext, plant: Plant, truth: Callable[[str], dict] | 
     return result
 
 
-def _failed(ctx: NightContext, plant: Plant, error: str, attempts: int, device: bool = False,
-            gone: bool = False) -> PlantResult:
-    result = PlantResult(plant, status="failed", error=error, attempts=attempts, device_failure=device,
-                         device_gone=gone)
+def _failed(
+    ctx: NightContext, plant: Plant, error: str, attempts: int, device: bool = False, gone: bool = False
+) -> PlantResult:
+    result = PlantResult(
+        plant, status="failed", error=error, attempts=attempts, device_failure=device, device_gone=gone
+    )
     taken = ctx.clock_to_time(ctx.rig.clock.now())
     ctx.store.append(_record(ctx, result, taken))
-    ctx.on_event("plant", plant=plant.id, status=result.status, image="", error=error, fallback="",
-                 attempts=attempts)
+    ctx.on_event("plant", plant=plant.id, status=result.status, image="", error=error, fallback="", attempts=attempts)
     return result
 
 
@@ -367,8 +407,15 @@ def _save(ctx: NightContext, frame: np.ndarray, result: PlantResult) -> None:
         raise
     result.image = ctx.store.relative(paths.image)
     ctx.store.append(row_from_sidecar(sidecar, result.image, ctx.store.relative(paths.sidecar)))
-    ctx.on_event("plant", plant=result.plant.id, status=result.status, image=result.image, error=result.error,
-                 fallback=result.fallback, attempts=result.attempts)
+    ctx.on_event(
+        "plant",
+        plant=result.plant.id,
+        status=result.status,
+        image=result.image,
+        error=result.error,
+        fallback=result.fallback,
+        attempts=result.attempts,
+    )
 
 
 class NightWatcher:
@@ -389,9 +436,13 @@ class NightProgress:
     message: str = ""
 
 
-def image_night(ctx: NightContext, plants: list[Plant], truth: Callable[[str], dict] | None = None,
-                should_stop: Callable[[], bool] = lambda: False, watcher: NightWatcher = NightWatcher()
-                ) -> NightProgress:
+def image_night(
+    ctx: NightContext,
+    plants: list[Plant],
+    truth: Callable[[str], dict] | None = None,
+    should_stop: Callable[[], bool] = lambda: False,
+    watcher: NightWatcher = NightWatcher(),
+) -> NightProgress:
     """Image the plants in order until done, or until a stop request, too
     little disk, or a device that keeps failing stops the night cleanly."""
     progress = NightProgress()
@@ -411,25 +462,29 @@ def image_night(ctx: NightContext, plants: list[Plant], truth: Callable[[str], d
         if gone_in_a_row >= GONE_PLANTS_TO_STOP:
             message = f"the gimbal is gone (last: {result.error}); check it and run the night again"
         elif 0 < ctx.retry.stop_after_failed_plants <= failed_in_a_row:
-            message = (f"{failed_in_a_row} plants in a row failed on the camera or gimbal (last: {result.error}); "
-                       "check them and run the night again")
+            message = (
+                f"{failed_in_a_row} plants in a row failed on the camera or gimbal (last: {result.error}); "
+                "check them and run the night again"
+            )
         else:
             continue
-        _record_untried(ctx, plants[index + 1:], progress, watcher, message)
+        _record_untried(ctx, plants[index + 1 :], progress, watcher, message)
         return _stop(progress, "devices", message)
     return progress
 
 
-def stopped_before_start(ctx: NightContext, plants: list[Plant], watcher: NightWatcher, reason: str,
-                         message: str) -> NightProgress:
+def stopped_before_start(
+    ctx: NightContext, plants: list[Plant], watcher: NightWatcher, reason: str, message: str
+) -> NightProgress:
     """A night that cannot begin (its lamp stays dark): every plant recorded as not tried."""
     progress = NightProgress()
     _record_untried(ctx, plants, progress, watcher, message)
     return _stop(progress, reason, message)
 
 
-def _record_untried(ctx: NightContext, plants: list[Plant], progress: NightProgress, watcher: NightWatcher,
-                    why: str) -> None:
+def _record_untried(
+    ctx: NightContext, plants: list[Plant], progress: NightProgress, watcher: NightWatcher, why: str
+) -> None:
     """A night stopped for its devices still accounts for every plant: each one
     it will not try gets a failed row saying why (a rerun tries them again)."""
     for plant in plants:
@@ -449,20 +504,34 @@ def check_free_space(ctx: NightContext) -> None:
         return
     free = ctx.free_bytes() if ctx.free_bytes else ctx.store.free_bytes()
     if free < ctx.min_free_bytes:
-        raise DiskFull(f"only {free / 1e6:.0f} MB free in {ctx.store.root}, below the site's "
-                       f"min_free_mb = {ctx.min_free_bytes / 1e6:.0f}")
+        raise DiskFull(
+            f"only {free / 1e6:.0f} MB free in {ctx.store.root}, below the site's "
+            f"min_free_mb = {ctx.min_free_bytes / 1e6:.0f}"
+        )
 
 
 def _record(ctx: NightContext, result: PlantResult, taken: dt.datetime) -> dict:
     """What the sidecar and the manifest row share."""
     pose, truth = result.pose, result.truth or {}
     return {
-        "night": ctx.night.isoformat(), "plant_id": result.plant.id, "status": result.status,
-        "time": taken.isoformat(), "pan": pose.pan if pose else None, "tilt": pose.tilt if pose else None,
-        "zoom": pose.zoom if pose else None, "steps": result.steps, "converged": result.converged,
-        "policy": ctx.policy.name, "model_id": ctx.policy.model_id, "calibration_id": ctx.calibration.id,
-        "rig_seconds": result.rig_seconds, "fallback": result.fallback, "error": result.error,
-        "truth_dx": truth.get("dx"), "truth_dy": truth.get("dy"), "truth_zoom": truth.get("optimal_zoom"),
+        "night": ctx.night.isoformat(),
+        "plant_id": result.plant.id,
+        "status": result.status,
+        "time": taken.isoformat(),
+        "pan": pose.pan if pose else None,
+        "tilt": pose.tilt if pose else None,
+        "zoom": pose.zoom if pose else None,
+        "steps": result.steps,
+        "converged": result.converged,
+        "policy": ctx.policy.name,
+        "model_id": ctx.policy.model_id,
+        "calibration_id": ctx.calibration.id,
+        "rig_seconds": result.rig_seconds,
+        "fallback": result.fallback,
+        "error": result.error,
+        "truth_dx": truth.get("dx"),
+        "truth_dy": truth.get("dy"),
+        "truth_zoom": truth.get("optimal_zoom"),
     }
 
 
@@ -470,12 +539,22 @@ def _sidecar(ctx: NightContext, result: PlantResult, taken: dt.datetime, image_n
     plant = result.plant
     record = {key: value for key, value in _record(ctx, result, taken).items() if not key.startswith("truth_")}
     return {
-        "image": image_name, **record, "name": plant.name, "species": plant.species,
-        "treatment": plant.treatment, "timezone": str(taken.tzinfo),
+        "image": image_name,
+        **record,
+        "name": plant.name,
+        "species": plant.species,
+        "treatment": plant.treatment,
+        "timezone": str(taken.tzinfo),
         "stored_position": {"pan": plant.pan, "tilt": plant.tilt, "zoom": plant.zoom},
-        "conversion": ctx.settings.conversion, "rig_id": ctx.rig_id, "attempts": result.attempts,
-        "final_action": result.action.as_dict() if result.action else None, "best_view_step": result.best_step,
+        "conversion": ctx.settings.conversion,
+        "rig_id": ctx.rig_id,
+        "attempts": result.attempts,
+        "final_action": result.action.as_dict() if result.action else None,
+        "best_view_step": result.best_step,
         "saved_pixels": "upsampled" if ctx.save_upsampled else ctx.rig.zoom.pixels,
         "sensor_size": list(ctx.rig.camera.resolution),
-        "policy_runs": result.policy_runs, "truth": result.truth, "trace": result.trace, **ctx.extra_sidecar,
+        "policy_runs": result.policy_runs,
+        "truth": result.truth,
+        "trace": result.trace,
+        **ctx.extra_sidecar,
     }

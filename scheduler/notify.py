@@ -116,8 +116,12 @@ def smtp_password(settings: NotifySettings) -> str:
     if settings.smtp_password_env:
         value = os.environ.get(settings.smtp_password_env)
         if value is None:
-            raise bad_input("notify", f"the environment variable {settings.smtp_password_env} is not set",
-                            key="smtp_password_env", value=settings.smtp_password_env)
+            raise bad_input(
+                "notify",
+                f"the environment variable {settings.smtp_password_env} is not set",
+                key="smtp_password_env",
+                value=settings.smtp_password_env,
+            )
         return value
     if settings.smtp_password_file is not None:
         path = settings.smtp_password_file
@@ -126,8 +130,12 @@ def smtp_password(settings: NotifySettings) -> str:
         except OSError as error:
             raise bad_input(path, f"cannot read the SMTP password file: {error}", key="smtp_password_file") from None
         if mode & (stat.S_IRWXG | stat.S_IRWXO):
-            raise bad_input(path, f"the SMTP password file can be read by others (mode {stat.S_IMODE(mode):o}); "
-                                  f"allowed: readable by its owner only (chmod 600)", key="smtp_password_file")
+            raise bad_input(
+                path,
+                f"the SMTP password file can be read by others (mode {stat.S_IMODE(mode):o}); "
+                f"allowed: readable by its owner only (chmod 600)",
+                key="smtp_password_file",
+            )
         return path.read_text(encoding="utf-8").strip()
     return ""
 
@@ -150,8 +158,12 @@ def send_email(summary: NightSummary, settings: NotifySettings, password: str) -
 def send_webhook(summary: NightSummary, settings: NotifySettings) -> None:
     """POST the summary as JSON; any answer but 2xx is a failure."""
     body = json.dumps(summary.as_json()).encode("utf-8")
-    request = urllib.request.Request(settings.webhook_url, data=body, method="POST",
-                                     headers={"Content-Type": "application/json", "User-Agent": "selfcam"})
+    request = urllib.request.Request(
+        settings.webhook_url,
+        data=body,
+        method="POST",
+        headers={"Content-Type": "application/json", "User-Agent": "selfcam"},
+    )
     with urllib.request.urlopen(request, timeout=settings.timeout_s) as response:
         if not 200 <= response.status < 300:
             raise OSError(f"the webhook answered HTTP {response.status}")
@@ -184,8 +196,12 @@ class Notifier:
             entry["pending"] = [c for c in entry["pending"] if not self._deliver(c, NightSummary(**entry["summary"]))]
             if entry["pending"]:
                 atomic_write_text(path, json.dumps(entry, indent=2) + "\n")
-                log.warning("notify: %s not delivered over %s; kept in %s", entry["summary"]["night"],
-                            ", ".join(entry["pending"]), path)
+                log.warning(
+                    "notify: %s not delivered over %s; kept in %s",
+                    entry["summary"]["night"],
+                    ", ".join(entry["pending"]),
+                    path,
+                )
                 return False
             path.unlink()
         return True
@@ -208,8 +224,14 @@ class Notifier:
                 log.info("notify: %s sent by %s", summary.subject, channel)
                 return True
             except Exception as error:  # a message must never break the night: log every kind of failure
-                log.warning("notify: %s failed (try %d of %d): %s: %s", channel, attempt + 1,
-                            self.settings.retries + 1, type(error).__name__, error)
+                log.warning(
+                    "notify: %s failed (try %d of %d): %s: %s",
+                    channel,
+                    attempt + 1,
+                    self.settings.retries + 1,
+                    type(error).__name__,
+                    error,
+                )
             if attempt < self.settings.retries:
                 self.sleep(wait)
                 wait *= 2
@@ -219,18 +241,30 @@ class Notifier:
 def settings_from_site(site: Site) -> NotifySettings:
     n = site.notify
     return NotifySettings(
-        email_to=n.email_to, email_from=n.email_from, smtp_host=n.smtp_host, smtp_port=n.smtp_port,
-        smtp_user=n.smtp_user, smtp_password_env=n.smtp_password_env,
+        email_to=n.email_to,
+        email_from=n.email_from,
+        smtp_host=n.smtp_host,
+        smtp_port=n.smtp_port,
+        smtp_user=n.smtp_user,
+        smtp_password_env=n.smtp_password_env,
         smtp_password_file=resolve(site.path, n.smtp_password_file) if n.smtp_password_file else None,
         smtp_ca_file=resolve(site.path, n.smtp_ca_file) if n.smtp_ca_file else None,
-        webhook_url=n.webhook_url, retries=n.retries, backoff_s=n.backoff_s, timeout_s=n.timeout_s)
+        webhook_url=n.webhook_url,
+        retries=n.retries,
+        backoff_s=n.backoff_s,
+        timeout_s=n.timeout_s,
+    )
 
 
 def summary_of_outcome(site: Site, outcome: NightOutcome) -> NightSummary:
     """The summary of a night that ran (or was found already done)."""
     night = outcome.night.isoformat()
-    base = dict(site=site.name, night=night, disk_free_gb=disk_free_gb(site.output),
-                report=f"selfcam report --night {night} --site {site.path}")
+    base = dict(
+        site=site.name,
+        night=night,
+        disk_free_gb=disk_free_gb(site.output),
+        report=f"selfcam report --night {night} --site {site.path}",
+    )
     if outcome.run is None:
         return NightSummary(**base, status="not run", detail=outcome.skipped, imaged=outcome.already_done)
     progress = outcome.progress
@@ -240,14 +274,22 @@ def summary_of_outcome(site: Site, outcome: NightOutcome) -> NightSummary:
     if progress.stopped:
         detail.append(f"stopped ({progress.stopped}): {progress.message}")
     return NightSummary(
-        **base, status="stopped" if progress.stopped else "finished", detail="; ".join(detail),
+        **base,
+        status="stopped" if progress.stopped else "finished",
+        detail="; ".join(detail),
         imaged=outcome.already_done + [r.plant.id for r in outcome.results if r.image],
         failed={r.plant.id: r.error for r in outcome.results if r.status == "failed"},
-        fallbacks={r.plant.id: r.fallback for r in outcome.results if r.fallback})
+        fallbacks={r.plant.id: r.fallback for r in outcome.results if r.fallback},
+    )
 
 
 def summary_of_problem(site: Site, night: str, status: str, detail: str) -> NightSummary:
     """The summary of a night that crashed, was missed, or could not start."""
-    return NightSummary(site=site.name, night=night, status=status, detail=detail,
-                        disk_free_gb=disk_free_gb(site.output),
-                        report=f"selfcam schedule --site {site.path} --status")
+    return NightSummary(
+        site=site.name,
+        night=night,
+        status=status,
+        detail=detail,
+        disk_free_gb=disk_free_gb(site.output),
+        report=f"selfcam schedule --site {site.path} --status",
+    )

@@ -62,10 +62,19 @@ def default_report_path(captures: Path, night: dt.date) -> Path:
 
 def render(record: NightRecord, site_name: str = "") -> str:
     title = f"selfcam night {record.night.isoformat()}" + (f" — {site_name}" if site_name else "")
-    body = [f"<h1>{_e(title)}</h1>", _runs_section(record), _contact_sheet(record), _plants_section(record),
-            _steps_section(record), _problems_section(record), _audit_section(record)]
-    return (f"<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><title>{_e(title)}</title>"
-            f"<style>{STYLE}</style></head><body>\n" + "\n".join(body) + "\n</body></html>\n")
+    body = [
+        f"<h1>{_e(title)}</h1>",
+        _runs_section(record),
+        _contact_sheet(record),
+        _plants_section(record),
+        _steps_section(record),
+        _problems_section(record),
+        _audit_section(record),
+    ]
+    return (
+        f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8"><title>{_e(title)}</title>'
+        f"<style>{STYLE}</style></head><body>\n" + "\n".join(body) + "\n</body></html>\n"
+    )
 
 
 STYLE = """
@@ -81,11 +90,38 @@ details{margin:.3em 0}
 def _runs_section(record: NightRecord) -> str:
     if not record.runs:
         return "<h2>Runs</h2><p>No journal for this night (captures made before the journal existed).</p>"
-    rows = [[run.id, run.origin, run.started, run.ended or "-", run.state + (f" ({run.stop_reason})" if run.stop_reason
-             else ""), run.resumes, len(run.done), len(run.failed), len(run.fallbacks), run.retries, run.stop_message]
-            for run in record.runs]
-    return "<h2>Runs</h2>" + _table(["run", "origin", "started (UTC)", "ended (UTC)", "state", "resumes", "imaged",
-                                     "failed", "fallbacks", "retries", "message"], rows)
+    rows = [
+        [
+            run.id,
+            run.origin,
+            run.started,
+            run.ended or "-",
+            run.state + (f" ({run.stop_reason})" if run.stop_reason else ""),
+            run.resumes,
+            len(run.done),
+            len(run.failed),
+            len(run.fallbacks),
+            run.retries,
+            run.stop_message,
+        ]
+        for run in record.runs
+    ]
+    return "<h2>Runs</h2>" + _table(
+        [
+            "run",
+            "origin",
+            "started (UTC)",
+            "ended (UTC)",
+            "state",
+            "resumes",
+            "imaged",
+            "failed",
+            "fallbacks",
+            "retries",
+            "message",
+        ],
+        rows,
+    )
 
 
 def _in_roster_order(record: NightRecord, rows: list[dict[str, str]]) -> list[dict[str, str]]:
@@ -100,14 +136,20 @@ def _contact_sheet(record: NightRecord) -> str:
         if not row.get("image") or row["image"] not in record.sidecars:
             continue
         thumb = _thumbnail(record.captures / row["image"])
-        caption = (f"<b>{_e(row['plant_id'])}</b> {_e(row['time'][11:19])} "
-                   f"<span class=\"{_e(row['status'])}\">{_e(row['status'])}</span> zoom {_e(row['zoom'])}"
-                   + (f" · fallback {_e(row['fallback'])}" if row.get("fallback") else ""))
-        image = f"<img alt=\"{_e(row['image'])}\" src=\"data:image/jpeg;base64,{thumb}\">" if thumb else \
-            "<p class=\"problem\">does not decode</p>"
+        caption = (
+            f"<b>{_e(row['plant_id'])}</b> {_e(row['time'][11:19])} "
+            f'<span class="{_e(row["status"])}">{_e(row["status"])}</span> zoom {_e(row["zoom"])}'
+            + (f" · fallback {_e(row['fallback'])}" if row.get("fallback") else "")
+        )
+        image = (
+            f'<img alt="{_e(row["image"])}" src="data:image/jpeg;base64,{thumb}">'
+            if thumb
+            else '<p class="problem">does not decode</p>'
+        )
         figures.append(f"<figure>{image}<figcaption>{caption}</figcaption></figure>")
-    return "<h2>Contact sheet</h2>" + (f"<div class=\"sheet\">{''.join(figures)}</div>" if figures else
-                                       "<p>No images this night.</p>")
+    return "<h2>Contact sheet</h2>" + (
+        f'<div class="sheet">{"".join(figures)}</div>' if figures else "<p>No images this night.</p>"
+    )
 
 
 def _thumbnail(path: Path) -> str:
@@ -121,15 +163,45 @@ def _thumbnail(path: Path) -> str:
 
 
 def _plants_section(record: NightRecord) -> str:
-    rows = [[row["plant_id"], record.sidecars.get(row["image"], {}).get("name", ""),
-             f"<span class=\"{_e(row['status'])}\">{_e(row['status'])}</span>", row["steps"], row["pan"], row["tilt"],
-             row["zoom"], row["policy"], row["fallback"] or "-",
-             record.sidecars.get(row["image"], {}).get("attempts", "-"), row["image"] or "-", row["error"]]
-            for row in _in_roster_order(record, record.rows)]
-    rows += [[plant, "", "<span class=\"failed\">not imaged</span>", "", "", "", "", "", "", "", "-", why]
-             for plant, why in _not_imaged(record).items()]
-    return "<h2>Plants</h2>" + _table(["plant", "name", "status", "moves", "pan °", "tilt °", "zoom", "policy",
-                                       "fallback", "tries", "image", "why / error"], rows, raw_columns={2})
+    rows = [
+        [
+            row["plant_id"],
+            record.sidecars.get(row["image"], {}).get("name", ""),
+            f'<span class="{_e(row["status"])}">{_e(row["status"])}</span>',
+            row["steps"],
+            row["pan"],
+            row["tilt"],
+            row["zoom"],
+            row["policy"],
+            row["fallback"] or "-",
+            record.sidecars.get(row["image"], {}).get("attempts", "-"),
+            row["image"] or "-",
+            row["error"],
+        ]
+        for row in _in_roster_order(record, record.rows)
+    ]
+    rows += [
+        [plant, "", '<span class="failed">not imaged</span>', "", "", "", "", "", "", "", "-", why]
+        for plant, why in _not_imaged(record).items()
+    ]
+    return "<h2>Plants</h2>" + _table(
+        [
+            "plant",
+            "name",
+            "status",
+            "moves",
+            "pan °",
+            "tilt °",
+            "zoom",
+            "policy",
+            "fallback",
+            "tries",
+            "image",
+            "why / error",
+        ],
+        rows,
+        raw_columns={2},
+    )
 
 
 def _not_imaged(record: NightRecord) -> dict[str, str]:
@@ -138,8 +210,11 @@ def _not_imaged(record: NightRecord) -> dict[str, str]:
         return {}
     run, with_rows = record.runs[-1], {row["plant_id"] for row in record.rows}
     left = [p for p in run.plants if p not in run.done and p not in with_rows]
-    reason = f"the run stopped ({run.stop_reason}): {run.stop_message}" if run.stop_reason else (
-        "the run was interrupted" if run.state == "interrupted" else "")
+    reason = (
+        f"the run stopped ({run.stop_reason}): {run.stop_message}"
+        if run.stop_reason
+        else ("the run was interrupted" if run.state == "interrupted" else "")
+    )
     return {plant: reason for plant in left}
 
 
@@ -147,23 +222,43 @@ def _steps_section(record: NightRecord) -> str:
     parts = []
     for image, sidecar in record.sidecars.items():
         trace = sidecar.get("trace") or []
-        runs = "; ".join(f"{r['policy']}: {r['outcome']}" + (f" ({r['reason']})" if r.get("reason") else "")
-                         for r in sidecar.get("policy_runs") or [])
-        rows = [[s.get("step"), s.get("policy", ""), _num(s.get("pan")), _num(s.get("tilt")), s.get("zoom"),
-                 _num(s.get("dx")), _num(s.get("dy")), s.get("dz"), s.get("converged")] for s in trace]
-        parts.append(f"<details><summary>{_e(sidecar.get('plant_id', image))}: {len(trace)} frames"
-                     f"{' — ' + _e(runs) if runs else ''}</summary>"
-                     + _table(["step", "policy", "pan °", "tilt °", "zoom", "dx", "dy", "dz", "converged"], rows)
-                     + "</details>")
+        runs = "; ".join(
+            f"{r['policy']}: {r['outcome']}" + (f" ({r['reason']})" if r.get("reason") else "")
+            for r in sidecar.get("policy_runs") or []
+        )
+        rows = [
+            [
+                s.get("step"),
+                s.get("policy", ""),
+                _num(s.get("pan")),
+                _num(s.get("tilt")),
+                s.get("zoom"),
+                _num(s.get("dx")),
+                _num(s.get("dy")),
+                s.get("dz"),
+                s.get("converged"),
+            ]
+            for s in trace
+        ]
+        parts.append(
+            f"<details><summary>{_e(sidecar.get('plant_id', image))}: {len(trace)} frames"
+            f"{' — ' + _e(runs) if runs else ''}</summary>"
+            + _table(["step", "policy", "pan °", "tilt °", "zoom", "dx", "dy", "dz", "converged"], rows)
+            + "</details>"
+        )
     return "<h2>Steps</h2>" + ("".join(parts) or "<p>No images this night.</p>")
 
 
 def _problems_section(record: NightRecord) -> str:
-    rows = [[e["time"], e["event"], e.get("plant", ""), _event_detail(e)] for e in record.events
-            if e["event"] in ("retry", "stopped", "recovered", "resume") or
-            (e["event"] == "plant" and (e.get("error") or e.get("fallback")))]
+    rows = [
+        [e["time"], e["event"], e.get("plant", ""), _event_detail(e)]
+        for e in record.events
+        if e["event"] in ("retry", "stopped", "recovered", "resume")
+        or (e["event"] == "plant" and (e.get("error") or e.get("fallback")))
+    ]
     return "<h2>Fallbacks, retries and errors</h2>" + (
-        _table(["time (UTC)", "event", "plant", "detail"], rows) if rows else "<p>None: a clean night.</p>")
+        _table(["time (UTC)", "event", "plant", "detail"], rows) if rows else "<p>None: a clean night.</p>"
+    )
 
 
 def _event_detail(event: dict[str, Any]) -> str:
@@ -182,15 +277,19 @@ def _event_detail(event: dict[str, Any]) -> str:
 
 def _audit_section(record: NightRecord) -> str:
     if not record.audit:
-        return ("<h2>Consistency</h2><p>The night's files are consistent: every image decodes, has its sidecar "
-                "and one manifest row; no plant was imaged twice in a run; nothing half-written.</p>")
-    return "<h2>Consistency</h2><ul>" + "".join(f"<li class=\"problem\">{_e(p)}</li>" for p in record.audit) + "</ul>"
+        return (
+            "<h2>Consistency</h2><p>The night's files are consistent: every image decodes, has its sidecar "
+            "and one manifest row; no plant was imaged twice in a run; nothing half-written.</p>"
+        )
+    return "<h2>Consistency</h2><ul>" + "".join(f'<li class="problem">{_e(p)}</li>' for p in record.audit) + "</ul>"
 
 
 def _table(header: list[str], rows: list[list[Any]], raw_columns: set[int] = frozenset()) -> str:
     head = "".join(f"<th>{_e(h)}</th>" for h in header)
-    body = "".join("<tr>" + "".join(f"<td>{cell if i in raw_columns else _e(cell)}</td>" for i, cell in enumerate(row))
-                   + "</tr>" for row in rows)
+    body = "".join(
+        "<tr>" + "".join(f"<td>{cell if i in raw_columns else _e(cell)}</td>" for i, cell in enumerate(row)) + "</tr>"
+        for row in rows
+    )
     return f"<table><tr>{head}</tr>{body}</table>"
 
 

@@ -78,16 +78,25 @@ def build_lights(site: Site, gimbal: Gimbal | None) -> Lights:
     if lights.switch == "gimbal":
         return BoardLamp(gimbal)
     if lights.switch == "relay":
-        return SerialRelay(lights.relay_port, parse_hex_bytes(lights.relay_on),
-                           parse_hex_bytes(lights.relay_off), baud=lights.relay_baud)
+        return SerialRelay(
+            lights.relay_port,
+            parse_hex_bytes(lights.relay_on),
+            parse_hex_bytes(lights.relay_off),
+            baud=lights.relay_baud,
+        )
     return NoLamp()
 
 
 def _real(site: Site, require_calibration: bool) -> BuiltRig:
     path = site.calibration_path
     if path is None and require_calibration:
-        raise bad_input(site.path, "a real rig needs its calibration: run `selfcam calibrate --site "
-                        f"{site.path}` and set calibration = \"<file>.json\"", item="site", key="calibration")
+        raise bad_input(
+            site.path,
+            "a real rig needs its calibration: run `selfcam calibrate --site "
+            f'{site.path}` and set calibration = "<file>.json"',
+            item="site",
+            key="calibration",
+        )
     calibration = Calibration.load(path) if path else None
     clock = WallClock()
     gimbal = _real_gimbal(site)
@@ -103,9 +112,18 @@ def _real_gimbal(site: Site) -> Gimbal:
     g = site.gimbal
     if g.backend == "grbl":
         from rig.gimbals.grbl import GrblGimbal
-        return GrblGimbal(g.port, baud=g.baud, limits=site.limits, steps=site.steps,
-                          feed_rate=g.feed_deg_per_min, settings=g.settings, homing=g.homing)
+
+        return GrblGimbal(
+            g.port,
+            baud=g.baud,
+            limits=site.limits,
+            steps=site.steps,
+            feed_rate=g.feed_deg_per_min,
+            settings=g.settings,
+            homing=g.homing,
+        )
     from rig.gimbals.sketch import SketchGimbal
+
     return SketchGimbal(g.port, site.limits, site.steps, baud=g.baud)
 
 
@@ -114,8 +132,10 @@ def _real_camera(site: Site, clock: WallClock) -> Camera:
     exposure = c.exposure or None
     if c.backend == "opencv":
         from rig.cameras.opencv import OpenCVCamera
+
         return OpenCVCamera(c.source, width=c.width, height=c.height, exposure=exposure, clock=clock)
     from rig.cameras.spinnaker import SpinnakerCamera
+
     serial = str(c.source) if c.source not in (0, "", "0") else None
     return SpinnakerCamera(serial, width=c.width, height=c.height, exposure_us=exposure, clock=clock)
 
@@ -124,8 +144,14 @@ def sim_world(site: Site, roster: Roster) -> World:
     """The simulated bench for a site: the roster's plants, each a little off
     its stored position, among clutter; the same world every night (its seed)."""
     sim = site.sim
-    config = WorldConfig(focal_px=sim.focal_px, rig_height_m=sim.rig_height_m,
-                         cluttered=sim.cluttered, reference_width=site.camera.width)
+    config = WorldConfig(
+        focal_px=sim.focal_px,
+        rig_height_m=sim.rig_height_m,
+        cluttered=sim.cluttered,
+        reference_width=site.camera.width,
+        kind=sim.world,
+        plant_sources=sim.plant_sources,
+    )
     return World.for_roster([(p.id, p.pan, p.tilt) for p in roster.plants], seed=sim.seed, config=config)
 
 
@@ -137,10 +163,22 @@ def _simulated(site: Site, roster: Roster, day: int) -> BuiltRig:
     zoom = SimZoom()
     # The simulated bench is dark at night only where selfcam switches its lamp.
     seen_lamp = lamp if site.lights.switch == "gimbal" else None
-    camera = SimCamera(sim_world(site, roster), gimbal, zoom, clock, width, height, day=day,
-                       seed=site.sim.seed * 1000 + day, lamp=seen_lamp)
-    calibration = (Calibration.load(site.calibration_path) if site.calibration_path else
-                   Calibration.ideal(width, height, site.sim.focal_px, rig_id=site.rig_id))
+    camera = SimCamera(
+        sim_world(site, roster),
+        gimbal,
+        zoom,
+        clock,
+        width,
+        height,
+        day=day,
+        seed=site.sim.seed * 1000 + day,
+        lamp=seen_lamp,
+    )
+    calibration = (
+        Calibration.load(site.calibration_path)
+        if site.calibration_path
+        else Calibration.ideal(width, height, site.sim.focal_px, rig_id=site.rig_id)
+    )
     return BuiltRig(Rig(camera, gimbal, zoom, clock), calibration, simulated=True)
 
 

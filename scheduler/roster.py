@@ -23,8 +23,11 @@ from validation.toml import Field, KeyLines, check_table, in_range, matches, par
 ID_PATTERN = re.compile(r"^[A-Za-z0-9-]+$")
 
 PLANT_FIELDS: dict[str, Field] = {
-    "id": Field((str,), required=True, check=matches(ID_PATTERN, "letters, digits and '-' only ([A-Za-z0-9-]+): "
-                                                                  "it becomes part of file names")),
+    "id": Field(
+        (str,),
+        required=True,
+        check=matches(ID_PATTERN, "letters, digits and '-' only ([A-Za-z0-9-]+): it becomes part of file names"),
+    ),
     "name": Field((str,), required=True),
     "pan": Field((int, float), required=True, allowed="a number of degrees"),
     "tilt": Field((int, float), required=True, allowed="a number of degrees"),
@@ -79,8 +82,11 @@ def check_roster(data: dict[str, Any], text: str, source: str, limits: GimbalLim
     lines = KeyLines(text)
     for key in data:
         if key != "plant":
-            problems.add("unknown top-level key; a roster holds only [[plant]] tables", key=key,
-                         line=lines.table_line(key) or lines.key_line("", 0, key))
+            problems.add(
+                "unknown top-level key; a roster holds only [[plant]] tables",
+                key=key,
+                line=lines.table_line(key) or lines.key_line("", 0, key),
+            )
     tables = data.get("plant", [])
     if not isinstance(tables, list):
         problems.add("must be an array of tables, written [[plant]]", key="plant")
@@ -95,8 +101,13 @@ def check_roster(data: dict[str, Any], text: str, source: str, limits: GimbalLim
         _check_limits(checked, limits, problems, lines, index, item)
         plant_id = checked.get("id")
         if plant_id in first_line_of:
-            problems.add(f"duplicate id (first used at line {first_line_of[plant_id]}); ids must be unique",
-                         line=lines.key_line("plant", index, "id"), item=item, key="id", value=plant_id)
+            problems.add(
+                f"duplicate id (first used at line {first_line_of[plant_id]}); ids must be unique",
+                line=lines.key_line("plant", index, "id"),
+                item=item,
+                key="id",
+                value=plant_id,
+            )
         elif plant_id is not None:
             first_line_of[plant_id] = lines.key_line("plant", index, "id")
         if all(key in checked for key in PLANT_FIELDS):
@@ -105,17 +116,24 @@ def check_roster(data: dict[str, Any], text: str, source: str, limits: GimbalLim
     return plants
 
 
-def _check_limits(checked: dict[str, Any], limits: GimbalLimits, problems: ProblemList, lines: KeyLines,
-                  index: int, item: str) -> None:
+def _check_limits(
+    checked: dict[str, Any], limits: GimbalLimits, problems: ProblemList, lines: KeyLines, index: int, item: str
+) -> None:
     for key, low, high in (("pan", limits.pan_min, limits.pan_max), ("tilt", limits.tilt_min, limits.tilt_max)):
         value = checked.get(key)
         if value is not None and not low <= value <= high:
-            problems.add(f"outside the site's limits: allowed {low}..{high} degrees",
-                         line=lines.key_line("plant", index, key), item=item, key=key, value=value)
+            problems.add(
+                f"outside the site's limits: allowed {low}..{high} degrees",
+                line=lines.key_line("plant", index, key),
+                item=item,
+                key=key,
+                value=value,
+            )
             del checked[key]
 
 
 # -- editing ------------------------------------------------------------------------------
+
 
 def add_plant(path: str | Path, limits: GimbalLimits, values: dict[str, Any]) -> Plant:
     document = _load_document(path)

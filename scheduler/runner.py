@@ -117,14 +117,22 @@ def classical_policy(site: Site) -> ClassicalPolicy:
     return ClassicalPolicy(bands=bands)
 
 
-def run_night(request: NightRequest, should_stop: Callable[[], bool] = lambda: False,
-              watcher: NightWatcher = NightWatcher(), hooks: NightHooks = NightHooks(),
-              on_start: Callable[[NightOutcome, list[Plant]], None] = lambda outcome, plants: None) -> NightOutcome:
+def run_night(
+    request: NightRequest,
+    should_stop: Callable[[], bool] = lambda: False,
+    watcher: NightWatcher = NightWatcher(),
+    hooks: NightHooks = NightHooks(),
+    on_start: Callable[[NightOutcome, list[Plant]], None] = lambda outcome, plants: None,
+) -> NightOutcome:
     """Run (or finish) one night. Raises locks.Busy when another process drives the rig."""
     site = request.site
     policy = hooks.wrap_policy(make_policy(site, request.policy))
-    with exclusive(state_dir(site) / RIG_LOCK, f"night {request.night} ({request.origin})",
-                   wait_s=request.lock_wait_s, give_up=should_stop):
+    with exclusive(
+        state_dir(site) / RIG_LOCK,
+        f"night {request.night} ({request.origin})",
+        wait_s=request.lock_wait_s,
+        give_up=should_stop,
+    ):
         store = CaptureStore(request.out or site.output)
         journal = Journal(store.root, request.night)
         outcome = _open_run(journal, request, policy)
@@ -138,8 +146,9 @@ def run_night(request: NightRequest, should_stop: Callable[[], bool] = lambda: F
         remaining = [p for p in request.roster.enabled if p.id not in outcome.run.done]
         on_start(outcome, remaining)
         if remaining:
-            outcome.progress = _image(request, policy, store, journal, outcome.run, remaining, should_stop,
-                                      watcher, hooks)
+            outcome.progress = _image(
+                request, policy, store, journal, outcome.run, remaining, should_stop, watcher, hooks
+            )
         _close(journal, outcome)
     return outcome
 
@@ -148,20 +157,29 @@ def _open_run(journal: Journal, request: NightRequest, policy: Policy) -> NightO
     if request.scheduled_for:
         served = journal.serving(request.scheduled_for)
         if served is not None and served.finished:
-            return NightOutcome(request.night, None, skipped=f"already imaged for {request.scheduled_for} "
-                                                             f"(run {served.id})")
+            return NightOutcome(
+                request.night, None, skipped=f"already imaged for {request.scheduled_for} (run {served.id})"
+            )
     unfinished = None if request.fresh else journal.unfinished()
     if unfinished is not None:
         log.info("night %s: taking up run %s (%s)", request.night, unfinished.id, unfinished.state)
         return NightOutcome(request.night, journal.resume(unfinished, request.scheduled_for), resumed=True)
-    run = journal.start_run(request.origin, [p.id for p in request.roster.enabled], policy.name,
-                            request.scheduled_for)
+    run = journal.start_run(request.origin, [p.id for p in request.roster.enabled], policy.name, request.scheduled_for)
     log.info("night %s: run %s started (%s)", request.night, run.id, request.origin)
     return NightOutcome(request.night, run)
 
 
-def _image(request: NightRequest, policy: Policy, store: CaptureStore, journal: Journal, run: Run,
-           plants: list[Plant], should_stop, watcher: NightWatcher, hooks: NightHooks) -> NightProgress:
+def _image(
+    request: NightRequest,
+    policy: Policy,
+    store: CaptureStore,
+    journal: Journal,
+    run: Run,
+    plants: list[Plant],
+    should_stop,
+    watcher: NightWatcher,
+    hooks: NightHooks,
+) -> NightProgress:
     built = _open_rig(request, hooks, journal, run, should_stop)
     if isinstance(built, NightProgress):
         return built
@@ -176,8 +194,9 @@ def _image(request: NightRequest, policy: Policy, store: CaptureStore, journal: 
         built.close()
 
 
-def _open_rig(request: NightRequest, hooks: NightHooks, journal: Journal, run: Run,
-              should_stop: Callable[[], bool]) -> BuiltRig | NightProgress:
+def _open_rig(
+    request: NightRequest, hooks: NightHooks, journal: Journal, run: Run, should_stop: Callable[[], bool]
+) -> BuiltRig | NightProgress:
     """Build the rig, trying again with the night's back-off when a device is
     not there yet (a USB camera or serial adapter still enumerating after a
     power cut); if it never comes, the night stops as for a dead device."""
@@ -188,8 +207,10 @@ def _open_rig(request: NightRequest, hooks: NightHooks, journal: Journal, run: R
         except (CameraError, GimbalError, OSError) as error:
             problem = f"opening the rig: {type(error).__name__}: {error}"
         if attempt == retry.attempts or should_stop():
-            return NightProgress(stopped="devices", message=f"{problem} ({attempt} tries); check the camera and "
-                                                            "the gimbal, then run the night again")
+            return NightProgress(
+                stopped="devices",
+                message=f"{problem} ({attempt} tries); check the camera and the gimbal, then run the night again",
+            )
         attempt += 1
         wait = retry.wait_before(attempt)
         journal.append("retry", run.id, plant="", attempt=attempt, after_s=wait, error=problem)
@@ -198,41 +219,71 @@ def _open_rig(request: NightRequest, hooks: NightHooks, journal: Journal, run: R
 
 
 def retry_settings(site: Site) -> RetrySettings:
-    return RetrySettings(attempts=site.site.device_retries + 1, backoff_s=site.site.retry_backoff_s,
-                         stop_after_failed_plants=site.site.stop_after_failed_plants)
+    return RetrySettings(
+        attempts=site.site.device_retries + 1,
+        backoff_s=site.site.retry_backoff_s,
+        stop_after_failed_plants=site.site.stop_after_failed_plants,
+    )
 
 
-def _context(request: NightRequest, built: BuiltRig, policy: Policy, store: CaptureStore, journal: Journal,
-             run: Run, hooks: NightHooks) -> NightContext:
+def _context(
+    request: NightRequest,
+    built: BuiltRig,
+    policy: Policy,
+    store: CaptureStore,
+    journal: Journal,
+    run: Run,
+    hooks: NightHooks,
+) -> NightContext:
     site, rig = request.site, built.rig
     start = _sim_start(site, store, request.night) if built.simulated else dt.datetime.now(site.timezone)
     zero = rig.clock.now()
-    settings = LoopSettings(max_steps=request.max_steps or site.policy.max_steps,
-                            conversion=site.policy.conversion,
-                            max_wander_deg=site.site.max_wander_deg)
+    settings = LoopSettings(
+        max_steps=request.max_steps or site.policy.max_steps,
+        conversion=site.policy.conversion,
+        max_wander_deg=site.site.max_wander_deg,
+    )
     retry = retry_settings(site)
 
     def on_event(event: str, **fields) -> None:
         journal.append(event, run.id, **fields)
         if event == "retry":
-            log.warning("%s: %s; trying again in %.0f s (try %d)", fields["plant"], fields["error"],
-                        fields["after_s"], fields["attempt"])
+            log.warning(
+                "%s: %s; trying again in %.0f s (try %d)",
+                fields["plant"],
+                fields["error"],
+                fields["after_s"],
+                fields["attempt"],
+            )
 
     extra = {"run": run.id, **({"day": request.day} if built.simulated else {})}
-    return NightContext(rig, built.calibration, policy, store, request.night,
-                        clock_to_time=lambda t: start + dt.timedelta(seconds=t - zero), settings=settings,
-                        rig_id=site.rig_id, extra_sidecar=extra,
-                        fallback_policy=hooks.wrap_fallback(classical_policy(site)),
-                        retry=retry, min_free_bytes=site.site.min_free_mb * 1_000_000,
-                        save_upsampled=site.camera.save_upsampled,
-                        free_bytes=hooks.free_bytes, on_event=on_event)
+    return NightContext(
+        rig,
+        built.calibration,
+        policy,
+        store,
+        request.night,
+        clock_to_time=lambda t: start + dt.timedelta(seconds=t - zero),
+        settings=settings,
+        rig_id=site.rig_id,
+        extra_sidecar=extra,
+        fallback_policy=hooks.wrap_fallback(classical_policy(site)),
+        retry=retry,
+        min_free_bytes=site.site.min_free_mb * 1_000_000,
+        save_upsampled=site.camera.save_upsampled,
+        free_bytes=hooks.free_bytes,
+        on_event=on_event,
+    )
 
 
 def _sim_start(site: Site, store: CaptureStore, night: dt.date) -> dt.datetime:
     """The simulated night's start time, or, when the night is taken up again,
     a second after its last attempt: simulated time, too, only goes forward."""
-    times = [dt.datetime.fromisoformat(row["time"]) for row in store.rows()
-             if row.get("night") == night.isoformat() and row.get("time")]
+    times = [
+        dt.datetime.fromisoformat(row["time"])
+        for row in store.rows()
+        if row.get("night") == night.isoformat() and row.get("time")
+    ]
     start = sim_start_time(site, night)
     return max([start] + [t + dt.timedelta(seconds=1) for t in times])
 
@@ -243,6 +294,7 @@ def _truth(built: BuiltRig) -> Callable[[str], dict]:
     def truth(plant_id: str) -> dict:
         t = camera.truth(plant_id)
         return {"dx": t.dx, "dy": t.dy, "optimal_zoom": t.optimal_zoom, "zoom": zoom.level, "in_view": t.in_view}
+
     return truth
 
 
@@ -253,7 +305,14 @@ def _close(journal: Journal, outcome: NightOutcome) -> None:
         log.warning("night %s: stopped (%s): %s", outcome.night, progress.stopped, progress.message)
         return
     failed = [r.plant.id for r in outcome.results if r.status == "failed"]
-    journal.append("finished", run.id, images=len(outcome.results) - len(failed) + len(outcome.already_done),
-                   failed=failed)
-    log.info("night %s: run %s finished, %d plant(s) imaged now, %d earlier, %d failed", outcome.night, run.id,
-             len(outcome.results) - len(failed), len(outcome.already_done), len(failed))
+    journal.append(
+        "finished", run.id, images=len(outcome.results) - len(failed) + len(outcome.already_done), failed=failed
+    )
+    log.info(
+        "night %s: run %s finished, %d plant(s) imaged now, %d earlier, %d failed",
+        outcome.night,
+        run.id,
+        len(outcome.results) - len(failed),
+        len(outcome.already_done),
+        len(failed),
+    )

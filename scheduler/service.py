@@ -73,8 +73,9 @@ class _Process:
 
 def night_trigger(site: Site) -> CronTrigger:
     schedule = site.schedule
-    return CronTrigger(hour=schedule.hour, minute=schedule.minute, day_of_week=schedule.day_of_week,
-                       timezone=site.timezone)
+    return CronTrigger(
+        hour=schedule.hour, minute=schedule.minute, day_of_week=schedule.day_of_week, timezone=site.timezone
+    )
 
 
 def grace_seconds(site: Site) -> int:
@@ -89,8 +90,11 @@ def new_scheduler(site: Site, state: Path, kind: type[BaseScheduler] = BlockingS
     """The persistent store for the nightly job, a volatile one for a one-off
     catch-up, and one worker thread: one rig, one night at a time."""
     state.mkdir(parents=True, exist_ok=True)
-    return kind(jobstores={"default": job_store(state), "volatile": MemoryJobStore()},
-                executors={"default": ThreadPoolExecutor(max_workers=1)}, timezone=site.timezone)
+    return kind(
+        jobstores={"default": job_store(state), "volatile": MemoryJobStore()},
+        executors={"default": ThreadPoolExecutor(max_workers=1)},
+        timezone=site.timezone,
+    )
 
 
 def job_args(site: Site, state: Path) -> list[str]:
@@ -105,15 +109,28 @@ def register_night_job(scheduler: BaseScheduler, site: Site, state: Path) -> Non
     trigger, args = night_trigger(site), job_args(site, state)
     stored = stored_job(state)
     keep = stored is not None and _same_schedule(stored, trigger, args, grace_seconds(site))
-    scheduler.add_job(JOB_FUNC, trigger, args=args, id=JOB_ID, name=f"selfcam night for {site.name}",
-                      jobstore="default", replace_existing=True, coalesce=True, max_instances=1,
-                      misfire_grace_time=grace_seconds(site),
-                      **({"next_run_time": stored.next_run_time} if keep else {}))
+    scheduler.add_job(
+        JOB_FUNC,
+        trigger,
+        args=args,
+        id=JOB_ID,
+        name=f"selfcam night for {site.name}",
+        jobstore="default",
+        replace_existing=True,
+        coalesce=True,
+        max_instances=1,
+        misfire_grace_time=grace_seconds(site),
+        **({"next_run_time": stored.next_run_time} if keep else {}),
+    )
 
 
 def _same_schedule(job: Job, trigger: CronTrigger, args: list[str], grace: int) -> bool:
-    return (str(job.trigger) == str(trigger) and str(job.trigger.timezone) == str(trigger.timezone)
-            and list(job.args) == args and job.misfire_grace_time == grace)
+    return (
+        str(job.trigger) == str(trigger)
+        and str(job.trigger.timezone) == str(trigger.timezone)
+        and list(job.args) == args
+        and job.misfire_grace_time == grace
+    )
 
 
 def stored_job(state: Path) -> Job | None:
@@ -161,15 +178,26 @@ def scheduled_night(site_path: str, state: str, fire_time: str | None = None) ->
     site: Site | None = None
     try:
         site = load_site(site_path)
-        fire = dt.datetime.fromisoformat(fire_time) if fire_time else (
-            last_fire_time(night_trigger(site), dt.datetime.now(site.timezone), grace_seconds(site))
-            or dt.datetime.now(site.timezone).replace(microsecond=0))
+        fire = (
+            dt.datetime.fromisoformat(fire_time)
+            if fire_time
+            else (
+                last_fire_time(night_trigger(site), dt.datetime.now(site.timezone), grace_seconds(site))
+                or dt.datetime.now(site.timezone).replace(microsecond=0)
+            )
+        )
         night = fire.astimezone(site.timezone).date()
         record.update(fire_time=fire.isoformat(), night=night.isoformat())
         roster = load_roster(site.roster_path, site.limits)
-        request = NightRequest(site, roster, night, sim_day(site, night), origin="schedule",
-                               scheduled_for=fire.isoformat(),
-                               lock_wait_s=site.schedule.lock_wait_minutes * 60)
+        request = NightRequest(
+            site,
+            roster,
+            night,
+            sim_day(site, night),
+            origin="schedule",
+            scheduled_for=fire.isoformat(),
+            lock_wait_s=site.schedule.lock_wait_minutes * 60,
+        )
         outcome = run_night(request, should_stop=_Process.stop.is_set, watcher=LogWatcher())
         record.update(_outcome_record(outcome))
         _notify(site, state, summary_of_outcome(site, outcome))
@@ -206,10 +234,14 @@ def _outcome_record(outcome: NightOutcome) -> dict[str, Any]:
         return {"result": f"skipped: {outcome.skipped}"}
     progress = outcome.progress
     result = f"stopped ({progress.stopped}): {progress.message}" if progress.stopped else "finished"
-    return {"result": result, "run": outcome.run.id, "resumed": outcome.resumed,
-            "imaged": [r.plant.id for r in outcome.results if r.image] + outcome.already_done,
-            "failed": {r.plant.id: r.error for r in outcome.results if r.status == "failed"},
-            "fallbacks": {r.plant.id: r.fallback for r in outcome.results if r.fallback}}
+    return {
+        "result": result,
+        "run": outcome.run.id,
+        "resumed": outcome.resumed,
+        "imaged": [r.plant.id for r in outcome.results if r.image] + outcome.already_done,
+        "failed": {r.plant.id: r.error for r in outcome.results if r.status == "failed"},
+        "fallbacks": {r.plant.id: r.fallback for r in outcome.results if r.fallback},
+    }
 
 
 def _write_last_job(state: Path, record: dict[str, Any]) -> None:
@@ -220,16 +252,23 @@ def _write_last_job(state: Path, record: dict[str, Any]) -> None:
 class LogWatcher(NightWatcher):
     def plant_done(self, result: PlantResult) -> None:
         level = logging.WARNING if result.status == "failed" or result.fallback else logging.INFO
-        log.log(level, "%s: %s after %d moves%s%s", result.plant.id, result.status, result.steps,
-                f", fallback {result.fallback}" if result.fallback else "",
-                f" ({result.error})" if result.error else "")
+        log.log(
+            level,
+            "%s: %s after %d moves%s%s",
+            result.plant.id,
+            result.status,
+            result.steps,
+            f", fallback {result.fallback}" if result.fallback else "",
+            f" ({result.error})" if result.error else "",
+        )
 
 
 def setup_logging(state: Path) -> Path:
     """Log to a rotating file in the state folder and to stderr (systemd's journal)."""
     path = state / LOG_FILE
-    file_handler = logging.handlers.RotatingFileHandler(path, maxBytes=LOG_BYTES, backupCount=LOG_BACKUPS,
-                                                        encoding="utf-8")
+    file_handler = logging.handlers.RotatingFileHandler(
+        path, maxBytes=LOG_BYTES, backupCount=LOG_BACKUPS, encoding="utf-8"
+    )
     stream_handler = logging.StreamHandler(sys.stderr)
     formatter = logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s")
     root = logging.getLogger()
@@ -254,8 +293,16 @@ def serve(site: Site) -> int:
         # messages a down mail server or webhook kept from earlier nights; a thread, so the schedule is not held up
         threading.Thread(target=Notifier(settings_from_site(site), state).flush, name="outbox", daemon=True).start()
         _stop_on_signals(scheduler)
-        log.info("serving %s (%s): %s in %s, grace %g h; state in %s, log %s", site.name, site.path,
-                 night_trigger(site), site.timezone, grace_seconds(site) / 3600, state, log_path)
+        log.info(
+            "serving %s (%s): %s in %s, grace %g h; state in %s, log %s",
+            site.name,
+            site.path,
+            night_trigger(site),
+            site.timezone,
+            grace_seconds(site) / 3600,
+            state,
+            log_path,
+        )
         scheduler.start()  # returns once a signal has shut it down and the running night has stopped
         log.info("scheduler stopped")
     return 0
@@ -266,18 +313,34 @@ def _add_catch_up(scheduler: BaseScheduler, site: Site, state: Path) -> None:
     if fire is None:
         return
     log.warning("the night scheduled for %s was not completed; running it now", fire.isoformat())
-    _notify(site, state, summary_of_problem(site, fire.date().isoformat(), "missed",
-                                            f"the night scheduled for {fire.isoformat()} was not completed "
-                                            "(the service was down or stopped mid-night); running it now"))
-    scheduler.add_job(JOB_FUNC, "date", run_date=dt.datetime.now(site.timezone),
-                      args=[*job_args(site, state), fire.isoformat()], id=CATCH_UP_JOB_ID,
-                      name=f"catch-up of {fire.date()}", jobstore="volatile", replace_existing=True,
-                      misfire_grace_time=grace_seconds(site))
+    _notify(
+        site,
+        state,
+        summary_of_problem(
+            site,
+            fire.date().isoformat(),
+            "missed",
+            f"the night scheduled for {fire.isoformat()} was not completed "
+            "(the service was down or stopped mid-night); running it now",
+        ),
+    )
+    scheduler.add_job(
+        JOB_FUNC,
+        "date",
+        run_date=dt.datetime.now(site.timezone),
+        args=[*job_args(site, state), fire.isoformat()],
+        id=CATCH_UP_JOB_ID,
+        name=f"catch-up of {fire.date()}",
+        jobstore="volatile",
+        replace_existing=True,
+        misfire_grace_time=grace_seconds(site),
+    )
 
 
 def _stop_on_signals(scheduler: BaseScheduler) -> None:
     """The night stops after its current plant; the scheduler is shut down from
     a thread, since a signal handler must not wait on the scheduler's locks."""
+
     def handler(signum: int, frame) -> None:
         if _Process.stop.is_set():
             return
@@ -298,6 +361,7 @@ def _shut_down(scheduler: BaseScheduler) -> None:
 
 # -- status ------------------------------------------------------------------------------------
 
+
 @dataclass
 class ServiceStatus:
     site: Site
@@ -311,15 +375,29 @@ class ServiceStatus:
     def as_dict(self) -> dict[str, Any]:
         night = self.last_night
         return {
-            "site": str(self.site.path), "state": str(self.state), "job_id": JOB_ID,
-            "schedule": str(night_trigger(self.site)), "timezone": str(self.site.timezone),
+            "site": str(self.site.path),
+            "state": str(self.state),
+            "job_id": JOB_ID,
+            "schedule": str(night_trigger(self.site)),
+            "timezone": str(self.site.timezone),
             "registered": self.job is not None,
             "next_run": self.job.next_run_time.isoformat() if self.job and self.job.next_run_time else None,
-            "scheduler": self.scheduler_holder, "rig": self.rig_holder, "last_job": self.last_job,
-            "last_night": None if night is None else {
-                "night": night[0].isoformat(), "run": night[1].id, "origin": night[1].origin, "state": night[1].state,
-                "imaged": sorted(night[1].done), "failed": night[1].failed, "fallbacks": night[1].fallbacks,
-                "stop_reason": night[1].stop_reason, "stop_message": night[1].stop_message},
+            "scheduler": self.scheduler_holder,
+            "rig": self.rig_holder,
+            "last_job": self.last_job,
+            "last_night": None
+            if night is None
+            else {
+                "night": night[0].isoformat(),
+                "run": night[1].id,
+                "origin": night[1].origin,
+                "state": night[1].state,
+                "imaged": sorted(night[1].done),
+                "failed": night[1].failed,
+                "fallbacks": night[1].fallbacks,
+                "stop_reason": night[1].stop_reason,
+                "stop_message": night[1].stop_message,
+            },
             "log": str(self.state / LOG_FILE),
         }
 
@@ -327,8 +405,15 @@ class ServiceStatus:
 def service_status(site: Site) -> ServiceStatus:
     state = state_dir(site)
     last_job = json.loads((state / LAST_JOB).read_text()) if (state / LAST_JOB).exists() else None
-    return ServiceStatus(site, state, stored_job(state), holder(state / SCHEDULER_LOCK), holder(state / RIG_LOCK),
-                         last_job, latest_night(site.output))
+    return ServiceStatus(
+        site,
+        state,
+        stored_job(state),
+        holder(state / SCHEDULER_LOCK),
+        holder(state / RIG_LOCK),
+        last_job,
+        latest_night(site.output),
+    )
 
 
 def latest_night(captures: Path) -> tuple[dt.date, Run] | None:
@@ -346,20 +431,24 @@ def latest_night(captures: Path) -> tuple[dt.date, Run] | None:
 
 def format_status(status: ServiceStatus) -> str:
     d = status.as_dict()
-    lines = [f"site      {d['site']} ({status.site.name})",
-             f"schedule  {d['schedule']} in {d['timezone']}, grace {grace_seconds(status.site) / 3600:g} h, "
-             f"job {JOB_ID}" + ("" if d["registered"] else " (not registered yet: start `selfcam schedule`)"),
-             f"next run  {d['next_run'] or '-'}",
-             f"service   {'running: ' + d['scheduler'] if d['scheduler'] else 'not running'}",
-             f"rig       {'in use: ' + d['rig'] if d['rig'] else 'free'}"]
+    lines = [
+        f"site      {d['site']} ({status.site.name})",
+        f"schedule  {d['schedule']} in {d['timezone']}, grace {grace_seconds(status.site) / 3600:g} h, "
+        f"job {JOB_ID}" + ("" if d["registered"] else " (not registered yet: start `selfcam schedule`)"),
+        f"next run  {d['next_run'] or '-'}",
+        f"service   {'running: ' + d['scheduler'] if d['scheduler'] else 'not running'}",
+        f"rig       {'in use: ' + d['rig'] if d['rig'] else 'free'}",
+    ]
     if d["last_job"]:
         job = d["last_job"]
         lines.append(f"last job  {job.get('started')} night {job.get('night', '?')}: {job.get('result')}")
     if d["last_night"]:
         n = d["last_night"]
         stop = f" ({n['stop_reason']}: {n['stop_message']})" if n["stop_reason"] else ""
-        lines.append(f"last night {n['night']} run {n['run']} ({n['origin']}): {n['state']}{stop}; "
-                     f"{len(n['imaged'])} imaged, {len(n['failed'])} failed, {len(n['fallbacks'])} fallbacks")
+        lines.append(
+            f"last night {n['night']} run {n['run']} ({n['origin']}): {n['state']}{stop}; "
+            f"{len(n['imaged'])} imaged, {len(n['failed'])} failed, {len(n['fallbacks'])} fallbacks"
+        )
         lines += [f"          failed {plant}: {why}" for plant, why in n["failed"].items()]
     lines.append(f"log       {d['log']}")
     return "\n".join(lines)

@@ -26,12 +26,14 @@ EXAMPLE_SITE = Path("configs/site.example.toml")
 
 def _parses(parse: Callable[[str], object], allowed: str) -> Callable[[str], str | None]:
     """A check that a string value parses; ``allowed`` says what it must be."""
+
     def check(value: str) -> str | None:
         try:
             parse(value)
         except (ValueError, KeyError):  # zoneinfo's "not found" is a KeyError
             return f"must be {allowed}"
         return None
+
     return check
 
 
@@ -42,12 +44,14 @@ _time_problem = _parses(dt.time.fromisoformat, "a time of day written HH:MM")
 
 def _cron_problem(field: str) -> Callable[[object], str | None]:
     """A check that a value is a valid APScheduler cron expression for ``field``."""
+
     def check(value: object) -> str | None:
         try:
             CronTrigger(**{field: value}, timezone="UTC")
         except ValueError as error:
             return f"must be a cron expression for {field} ({error})"
         return None
+
     return check
 
 
@@ -57,14 +61,14 @@ def _positive(value: float) -> str | None:
 
 def _addresses(value: list) -> str | None:
     bad = [v for v in value if not isinstance(v, str) or "@" not in v]
-    return f"must be a list of e-mail addresses such as [\"lab@example.org\"]; not: {bad}" if bad else None
+    return f'must be a list of e-mail addresses such as ["lab@example.org"]; not: {bad}' if bad else None
 
 
 def _hex_bytes(value: str) -> str | None:
     try:
         return None if bytes.fromhex(value.replace(" ", "")) else "must name at least one byte"
     except ValueError:
-        return "must be bytes in hexadecimal, such as \"A0 01 01 A2\""
+        return 'must be bytes in hexadecimal, such as "A0 01 01 A2"'
 
 
 def _web_address(value: str) -> str | None:
@@ -78,10 +82,13 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "timezone": Field((str,), required=True, check=_timezone_problem),
         "roster": Field((str,), default="roster.toml"),
         "output": Field((str,), default="captures"),
-        "calibration": Field((str,), default="", allowed="a path to a calibration JSON, or \"\""),
+        "calibration": Field((str,), default="", allowed='a path to a calibration JSON, or ""'),
         "min_free_mb": Field((int,), default=500, check=in_range(1, 10**7)),
-        "state": Field((str,), default="", allowed="a folder for the service's job store, locks and log, "
-                                                   "or \"\" for <output>/.selfcam"),
+        "state": Field(
+            (str,),
+            default="",
+            allowed='a folder for the service\'s job store, locks and log, or "" for <output>/.selfcam',
+        ),
         "device_retries": Field((int,), default=3, check=in_range(0, 20)),
         "retry_backoff_s": Field((int, float), default=2.0, check=in_range(0.0, 600.0)),
         "stop_after_failed_plants": Field((int,), default=3, check=in_range(0, 10**6)),
@@ -89,16 +96,19 @@ SCHEMA: dict[str, dict[str, Field]] = {
     },
     "gimbal": {
         "backend": Field((str,), default="sim", check=one_of("sim", "grbl", "sketch")),
-        "pan_min": Field((int, float), default=-90.0), "pan_max": Field((int, float), default=90.0),
-        "tilt_min": Field((int, float), default=-80.0), "tilt_max": Field((int, float), default=20.0),
+        "pan_min": Field((int, float), default=-90.0),
+        "pan_max": Field((int, float), default=90.0),
+        "tilt_min": Field((int, float), default=-80.0),
+        "tilt_max": Field((int, float), default=20.0),
         "pan_step_deg": Field((int, float), default=0.107, check=_positive),
         "tilt_step_deg": Field((int, float), default=0.057, check=_positive),
         "port": Field((str,), default=""),
         "baud": Field((int,), default=115200, check=one_of(9600, 19200, 38400, 57600, 115200, 250000)),
         "feed_deg_per_min": Field((int, float), default=1800.0, check=_positive),
         "homing": Field((bool,), default=False),
-        "settings": Field((dict,), default={}, allowed="a table of GRBL settings, [gimbal.settings] with "
-                                                       "lines such as 110 = 1800"),
+        "settings": Field(
+            (dict,), default={}, allowed="a table of GRBL settings, [gimbal.settings] with lines such as 110 = 1800"
+        ),
     },
     "camera": {
         "backend": Field((str,), default="sim", check=one_of("sim", "opencv", "spinnaker")),
@@ -114,18 +124,23 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "focal_px": Field((int, float), default=4800.0, check=_positive),
         "rig_height_m": Field((int, float), default=0.7, check=_positive),
         "cluttered": Field((bool,), default=True),
+        "world": Field((str,), default="procedural", check=one_of("procedural", "photo")),
         "start": Field((str,), default="22:00", check=_time_problem),
     },
     "policy": {
-        "name": Field((str,), default="classical", allowed="\"classical\", \"learned\" or a checkpoint path"),
+        "name": Field((str,), default="classical", allowed='"classical", "learned" or a checkpoint path'),
         "max_steps": Field((int,), default=8, check=in_range(1, 100)),
         "conversion": Field((str,), default="ray", check=one_of("ray", "atan", "thesis")),
         "deadband_x": Field((int, float), default=1 / 60, check=in_range(0.0, 0.5)),
         "deadband_y": Field((int, float), default=1 / 30, check=in_range(0.0, 0.5)),
     },
     "lights": {
-        "switch": Field((str,), default="none", check=one_of("none", "gimbal", "relay"),
-                        allowed="\"none\", \"gimbal\" (the board's coolant/lamp output) or \"relay\""),
+        "switch": Field(
+            (str,),
+            default="none",
+            check=one_of("none", "gimbal", "relay"),
+            allowed='"none", "gimbal" (the board\'s coolant/lamp output) or "relay"',
+        ),
         "settle_s": Field((int, float), default=2.0, check=in_range(0.0, 600.0)),
         "dark_level": Field((int, float), default=20.0, check=in_range(0.0, 255.0)),
         "retry_settle_s": Field((int, float), default=10.0, check=in_range(0.0, 3600.0)),
@@ -142,17 +157,19 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "smtp_user": Field((str,), default=""),
         "smtp_password_env": Field((str,), default="", allowed="the name of an environment variable"),
         "smtp_password_file": Field((str,), default="", allowed="a path to a file only the service user can read"),
-        "smtp_ca_file": Field((str,), default="", allowed="a path to a CA certificate (PEM), or \"\""),
+        "smtp_ca_file": Field((str,), default="", allowed='a path to a CA certificate (PEM), or ""'),
         "webhook_url": Field((str,), default="", check=_web_address),
         "retries": Field((int,), default=3, check=in_range(0, 10)),
         "backoff_s": Field((int, float), default=5.0, check=in_range(0.0, 3600.0)),
         "timeout_s": Field((int, float), default=10.0, check=_positive),
     },
     "schedule": {
-        "hour": Field((int, str), default=22, allowed="an hour 0..23 or a cron expression",
-                      check=_cron_problem("hour")),
-        "minute": Field((int, str), default=0, allowed="a minute 0..59 or a cron expression",
-                        check=_cron_problem("minute")),
+        "hour": Field(
+            (int, str), default=22, allowed="an hour 0..23 or a cron expression", check=_cron_problem("hour")
+        ),
+        "minute": Field(
+            (int, str), default=0, allowed="a minute 0..59 or a cron expression", check=_cron_problem("minute")
+        ),
         "day_of_week": Field((str,), default="*", check=_cron_problem("day_of_week")),
         "misfire_grace_hours": Field((int, float), default=6.0, check=in_range(0.0, 24.0)),
         "lock_wait_minutes": Field((int, float), default=30.0, check=in_range(0.0, 24 * 60.0)),
@@ -212,7 +229,9 @@ class CameraSection:
 
 @dataclass(frozen=True)
 class SimSection:
-    """[sim]: the simulated bench (seed, planting date, optics, clutter, the night's start)."""
+    """[sim]: the simulated bench (seed, planting date, optics, clutter, the night's start, the kind
+    of world). ``plant_sources`` is no key of the file: only benchmarks set it, to image the photo
+    world's test-only plants."""
 
     seed: int
     planted: str
@@ -220,6 +239,8 @@ class SimSection:
     rig_height_m: float
     cluttered: bool
     start: str
+    world: str
+    plant_sources: str = "train"
 
 
 @dataclass(frozen=True)
@@ -277,14 +298,21 @@ class ScheduleSection:
     lock_wait_minutes: float
 
 
-SECTIONS: dict[str, type] = {"site": SiteSection, "gimbal": GimbalSection, "camera": CameraSection,
-                             "sim": SimSection, "policy": PolicySection, "lights": LightsSection,
-                             "notify": NotifySection, "schedule": ScheduleSection}
+SECTIONS: dict[str, type] = {
+    "site": SiteSection,
+    "gimbal": GimbalSection,
+    "camera": CameraSection,
+    "sim": SimSection,
+    "policy": PolicySection,
+    "lights": LightsSection,
+    "notify": NotifySection,
+    "schedule": ScheduleSection,
+}
 
 
 def _section(kind: type, table: dict[str, Any]) -> Any:
     """A checked table as its section: numbers the schema lets be int or float become floats."""
-    return kind(**{f.name: _typed(f.type, table[f.name]) for f in fields(kind)})
+    return kind(**{f.name: _typed(f.type, table[f.name]) for f in fields(kind) if f.name in table})
 
 
 def _typed(annotation: object, value: Any) -> Any:
@@ -369,16 +397,18 @@ def load_site(path: str | Path | None = None) -> Site:
     sections = {}
     for name, value in data.items():
         if name not in SCHEMA:
-            problems.add(f"unknown section; allowed: {', '.join(f'[{s}]' for s in SCHEMA)}",
-                         line=lines.table_line(name) or lines.key_line("", 0, name), key=name)
+            problems.add(
+                f"unknown section; allowed: {', '.join(f'[{s}]' for s in SCHEMA)}",
+                line=lines.table_line(name) or lines.key_line("", 0, name),
+                key=name,
+            )
         elif not isinstance(value, dict):
             problems.add("must be a table", line=lines.key_line("", 0, name), key=name, value=value)
     for name, schema in SCHEMA.items():
         table = data.get(name, {})
         if name == "site" and "site" not in data:
             problems.add("missing the [site] table (name, rig_id, timezone)")
-        sections[name] = check_table(table if isinstance(table, dict) else {}, schema, problems, lines, name,
-                                     item=name)
+        sections[name] = check_table(table if isinstance(table, dict) else {}, schema, problems, lines, name, item=name)
     _check_cross_fields(sections, problems, lines)
     problems.raise_if_any()
     return Site(path, **{name: _section(kind, sections[name]) for name, kind in SECTIONS.items()})
@@ -394,29 +424,54 @@ def _check_grbl_settings(gimbal: dict[str, Any], problems: ProblemList, lines: K
     driver accept; $20 = 1 needs homing on; rates GRBL can step at these step sizes."""
     settings = gimbal.get("settings") or {}
     if settings and gimbal.get("backend") == "sketch":
-        problems.add("GRBL settings are for backend = \"grbl\"; the sketch takes its limits and motion from the "
-                     "site's other keys", line=lines.table_line("gimbal.settings"), item="gimbal.settings")
+        problems.add(
+            'GRBL settings are for backend = "grbl"; the sketch takes its limits and motion from the '
+            "site's other keys",
+            line=lines.table_line("gimbal.settings"),
+            item="gimbal.settings",
+        )
     steps = StepSize(float(gimbal.get("pan_step_deg") or 0.107), float(gimbal.get("tilt_step_deg") or 0.057))
     numbers = {}
     for key, value in settings.items():
         line = lines.key_line("gimbal.settings", 0, key)
         if not key.removeprefix("$").isdigit():
-            problems.add("keys are GRBL setting numbers, e.g. 110 = 1800 for $110", line=line,
-                         item="gimbal.settings", key=key, value=value)
+            problems.add(
+                "keys are GRBL setting numbers, e.g. 110 = 1800 for $110",
+                line=line,
+                item="gimbal.settings",
+                key=key,
+                value=value,
+            )
         elif isinstance(value, bool) or not isinstance(value, (int, float)):
-            problems.add("must be a number (GRBL's settings are numbers; write true/false as 1/0)", line=line,
-                         item="gimbal.settings", key=key, value=value)
-        elif problem := (setting_problem(_setting_number(key), value)
-                         or step_rate_problem(_setting_number(key), value, steps)):
+            problems.add(
+                "must be a number (GRBL's settings are numbers; write true/false as 1/0)",
+                line=line,
+                item="gimbal.settings",
+                key=key,
+                value=value,
+            )
+        elif problem := (
+            setting_problem(_setting_number(key), value) or step_rate_problem(_setting_number(key), value, steps)
+        ):
             problems.add(problem, line=line, item="gimbal.settings", key=key, value=value)
         else:
             numbers[_setting_number(key)] = value
     if numbers.get(20) == 1 and (numbers.get(22) == 0 or gimbal.get("homing") is False):
-        problems.add("GRBL's soft limits count from the homing switches: $20 = 1 needs homing = true and $22 = 1",
-                     line=lines.table_line("gimbal.settings"), item="gimbal.settings", key="20", value=1)
+        problems.add(
+            "GRBL's soft limits count from the homing switches: $20 = 1 needs homing = true and $22 = 1",
+            line=lines.table_line("gimbal.settings"),
+            item="gimbal.settings",
+            key="20",
+            value=1,
+        )
     if numbers.get(22) == 0 and gimbal.get("homing"):
-        problems.add("homing = true needs GRBL's homing cycle: set 22 = 1 or homing = false",
-                     line=lines.table_line("gimbal.settings"), item="gimbal.settings", key="22", value=0)
+        problems.add(
+            "homing = true needs GRBL's homing cycle: set 22 = 1 or homing = false",
+            line=lines.table_line("gimbal.settings"),
+            item="gimbal.settings",
+            key="22",
+            value=0,
+        )
 
 
 def _check_cross_fields(sections: dict[str, dict[str, Any]], problems: ProblemList, lines: KeyLines) -> None:
@@ -425,21 +480,37 @@ def _check_cross_fields(sections: dict[str, dict[str, Any]], problems: ProblemLi
     for axis in ("pan", "tilt"):
         low, high = g.get(f"{axis}_min"), g.get(f"{axis}_max")
         if low is not None and high is not None and low >= high:
-            problems.add(f"{axis}_min must be below {axis}_max ({high})",
-                         line=lines.key_line("gimbal", 0, f"{axis}_min"),
-                         item="gimbal", key=f"{axis}_min", value=low)
+            problems.add(
+                f"{axis}_min must be below {axis}_max ({high})",
+                line=lines.key_line("gimbal", 0, f"{axis}_min"),
+                item="gimbal",
+                key=f"{axis}_min",
+                value=low,
+            )
     if g.get("backend") in ("grbl", "sketch") and not g.get("port"):
-        problems.add(f"the {g['backend']} gimbal needs a serial port, e.g. port = \"/dev/ttyACM0\"",
-                     line=lines.table_line("gimbal"), item="gimbal", key="port")
+        problems.add(
+            f'the {g["backend"]} gimbal needs a serial port, e.g. port = "/dev/ttyACM0"',
+            line=lines.table_line("gimbal"),
+            item="gimbal",
+            key="port",
+        )
     _check_notify(sections["notify"], problems, lines)
     if sections["lights"].get("switch") == "relay" and not sections["lights"].get("relay_port"):
-        problems.add("a relay lamp needs its serial port, e.g. relay_port = \"/dev/ttyUSB0\"",
-                     line=lines.table_line("lights"), item="lights", key="relay_port")
+        problems.add(
+            'a relay lamp needs its serial port, e.g. relay_port = "/dev/ttyUSB0"',
+            line=lines.table_line("lights"),
+            item="lights",
+            key="relay_port",
+        )
     backends = (g.get("backend"), sections["camera"].get("backend"))
     if None not in backends and (backends[0] == "sim") != (backends[1] == "sim"):
-        problems.add("the simulated gimbal and the simulated camera go together: set both backends to \"sim\" "
-                     "or neither", line=lines.key_line("camera", 0, "backend"), item="camera", key="backend",
-                     value=sections["camera"].get("backend"))
+        problems.add(
+            'the simulated gimbal and the simulated camera go together: set both backends to "sim" or neither',
+            line=lines.key_line("camera", 0, "backend"),
+            item="camera",
+            key="backend",
+            value=sections["camera"].get("backend"),
+        )
 
 
 def _check_notify(notify: dict[str, Any], problems: ProblemList, lines: KeyLines) -> None:
@@ -447,8 +518,16 @@ def _check_notify(notify: dict[str, Any], problems: ProblemList, lines: KeyLines
     if notify.get("email_to"):
         for key in ("smtp_host", "email_from"):
             if not notify.get(key):
-                problems.add(f"e-mail to {notify['email_to']} needs {key}", line=lines.table_line("notify"),
-                             item="notify", key=key)
+                problems.add(
+                    f"e-mail to {notify['email_to']} needs {key}",
+                    line=lines.table_line("notify"),
+                    item="notify",
+                    key=key,
+                )
     if notify.get("smtp_password_env") and notify.get("smtp_password_file"):
-        problems.add("give the SMTP password by smtp_password_env or by smtp_password_file, not both",
-                     line=lines.key_line("notify", 0, "smtp_password_file"), item="notify", key="smtp_password_file")
+        problems.add(
+            "give the SMTP password by smtp_password_env or by smtp_password_file, not both",
+            line=lines.key_line("notify", 0, "smtp_password_file"),
+            item="notify",
+            key="smtp_password_file",
+        )

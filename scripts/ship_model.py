@@ -29,11 +29,14 @@ RUN_FILES = ("model.json", "config.toml", "metrics.csv", "metrics.json", "curves
 def recipe(data: Path, run: Path) -> dict:
     """The data set's own recipe.json plus the two commands that rebuild the model."""
     made = json.loads((data / "recipe.json").read_text())
-    flags = (f"--images {made['images']} --width {made['width']} --height {made['height']} "
-             f"--seed {made['seed']}")
-    return {**made, "commands": [f"selfcam synth --out {data} {flags}",
-                                 f"selfcam train --config configs/train/{run.name}.toml "
-                                 f"--out runs/{run.name}"]}
+    flags = f"--images {made['images']} --width {made['width']} --height {made['height']} --seed {made['seed']}"
+    return {
+        **made,
+        "commands": [
+            f"selfcam synth --out {data} {flags}",
+            f"selfcam train --config configs/train/{run.name}.toml --out runs/{run.name}",
+        ],
+    }
 
 
 def assemble(run: Path, data: Path, evals: list[str], folder: Path) -> None:
@@ -50,14 +53,19 @@ def assemble(run: Path, data: Path, evals: list[str], folder: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("run", type=Path, help="a finished `selfcam train` run folder")
     parser.add_argument("--data", type=Path, required=True, help="the data set it was trained on")
-    parser.add_argument("--eval", action="append", default=[], metavar="CSV:SUBSET",
-                        help="evaluate on this labels CSV's subset (repeatable)")
-    parser.add_argument("--into", type=Path, default=SHIPPED_MODEL_DIR,
-                        help="the folder to replace (default: selfcam_jax/shipped)")
+    parser.add_argument(
+        "--eval",
+        action="append",
+        default=[],
+        metavar="CSV:SUBSET",
+        help="evaluate on this labels CSV's subset (repeatable)",
+    )
+    parser.add_argument(
+        "--into", type=Path, default=SHIPPED_MODEL_DIR, help="the folder to replace (default: selfcam_jax/shipped)"
+    )
     args = parser.parse_args(argv)
     if not (args.run / "model.json").is_file():
         parser.error(f"{args.run}: no model.json; is the training finished?")

@@ -88,8 +88,9 @@ def plan_pairs(centred_dir: Path, offset_dir: Path) -> Plan:
         if name is None:
             problems.append(Problem(str(path), _no_partner_reason(path, centred_dir)))
         elif name in ambiguous:
-            problems.append(Problem(str(path), f"its centred partner {name!r} is ambiguous "
-                                               f"(two centred images share that name)"))
+            problems.append(
+                Problem(str(path), f"its centred partner {name!r} is ambiguous (two centred images share that name)")
+            )
         else:
             offsets[name].append(path)
     return Plan(centred, dict(offsets), problems, centred_other + offset_other)
@@ -112,12 +113,22 @@ def _centred_by_name(paths: list[Path], problems: list[Problem]) -> tuple[dict[s
         if len(same) > 1:
             ambiguous.add(stem)
             for path in same:
-                problems.append(Problem(str(path), f"duplicate name: {', '.join(p.name for p in same)} "
-                                                   f"are both centred images of {stem!r}; keep one"))
+                problems.append(
+                    Problem(
+                        str(path),
+                        f"duplicate name: {', '.join(p.name for p in same)} "
+                        f"are both centred images of {stem!r}; keep one",
+                    )
+                )
         elif not ID_PATTERN.fullmatch(object_id) or (scene_id and not ID_PATTERN.fullmatch(scene_id)):
-            problems.append(Problem(str(same[0]), "a centred image is named <object>.<ext> or "
-                                                  "<object>@<scene>.<ext>, each part letters, digits, "
-                                                  "'.', '_' or '-'; rename the file"))
+            problems.append(
+                Problem(
+                    str(same[0]),
+                    "a centred image is named <object>.<ext> or "
+                    "<object>@<scene>.<ext>, each part letters, digits, "
+                    "'.', '_' or '-'; rename the file",
+                )
+            )
         else:
             centred[stem] = same[0]
     return centred, ambiguous
@@ -134,8 +145,13 @@ def _unique_offsets(paths: list[Path], problems: list[Problem]) -> list[Path]:
             unique.append(same[0])
             continue
         for path in same:
-            problems.append(Problem(str(path), f"duplicate name: {', '.join(p.name for p in same)} "
-                                               f"share one name (the same view twice?); keep one"))
+            problems.append(
+                Problem(
+                    str(path),
+                    f"duplicate name: {', '.join(p.name for p in same)} "
+                    f"share one name (the same view twice?); keep one",
+                )
+            )
     return unique
 
 
@@ -147,8 +163,10 @@ def _partner(stem: str, names: Iterable[str]) -> str | None:
 
 def _no_partner_reason(path: Path, centred_dir: Path) -> str:
     if "_" not in path.stem:
-        return (f"no centred partner: an offset image is named <name>_<anything> after its centred "
-                f"image <name>.<ext> in {centred_dir}")
+        return (
+            f"no centred partner: an offset image is named <name>_<anything> after its centred "
+            f"image <name>.<ext> in {centred_dir}"
+        )
     guess = path.stem.rsplit("_", 1)[0]
     return f"no centred partner: expected e.g. {centred_dir / guess}.jpg (or another prefix of the name)"
 
@@ -171,8 +189,9 @@ class LabelRun:
     problems: list[Problem] = field(default_factory=list)
 
 
-def label_folders(plan: Plan, out_csv: Path, info: RowInfo, settings: OffsetSettings = OffsetSettings(),
-                  progress: bool = True) -> LabelRun:
+def label_folders(
+    plan: Plan, out_csv: Path, info: RowInfo, settings: OffsetSettings = OffsetSettings(), progress: bool = True
+) -> LabelRun:
     """A row for each centred image (x = y = 0, as the thesis stored them) and
     for each offset image that gets a trusted label; a problem for each other."""
     run = LabelRun(problems=list(plan.problems))
@@ -187,8 +206,15 @@ def label_folders(plan: Plan, out_csv: Path, info: RowInfo, settings: OffsetSett
     return run
 
 
-def _label_object(object_id: str, centred_path: Path, offset_paths: list[Path], out_csv: Path,
-                  info: RowInfo, settings: OffsetSettings, run: LabelRun) -> None:
+def _label_object(
+    object_id: str,
+    centred_path: Path,
+    offset_paths: list[Path],
+    out_csv: Path,
+    info: RowInfo,
+    settings: OffsetSettings,
+    run: LabelRun,
+) -> None:
     """The centred image's features are found once and matched to each offset image."""
     try:
         centred = detect_features(load_image(centred_path), settings)
@@ -205,8 +231,15 @@ def _label_object(object_id: str, centred_path: Path, offset_paths: list[Path], 
             run.rows.append(problem_or_row)
 
 
-def _label_offset(path: Path, centred: Features, centred_path: Path, object_id: str, out_csv: Path,
-                  info: RowInfo, settings: OffsetSettings) -> LabelRow | Problem:
+def _label_offset(
+    path: Path,
+    centred: Features,
+    centred_path: Path,
+    object_id: str,
+    out_csv: Path,
+    info: RowInfo,
+    settings: OffsetSettings,
+) -> LabelRow | Problem:
     try:
         offset = detect_features(load_image(path), settings)
     except ImageError as error:
@@ -215,13 +248,34 @@ def _label_offset(path: Path, centred: Features, centred_path: Path, object_id: 
     if not estimate.ok:
         sizes = f"{centred.size[0]}×{centred.size[1]} against {offset.size[0]}×{offset.size[1]}"
         return Problem(str(path), f"no label against {centred_path.name} ({sizes}): {estimate.reason}")
-    return _row(path, object_id, estimate.x_px, estimate.y_px, offset.size, out_csv, info,
-                centred_image=stored_name(centred_path, out_csv), matches=estimate.matches,
-                inliers=estimate.inliers)
+    return _row(
+        path,
+        object_id,
+        estimate.x_px,
+        estimate.y_px,
+        offset.size,
+        out_csv,
+        info,
+        centred_image=stored_name(centred_path, out_csv),
+        matches=estimate.matches,
+        inliers=estimate.inliers,
+    )
 
 
-def _row(path: Path, object_id: str, x_px: float, y_px: float, size: tuple[int, int], out_csv: Path,
-         info: RowInfo, **extra) -> LabelRow:
-    return LabelRow.from_pixels(image=stored_name(path, out_csv), object_id=object_id, scene_id=info.scene_id,
-                                subset=info.subset, is_plant=info.is_plant, x_px=x_px, y_px=y_px,
-                                width=size[0], height=size[1], zoom=info.zoom, source=info.source, **extra)
+def _row(
+    path: Path, object_id: str, x_px: float, y_px: float, size: tuple[int, int], out_csv: Path, info: RowInfo, **extra
+) -> LabelRow:
+    return LabelRow.from_pixels(
+        image=stored_name(path, out_csv),
+        object_id=object_id,
+        scene_id=info.scene_id,
+        subset=info.subset,
+        is_plant=info.is_plant,
+        x_px=x_px,
+        y_px=y_px,
+        width=size[0],
+        height=size[1],
+        zoom=info.zoom,
+        source=info.source,
+        **extra,
+    )

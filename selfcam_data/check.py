@@ -37,11 +37,19 @@ def _file_problems(csv_path: Path, line: int, row: LabelRow) -> list[Problem]:
     for kind, name in wanted:
         size = _image_size(resolve_image(csv_path, name))
         if size is None:
-            found.append(Problem(str(csv_path), f"the {kind} file is missing or unreadable", line=line,
-                                 key="image", value=name))
+            found.append(
+                Problem(str(csv_path), f"the {kind} file is missing or unreadable", line=line, key="image", value=name)
+            )
         elif size != (row.width, row.height):
-            found.append(Problem(str(csv_path), f"the {kind} is {size[0]}×{size[1]}, the row says "
-                                                f"{row.width}×{row.height}", line=line, key="image", value=name))
+            found.append(
+                Problem(
+                    str(csv_path),
+                    f"the {kind} is {size[0]}×{size[1]}, the row says {row.width}×{row.height}",
+                    line=line,
+                    key="image",
+                    value=name,
+                )
+            )
     return found
 
 
@@ -59,14 +67,29 @@ def _partner_problems(csv_path: Path, line: int, row: LabelRow, centred: dict[st
         return []
     partner = centred.get(row.centred_image)
     if partner is None:
-        return [Problem(str(csv_path), "an offset image with no centred partner in this CSV (its label was "
-                                       "measured against an image the set does not hold)", line=line,
-                        key="centred_image", value=row.centred_image)]
-    clashes = [name for name in ("object_id", "scene_id", "subset", "zoom")
-               if getattr(row, name) != getattr(partner, name)]
-    return [Problem(str(csv_path), f"differs from its centred partner {partner.image} "
-                                   f"({getattr(partner, name)!r}); offset images inherit it", line=line,
-                    key=name, value=getattr(row, name)) for name in clashes]
+        return [
+            Problem(
+                str(csv_path),
+                "an offset image with no centred partner in this CSV (its label was "
+                "measured against an image the set does not hold)",
+                line=line,
+                key="centred_image",
+                value=row.centred_image,
+            )
+        ]
+    clashes = [
+        name for name in ("object_id", "scene_id", "subset", "zoom") if getattr(row, name) != getattr(partner, name)
+    ]
+    return [
+        Problem(
+            str(csv_path),
+            f"differs from its centred partner {partner.image} ({getattr(partner, name)!r}); offset images inherit it",
+            line=line,
+            key=name,
+            value=getattr(row, name),
+        )
+        for name in clashes
+    ]
 
 
 def _split_problems(csv_path: Path, rows: list[LabelRow]) -> list[Problem]:
@@ -74,6 +97,13 @@ def _split_problems(csv_path: Path, rows: list[LabelRow]) -> list[Problem]:
     subsets: dict[str, set[str]] = defaultdict(set)
     for row in rows:
         subsets[row.object_id].add(row.subset)
-    return [Problem(str(csv_path), f"object is in several subsets ({', '.join(sorted(sides))}); the split "
-                                   f"must be at object level", key="object_id", value=object_id)
-            for object_id, sides in sorted(subsets.items()) if len(sides) > 1]
+    return [
+        Problem(
+            str(csv_path),
+            f"object is in several subsets ({', '.join(sorted(sides))}); the split must be at object level",
+            key="object_id",
+            value=object_id,
+        )
+        for object_id, sides in sorted(subsets.items())
+        if len(sides) > 1
+    ]

@@ -114,8 +114,9 @@ class OffsetBounds:
     tilt: float | None = None
     reach: float = 0.9
 
-    def resolve(self, camera_matrix: np.ndarray | None, width: int, height: int,
-                centred_tilt: float) -> tuple[float, float]:
+    def resolve(
+        self, camera_matrix: np.ndarray | None, width: int, height: int, centred_tilt: float
+    ) -> tuple[float, float]:
         if self.pan is not None and self.tilt is not None:
             return self.pan, self.tilt
         if camera_matrix is None:
@@ -163,22 +164,43 @@ class _Session:
     result: ObjectResult
 
 
-def collect_object(rig: Rig, operator: Operator, info: ObjectInfo, settings: CollectSettings, layout: Layout,
-                   rng: np.random.Generator, *, labeller: Labeller | None = None,
-                   camera_matrix: np.ndarray | None = None, witness: Witness | None = None,
-                   on_image: Callable[[], None] = lambda: None) -> ObjectResult:
+def collect_object(
+    rig: Rig,
+    operator: Operator,
+    info: ObjectInfo,
+    settings: CollectSettings,
+    layout: Layout,
+    rng: np.random.Generator,
+    *,
+    labeller: Labeller | None = None,
+    camera_matrix: np.ndarray | None = None,
+    witness: Witness | None = None,
+    on_image: Callable[[], None] = lambda: None,
+) -> ObjectResult:
     """Capture and label one object at every angle; the images are written as
     they are taken, the rows are returned (the caller writes the CSV)."""
-    session = _Session(rig, operator, info, settings, layout, rng, labeller or SiftLabeller(), camera_matrix,
-                       witness, on_image, ObjectResult(wanted=settings.angles * (settings.offsets + 1)))
+    session = _Session(
+        rig,
+        operator,
+        info,
+        settings,
+        layout,
+        rng,
+        labeller or SiftLabeller(),
+        camera_matrix,
+        witness,
+        on_image,
+        ObjectResult(wanted=settings.angles * (settings.offsets + 1)),
+    )
     for angle in range(settings.angles):
         if angle:
             operator.rotate(info.object_id, angle, settings.angles)
         try:
             centring = operator.centre(rig, info.object_id)
         except ObjectUnusable as error:
-            session.result.problems.append(Problem(info.object_id, f"angle {angle}: not collected: {error}",
-                                                   item=info.scene_id))
+            session.result.problems.append(
+                Problem(info.object_id, f"angle {angle}: not collected: {error}", item=info.scene_id)
+            )
             continue
         _collect_angle(session, angle, centring)
     return session.result
@@ -195,16 +217,27 @@ def _collect_angle(session: _Session, angle: int, centring: Centring) -> None:
         name = image_name(session.info.scene_id, session.info.object_id, angle, k)
         if not _collect_offset(session, name, centred, centred_name, pose, bounds, centring.zoom):
             # So many misses in a row say the view itself gives SIFT too little to match.
-            session.result.problems.append(Problem(
-                name, f"angle {angle} stopped with {k - 1} of {settings.offsets} offset images: none of "
-                      f"{settings.attempts} offsets in a row could be labelled (see the problems above)",
-                item=session.info.object_id))
+            session.result.problems.append(
+                Problem(
+                    name,
+                    f"angle {angle} stopped with {k - 1} of {settings.offsets} offset images: none of "
+                    f"{settings.attempts} offsets in a row could be labelled (see the problems above)",
+                    item=session.info.object_id,
+                )
+            )
             break
     rig.move_to(pose.pan, pose.tilt, 0)  # back to the centre, ready for the object to be turned
 
 
-def _collect_offset(session: _Session, name: str, centred: np.ndarray, centred_name: str, pose: Pose,
-                    bounds: tuple[float, float], zoom: int) -> bool:
+def _collect_offset(
+    session: _Session,
+    name: str,
+    centred: np.ndarray,
+    centred_name: str,
+    pose: Pose,
+    bounds: tuple[float, float],
+    zoom: int,
+) -> bool:
     """Try offsets until one gets a label (thesis 3.1: 'move the camera to a
     different position and try again'); every failure is reported."""
     for attempt in range(1, session.settings.attempts + 1):
@@ -217,15 +250,20 @@ def _collect_offset(session: _Session, name: str, centred: np.ndarray, centred_n
             _store(session, name, frame, (estimate.dx, estimate.dy), zoom, centred_name, estimate)
             return True
         session.result.failed_attempts += 1
-        session.result.problems.append(Problem(
-            name, f"attempt {attempt} at pan {reached.pan:+.3f}°, tilt {reached.tilt:+.3f}° "
-                  f"(centred at {pose.pan:+.3f}°, {pose.tilt:+.3f}°): no label: {reason}",
-            item=session.info.object_id))
+        session.result.problems.append(
+            Problem(
+                name,
+                f"attempt {attempt} at pan {reached.pan:+.3f}°, tilt {reached.tilt:+.3f}° "
+                f"(centred at {pose.pan:+.3f}°, {pose.tilt:+.3f}°): no label: {reason}",
+                item=session.info.object_id,
+            )
+        )
     return False
 
 
-def _random_offset(rng: np.random.Generator, pose: Pose, bounds: tuple[float, float],
-                   limits: GimbalLimits) -> tuple[float, float]:
+def _random_offset(
+    rng: np.random.Generator, pose: Pose, bounds: tuple[float, float], limits: GimbalLimits
+) -> tuple[float, float]:
     """Uniform in the bounds around the centred pose, clipped to the gimbal's limits."""
     pan_lo, pan_hi = max(pose.pan - bounds[0], limits.pan_min), min(pose.pan + bounds[0], limits.pan_max)
     tilt_lo, tilt_hi = max(pose.tilt - bounds[1], limits.tilt_min), min(pose.tilt + bounds[1], limits.tilt_max)
@@ -242,8 +280,15 @@ def _truth_problem(witness: Witness | None) -> str:
     return ""
 
 
-def _store(session: _Session, name: str, frame: np.ndarray, offset: tuple[float, float], zoom: int,
-           centred_name: str = "", estimate: OffsetEstimate | None = None) -> None:
+def _store(
+    session: _Session,
+    name: str,
+    frame: np.ndarray,
+    offset: tuple[float, float],
+    zoom: int,
+    centred_name: str = "",
+    estimate: OffsetEstimate | None = None,
+) -> None:
     """Write the image (and, when simulated, its mask) and make its row."""
     layout, info = session.layout, session.info
     width, height = layout.size_of(frame)
@@ -251,9 +296,24 @@ def _store(session: _Session, name: str, frame: np.ndarray, offset: tuple[float,
     layout.save_image(name, frame)
     if session.witness:
         layout.save_mask(name, session.witness.mask())
-    session.result.rows.append(LabelRow.from_pixels(
-        image=name, object_id=info.object_id, scene_id=info.scene_id, subset=info.subset, is_plant=info.is_plant,
-        x_px=offset[0] * width / 2, y_px=offset[1] * height / 2, width=width, height=height, zoom=zoom,
-        source=info.source, true_dx=truth[0], true_dy=truth[1], centred_image=centred_name,
-        matches=estimate.matches if estimate else None, inliers=estimate.inliers if estimate else None))
+    session.result.rows.append(
+        LabelRow.from_pixels(
+            image=name,
+            object_id=info.object_id,
+            scene_id=info.scene_id,
+            subset=info.subset,
+            is_plant=info.is_plant,
+            x_px=offset[0] * width / 2,
+            y_px=offset[1] * height / 2,
+            width=width,
+            height=height,
+            zoom=zoom,
+            source=info.source,
+            true_dx=truth[0],
+            true_dy=truth[1],
+            centred_image=centred_name,
+            matches=estimate.matches if estimate else None,
+            inliers=estimate.inliers if estimate else None,
+        )
+    )
     session.on_image()

@@ -25,9 +25,17 @@ from rig.zoom import Z_MAX, window_fraction
 from selfcam_data.collect import Centring, CollectionAborted
 
 STEP_SIZES = (0.05, 0.1, 0.25, 0.5, 1.0, 2.0, 5.0, 10.0)  # degrees per jog key press
-MOVES = {"up": (0, 1), "w": (0, 1), "down": (0, -1), "s": (0, -1),
-         "left": (-1, 0), "a": (-1, 0), "right": (1, 0), "d": (1, 0)}
-HELP_LINE = ("arrows/WASD move, +/- step size, z/x zoom preview in/out, Enter accepts, q quits")
+MOVES = {
+    "up": (0, 1),
+    "w": (0, 1),
+    "down": (0, -1),
+    "s": (0, -1),
+    "left": (-1, 0),
+    "a": (-1, 0),
+    "right": (1, 0),
+    "d": (1, 0),
+}
+HELP_LINE = "arrows/WASD move, +/- step size, z/x zoom preview in/out, Enter accepts, q quits"
 
 
 class KeySource(Protocol):
@@ -99,8 +107,9 @@ class TerminalOperator:
     after every key: the live frame, a cross at the centre and the n × 5 %
     crop of the zoom level being previewed, with what is outside it dimmed."""
 
-    def __init__(self, keys: KeySource, preview: Path, say: Callable[[str], None] = print,
-                 step: float = 1.0, zoom: int = 0):
+    def __init__(
+        self, keys: KeySource, preview: Path, say: Callable[[str], None] = print, step: float = 1.0, zoom: int = 0
+    ):
         self.keys = keys
         self.preview = Path(preview)
         self.say = say
@@ -145,8 +154,10 @@ class TerminalOperator:
         return pose
 
     def rotate(self, object_id: str, angle: int, angles: int) -> None:
-        self.say(f"turn {object_id} by {360 // angles}° where it stands (angle {angle + 1} of {angles}), "
-                 f"then press Enter (q quits)")
+        self.say(
+            f"turn {object_id} by {360 // angles}° where it stands (angle {angle + 1} of {angles}), "
+            f"then press Enter (q quits)"
+        )
         while (key := self.keys.next_key()) != "enter":
             if key == "q":
                 raise CollectionAborted("the operator quit")
@@ -160,13 +171,21 @@ def write_preview(path: Path, frame: np.ndarray, pose: Pose, zoom: int, step: fl
     keep = window_fraction(zoom)
     x0, y0 = round(width * (1 - keep) / 2), round(height * (1 - keep) / 2)
     outside = np.ones((height, width), bool)
-    outside[y0:height - y0, x0:width - x0] = False
+    outside[y0 : height - y0, x0 : width - x0] = False
     image[outside] = (image[outside] * 0.45).astype(np.uint8)
     cv2.rectangle(image, (x0, y0), (width - x0 - 1, height - y0 - 1), (0, 255, 255), 1)
     cx, cy, arm = width // 2, height // 2, max(6, width // 40)
     cv2.line(image, (cx - arm, cy), (cx + arm, cy), (0, 0, 255), 1)
     cv2.line(image, (cx, cy - arm), (cx, cy + arm), (0, 0, 255), 1)
     status = f"pan {pose.pan:+.2f}  tilt {pose.tilt:+.2f}  step {step:g}  zoom {zoom}"
-    cv2.putText(image, status, (6, max(14, height // 20)), cv2.FONT_HERSHEY_SIMPLEX, max(0.35, width / 1600),
-                (255, 255, 255), 1, cv2.LINE_AA)
+    cv2.putText(
+        image,
+        status,
+        (6, max(14, height // 20)),
+        cv2.FONT_HERSHEY_SIMPLEX,
+        max(0.35, width / 1600),
+        (255, 255, 255),
+        1,
+        cv2.LINE_AA,
+    )
     atomic_write_image(path, image)

@@ -30,8 +30,21 @@ ID_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
 
 # The columns in file order. The first group is required; the last five may be
 # missing from a file's header (they are then blank for every row).
-REQUIRED_COLUMNS = ("image", "object_id", "scene_id", "subset", "is_plant", "x_px", "y_px",
-                    "dx", "dy", "zoom", "width", "height", "source")
+REQUIRED_COLUMNS = (
+    "image",
+    "object_id",
+    "scene_id",
+    "subset",
+    "is_plant",
+    "x_px",
+    "y_px",
+    "dx",
+    "dy",
+    "zoom",
+    "width",
+    "height",
+    "source",
+)
 OPTIONAL_COLUMNS = ("true_dx", "true_dy", "centred_image", "matches", "inliers")
 COLUMNS = REQUIRED_COLUMNS + OPTIONAL_COLUMNS
 
@@ -66,11 +79,11 @@ class LabelRow:
     inliers: int | None = None
 
     @classmethod
-    def from_pixels(cls, *, x_px: float, y_px: float, width: int, height: int,
-                    **other: Any) -> LabelRow:
+    def from_pixels(cls, *, x_px: float, y_px: float, width: int, height: int, **other: Any) -> LabelRow:
         """A row whose dx, dy are computed from the pixel offset (eq. 3.1)."""
-        return cls(x_px=x_px, y_px=y_px, dx=x_px / (0.5 * width), dy=y_px / (0.5 * height),
-                   width=width, height=height, **other)
+        return cls(
+            x_px=x_px, y_px=y_px, dx=x_px / (0.5 * width), dy=y_px / (0.5 * height), width=width, height=height, **other
+        )
 
     def problems(self) -> list[tuple[str, Any, str]]:
         """(column, value, what is allowed) for everything wrong with this row."""
@@ -93,7 +106,7 @@ class _Rule:
     format: Callable[[Any], str]
 
     def check(self, value: Any) -> str:
-        """"" when the value is allowed, else what is allowed."""
+        """ "" when the value is allowed, else what is allowed."""
         return self.field.problem(value) or ""
 
 
@@ -134,24 +147,34 @@ _NUMBER, _WHOLE, _BLANK = (int, float), (int,), (type(None),)
 _ID = Field((str,), check=matches(ID_PATTERN, "letters, digits, '.', '_' or '-', starting with a letter or digit"))
 _PX = _Rule(_parse_float, Field(_NUMBER, check=in_range(-1e6, 1e6), allowed="a number"), _fixed(3))
 _NORMALISED = _Rule(_parse_float, Field(_NUMBER, check=in_range(-1.0, 1.0), allowed="a number"), _fixed(6))
-_TRUTH = _Rule(_optional(_parse_float), Field(_NUMBER + _BLANK, check=optional(in_range(-1.0, 1.0)),
-                                               allowed="a number or blank"), _fixed(6))
+_TRUTH = _Rule(
+    _optional(_parse_float),
+    Field(_NUMBER + _BLANK, check=optional(in_range(-1.0, 1.0)), allowed="a number or blank"),
+    _fixed(6),
+)
 _SIZE = _Rule(int, Field(_WHOLE, check=at_least(1), allowed="a whole number"), _text)
-_COUNT = _Rule(_optional(int), Field(_WHOLE + _BLANK, check=optional(at_least(0)), allowed="a whole number or blank"),
-               _text)
+_COUNT = _Rule(
+    _optional(int), Field(_WHOLE + _BLANK, check=optional(at_least(0)), allowed="a whole number or blank"), _text
+)
 _COLUMN_RULES: dict[str, _Rule] = {
     "image": _Rule(str, Field((str,), check=_path_text), _text),
     "object_id": _Rule(str, _ID, _text),
     "scene_id": _Rule(str, _ID, _text),
     "subset": _Rule(str, Field((str,), check=one_of(*SUBSETS)), _text),
     "is_plant": _Rule(_parse_bool, Field((bool,), allowed="0 or 1"), lambda v: "1" if v else "0"),
-    "x_px": _PX, "y_px": _PX, "dx": _NORMALISED, "dy": _NORMALISED,
+    "x_px": _PX,
+    "y_px": _PX,
+    "dx": _NORMALISED,
+    "dy": _NORMALISED,
     "zoom": _Rule(int, Field(_WHOLE, check=in_range(0, Z_MAX), allowed="a whole number"), _text),
-    "width": _SIZE, "height": _SIZE,
+    "width": _SIZE,
+    "height": _SIZE,
     "source": _Rule(str, Field((str,), check=one_of(*SOURCES)), _text),
-    "true_dx": _TRUTH, "true_dy": _TRUTH,
+    "true_dx": _TRUTH,
+    "true_dy": _TRUTH,
     "centred_image": _Rule(str, Field((str,), check=_optional_path), _text),
-    "matches": _COUNT, "inliers": _COUNT,
+    "matches": _COUNT,
+    "inliers": _COUNT,
 }
 assert tuple(_COLUMN_RULES) == COLUMNS == tuple(f.name for f in fields(LabelRow))
 
@@ -162,8 +185,9 @@ def _row_problems(row: LabelRow) -> list[tuple[str, Any, str]]:
     for offset, norm, size in (("x_px", "dx", "width"), ("y_px", "dy", "height")):
         expected = getattr(row, offset) / (0.5 * getattr(row, size))
         if abs(getattr(row, norm) - expected) > NORMALISATION_TOLERANCE:
-            found.append((norm, getattr(row, norm),
-                          f"must equal {offset} / ({size}/2) = {expected:.6f} (thesis eq. 3.1)"))
+            found.append(
+                (norm, getattr(row, norm), f"must equal {offset} / ({size}/2) = {expected:.6f} (thesis eq. 3.1)")
+            )
     has_truth = row.true_dx is not None and row.true_dy is not None
     if row.source == "sim" and not has_truth:
         found.append(("true_dx", row.true_dx, "simulated rows must carry true_dx and true_dy"))
@@ -177,8 +201,14 @@ def _row_problems(row: LabelRow) -> list[tuple[str, Any, str]]:
 def rebase(rows: Iterable[LabelRow], from_csv: str | Path, to_csv: str | Path) -> list[LabelRow]:
     """The rows as a CSV in another folder must store them: relative image
     paths rewritten so that they still name the same files."""
-    return [replace(row, image=moved_name(row.image, from_csv, to_csv),
-                    centred_image=moved_name(row.centred_image, from_csv, to_csv)) for row in rows]
+    return [
+        replace(
+            row,
+            image=moved_name(row.image, from_csv, to_csv),
+            centred_image=moved_name(row.centred_image, from_csv, to_csv),
+        )
+        for row in rows
+    ]
 
 
 def read_labels(path: str | Path) -> list[LabelRow]:
@@ -211,8 +241,12 @@ def parse_labels(text: str, source: str) -> list[LabelRow]:
         if row is None:
             continue
         if row.image in first_line_of:
-            problems.add(f"duplicate image: already labelled on line {first_line_of[row.image]}",
-                         line=line_number, key="image", value=row.image)
+            problems.add(
+                f"duplicate image: already labelled on line {first_line_of[row.image]}",
+                line=line_number,
+                key="image",
+                value=row.image,
+            )
             continue
         first_line_of[row.image] = line_number
         rows.append(row)
@@ -223,8 +257,9 @@ def parse_labels(text: str, source: str) -> list[LabelRow]:
 def _check_header(header: list[str], problems: ProblemList) -> None:
     missing = [name for name in REQUIRED_COLUMNS if name not in header]
     if missing:
-        problems.add(f"missing column(s) {', '.join(missing)}; a labels CSV has the columns "
-                     f"{','.join(COLUMNS)}", line=1)
+        problems.add(
+            f"missing column(s) {', '.join(missing)}; a labels CSV has the columns {','.join(COLUMNS)}", line=1
+        )
     for name in header:
         if name not in COLUMNS:
             problems.add(f"unknown column; allowed: {', '.join(COLUMNS)}", line=1, key=name)
@@ -233,12 +268,12 @@ def _check_header(header: list[str], problems: ProblemList) -> None:
         problems.add("column appears more than once", line=1, key=name)
 
 
-def _parse_row(cells: dict[str, str], extra_cells: int, line: int,
-               problems: ProblemList) -> LabelRow | None:
+def _parse_row(cells: dict[str, str], extra_cells: int, line: int, problems: ProblemList) -> LabelRow | None:
     """One data row, or None after reporting what is wrong with it."""
     if extra_cells != 0:
-        problems.add(f"has {abs(extra_cells)} {'more' if extra_cells > 0 else 'fewer'} cells than "
-                     f"the header", line=line)
+        problems.add(
+            f"has {abs(extra_cells)} {'more' if extra_cells > 0 else 'fewer'} cells than the header", line=line
+        )
         return None
     values, bad = {}, False
     for name in COLUMNS:
@@ -293,8 +328,12 @@ def append_labels(path: str | Path, rows: Iterable[LabelRow]) -> None:
     problems = ProblemList(str(path))
     for row in rows:
         if row.image in known:
-            problems.add("is labelled twice (already in this CSV, or twice among the new rows); "
-                         "remove one first or write to another file", key="image", value=row.image)
+            problems.add(
+                "is labelled twice (already in this CSV, or twice among the new rows); "
+                "remove one first or write to another file",
+                key="image",
+                value=row.image,
+            )
         known.add(row.image)
     problems.raise_if_any()
     write_labels(path, existing + rows)

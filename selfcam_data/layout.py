@@ -46,7 +46,7 @@ def mask_name(image: str) -> str:
     parts = PurePosixPath(Path(image).as_posix()).parts
     if IMAGES_FOLDER in parts:
         index = parts.index(IMAGES_FOLDER)
-        return str(PurePosixPath(*parts[:index], MASKS_FOLDER, *parts[index + 1:]))
+        return str(PurePosixPath(*parts[:index], MASKS_FOLDER, *parts[index + 1 :]))
     return f"{MASKS_FOLDER}/{image}"
 
 
@@ -77,8 +77,11 @@ def part_paths(root: Path, scene_id: str) -> tuple[Path, Path]:
 def review_outputs(csv_path: Path) -> tuple[Path, Path, Path]:
     """(cleaned CSV, removal log, sheets folder) that ``review`` writes beside the original."""
     stem = csv_path.with_suffix("")
-    return (stem.with_name(stem.name + ".clean.csv"), stem.with_name(stem.name + ".removed.csv"),
-            stem.with_name(stem.name + "_review"))
+    return (
+        stem.with_name(stem.name + ".clean.csv"),
+        stem.with_name(stem.name + ".removed.csv"),
+        stem.with_name(stem.name + "_review"),
+    )
 
 
 class Layout:
@@ -86,8 +89,12 @@ class Layout:
     resized to ``store_size`` (width, height) when given (labels are
     normalised, so they do not change; the pixel offsets are scaled with the image)."""
 
-    def __init__(self, root: Path, store_size: tuple[int, int] | None = None,
-                 finish: Callable[[np.ndarray], np.ndarray] | None = None):
+    def __init__(
+        self,
+        root: Path,
+        store_size: tuple[int, int] | None = None,
+        finish: Callable[[np.ndarray], np.ndarray] | None = None,
+    ):
         self.root = Path(root)
         self.store_size = store_size
         self.finish = finish  # last touch on a stored image (e.g. JPEG artefacts)

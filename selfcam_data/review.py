@@ -118,10 +118,12 @@ def draw_label(thumbnail: np.ndarray, row: LabelRow) -> np.ndarray:
 
 def _caption(tile: Tile) -> list[str]:
     row = tile.row
-    fit = f"inliers {row.inliers}/{row.matches}" if row.inliers is not None else \
-        ("centred" if not row.centred_image else "")
-    lines = [f"#{tile.id}  {Path(row.image).name}"[:46],
-             f"dx {row.dx:+.3f} dy {row.dy:+.3f} z{row.zoom} {fit}"]
+    fit = (
+        f"inliers {row.inliers}/{row.matches}"
+        if row.inliers is not None
+        else ("centred" if not row.centred_image else "")
+    )
+    lines = [f"#{tile.id}  {Path(row.image).name}"[:46], f"dx {row.dx:+.3f} dy {row.dy:+.3f} z{row.zoom} {fit}"]
     return lines + ([tile.problem[:46]] if tile.problem else [])
 
 
@@ -131,15 +133,16 @@ def render_tile(tile: Tile, layout: Layout) -> np.ndarray:
         picture = draw_label(tile.thumbnail, tile.row)
         h, w = picture.shape[:2]
         y0, x0 = (layout.tile_height - h) // 2, (layout.tile_width - w) // 2
-        box[y0:y0 + h, x0:x0 + w] = picture
+        box[y0 : y0 + h, x0 : x0 + w] = picture
     else:
         cv2.rectangle(box, (0, 0), (layout.tile_width - 1, layout.tile_height - 1), (200, 200, 200), -1)
     if tile.problem:
         cv2.rectangle(box, (0, 0), (layout.tile_width - 1, layout.tile_height + layout.caption - 1), BAD, 3)
     for index, line in enumerate(_caption(tile)):
         colour = BAD if index == 2 else TEXT
-        cv2.putText(box, line, (4, layout.tile_height + 13 + 14 * index), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
-                    colour, 1, cv2.LINE_AA)
+        cv2.putText(
+            box, line, (4, layout.tile_height + 13 + 14 * index), cv2.FONT_HERSHEY_SIMPLEX, 0.4, colour, 1, cv2.LINE_AA
+        )
     return box
 
 
@@ -151,12 +154,13 @@ def render_page(tiles: list[Tile], title: str, layout: Layout) -> np.ndarray:
     for index, tile in enumerate(tiles):
         y = layout.header + (index // layout.columns) * cell_h + 4
         x = (index % layout.columns) * cell_w + 4
-        page[y:y + cell_h - 8, x:x + cell_w - 8] = render_tile(tile, layout)
+        page[y : y + cell_h - 8, x : x + cell_w - 8] = render_tile(tile, layout)
     return page
 
 
-def contact_sheets(rows: list[LabelRow], csv_path: Path, out_dir: Path, layout: Layout = Layout(),
-                   progress: bool = True) -> tuple[list[Path], list[Tile]]:
+def contact_sheets(
+    rows: list[LabelRow], csv_path: Path, out_dir: Path, layout: Layout = Layout(), progress: bool = True
+) -> tuple[list[Path], list[Tile]]:
     """Write ``sheet_001.png``… into ``out_dir`` (stale pages of an earlier,
     longer run are removed); returns the pages and the tiles with a problem."""
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -165,11 +169,15 @@ def contact_sheets(rows: list[LabelRow], csv_path: Path, out_dir: Path, layout: 
     bar = tqdm(total=len(rows), desc="contact sheets", unit="image", disable=not progress)
     for page_index in range(count):
         first = page_index * layout.per_page
-        tiles = [make_tile(first + i + 1, row, csv_path, layout)
-                 for i, row in enumerate(rows[first:first + layout.per_page])]
+        tiles = [
+            make_tile(first + i + 1, row, csv_path, layout)
+            for i, row in enumerate(rows[first : first + layout.per_page])
+        ]
         troubled += [tile for tile in tiles if tile.problem]
-        title = (f"{csv_path.name}: rows {first + 1}-{first + len(tiles)} of {len(rows)}, "
-                 f"page {page_index + 1}/{count}   arrow: label   box: zoom window   cross: truth")
+        title = (
+            f"{csv_path.name}: rows {first + 1}-{first + len(tiles)} of {len(rows)}, "
+            f"page {page_index + 1}/{count}   arrow: label   box: zoom window   cross: truth"
+        )
         path = out_dir / f"sheet_{page_index + 1:03d}.png"
         atomic_write_image(path, render_page(tiles, title, layout))
         pages.append(path)
@@ -186,6 +194,7 @@ def _remove_stale_pages(out_dir: Path, keep: set[Path]) -> None:
 
 
 # -- choosing rows to drop ----------------------------------------------------------------
+
 
 def parse_ids(text: str, last_id: int) -> list[int]:
     """Ids from text like ``3 7 12-15`` or ``3,7,12-15``; ValueError names the bad part."""
@@ -210,16 +219,19 @@ def parse_drop_line(line: str, last_id: int, default_reason: str) -> dict[int, s
     return {id_: reason for id_ in parse_ids(ids_text, last_id)}
 
 
-PROMPT_HELP = ("Type the ids of rows to drop, e.g. `3 7 12-15` or `3 7: subject occluded`; "
-               "an empty line or `done` finishes, `quit` leaves without writing anything.")
+PROMPT_HELP = (
+    "Type the ids of rows to drop, e.g. `3 7 12-15` or `3 7: subject occluded`; "
+    "an empty line or `done` finishes, `quit` leaves without writing anything."
+)
 
 
 class Quit(Exception):
     """The person at the prompt chose to leave without writing anything."""
 
 
-def prompt_drops(lines: Iterable[str], out: TextIO, last_id: int, interactive: bool,
-                 default_reason: str = "dropped at the prompt") -> dict[int, str]:
+def prompt_drops(
+    lines: Iterable[str], out: TextIO, last_id: int, interactive: bool, default_reason: str = "dropped at the prompt"
+) -> dict[int, str]:
     """Drops read line by line. Interactive: a bad line is explained and the
     prompt goes on. Piped (not a terminal): every bad line is reported at
     once as bad input, naming its line, and nothing is dropped."""
@@ -262,6 +274,7 @@ def _prompted(lines: Iterable[str], out: TextIO, interactive: bool) -> Iterator[
 
 # -- the cleaned copy -----------------------------------------------------------------------
 
+
 @dataclass(frozen=True)
 class Cleaned:
     kept: list[LabelRow]
@@ -292,8 +305,9 @@ def check_outputs(csv_path: Path, outputs: dict[str, Path]) -> None:
     for option, path in outputs.items():
         resolved = path.resolve()
         if resolved == original:
-            problems.add("would overwrite the labels CSV under review; the original is never edited",
-                         key=option, value=str(path))
+            problems.add(
+                "would overwrite the labels CSV under review; the original is never edited", key=option, value=str(path)
+            )
         elif resolved in seen:
             problems.add(f"is the same file as {seen[resolved]}", key=option, value=str(path))
         seen[resolved] = option
@@ -310,5 +324,8 @@ def write_cleaned(cleaned: Cleaned, csv_path: Path, out_csv: Path, log_path: Pat
 
 def image_problems(troubled: list[Tile], drops: dict[int, str]) -> list[Problem]:
     """Rows with a broken image that were not dropped: the cleaned CSV still has them."""
-    return [Problem(tile.row.image, f"row {tile.id}: {tile.problem}; drop it (id {tile.id}) or fix the file")
-            for tile in troubled if tile.id not in drops]
+    return [
+        Problem(tile.row.image, f"row {tile.id}: {tile.problem}; drop it (id {tile.id}) or fix the file")
+        for tile in troubled
+        if tile.id not in drops
+    ]

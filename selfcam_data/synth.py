@@ -50,10 +50,14 @@ MAX_EXTENT = 0.95  # a subject wider than this share of the frame at zoom 0 cann
 
 
 def build_world(plan: ScenePlan, recipe: SynthRecipe) -> World:
-    config = WorldConfig(rig_height_m=plan.rig_height_m, cluttered=plan.cluttered, clutter=plan.clutter,
-                         focal_px=2.5 * recipe.capture_width, reference_width=recipe.capture_width)
-    world = World.random_scene(plan.world_seed, config, subjects=len(plan.zoom_targets),
-                               plant_share=recipe.plant_share)
+    config = WorldConfig(
+        rig_height_m=plan.rig_height_m,
+        cluttered=plan.cluttered,
+        clutter=plan.clutter,
+        focal_px=2.5 * recipe.capture_width,
+        reference_width=recipe.capture_width,
+    )
+    world = World.random_scene(plan.world_seed, config, subjects=len(plan.zoom_targets), plant_share=recipe.plant_share)
     world.lighting = plan.lighting
     return world
 
@@ -142,10 +146,12 @@ def jpeg_artefacts(quality: int) -> Callable[[np.ndarray], np.ndarray] | None:
     def finish(image: np.ndarray) -> np.ndarray:
         ok, encoded = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, quality])
         return cv2.imdecode(encoded, cv2.IMREAD_COLOR) if ok else image
+
     return finish
 
 
 # -- making scenes ------------------------------------------------------------------------
+
 
 @dataclass
 class SceneSummary:
@@ -159,8 +165,9 @@ class SceneSummary:
     error: str = ""  # a crash making the scene (a bug): its traceback
 
 
-def make_scene(plan: ScenePlan, recipe: SynthRecipe, root: Path,
-               on_image: Callable[[], None] = lambda: None) -> SceneSummary:
+def make_scene(
+    plan: ScenePlan, recipe: SynthRecipe, root: Path, on_image: Callable[[], None] = lambda: None
+) -> SceneSummary:
     """Capture every subject of one scene and write its part files."""
     started, cpu_started = time.perf_counter(), time.process_time()
     # FLANN's k-d trees draw from OpenCV's global RNG: seeded per scene, a scene's
@@ -181,9 +188,17 @@ def make_scene(plan: ScenePlan, recipe: SynthRecipe, root: Path,
     for k, (subject, target, subset) in enumerate(zip(subjects, plan.zoom_targets, plan.subsets)):
         choose_lens(world, subject.id, plan.day, target, size)
         info = ObjectInfo(subject.id, plan.scene_id, subset, subject.is_plant, "sim")
-        result = collect_object(rig, operator, info, settings, layout, np.random.default_rng([plan.world_seed, k]),
-                                camera_matrix=world.camera_matrix(View(0.0, 0.0, 0, *size)),
-                                witness=SimWitness(camera, subject.id), on_image=on_image)
+        result = collect_object(
+            rig,
+            operator,
+            info,
+            settings,
+            layout,
+            np.random.default_rng([plan.world_seed, k]),
+            camera_matrix=world.camera_matrix(View(0.0, 0.0, 0, *size)),
+            witness=SimWitness(camera, subject.id),
+            on_image=on_image,
+        )
         rows += result.rows
         summary.wanted += result.wanted
         summary.failed_attempts += result.failed_attempts
@@ -234,6 +249,7 @@ def _single_threaded_opencv() -> Iterator[None]:
 
 # -- the whole set ------------------------------------------------------------------------
 
+
 @dataclass
 class SynthReport:
     recipe: SynthRecipe
@@ -262,8 +278,9 @@ class SynthReport:
         return self.cpu_seconds / self.made_now if self.made_now else 0.0
 
 
-def synthesise(recipe: SynthRecipe, root: Path, workers: int = 2,
-               progress: Callable[[int, int], None] = lambda done, total: None) -> SynthReport:
+def synthesise(
+    recipe: SynthRecipe, root: Path, workers: int = 2, progress: Callable[[int, int], None] = lambda done, total: None
+) -> SynthReport:
     """Make (or finish making) the data set in ``root``. ``progress(done, total)``
     counts planned images of finished scenes, called as each scene finishes."""
     root = Path(root)
@@ -281,8 +298,9 @@ def synthesise(recipe: SynthRecipe, root: Path, workers: int = 2,
         cpu_seconds += summary.cpu_seconds
         finished += planned[summary.scene_id]
         progress(finished, sum(planned.values()))
-    report = SynthReport(recipe, [done[p.scene_id] for p in plans], time.perf_counter() - started, made_now,
-                         cpu_seconds)
+    report = SynthReport(
+        recipe, [done[p.scene_id] for p in plans], time.perf_counter() - started, made_now, cpu_seconds
+    )
     _assemble(root, report)
     return report
 
@@ -297,8 +315,11 @@ def _claim_folder(recipe: SynthRecipe, root: Path) -> None:
             raise bad_input(recipe_path, f"is not JSON ({error}); remove the folder or use another --out") from None
         if existing != recipe:
             changed = [f.name for f in fields(SynthRecipe) if getattr(existing, f.name) != getattr(recipe, f.name)]
-            raise bad_input(recipe_path, f"this folder holds a set made with other settings ({', '.join(changed)}); "
-                                         f"use another --out, or the same settings to resume it")
+            raise bad_input(
+                recipe_path,
+                f"this folder holds a set made with other settings ({', '.join(changed)}); "
+                f"use another --out, or the same settings to resume it",
+            )
     elif root.exists() and any(root.iterdir()):
         raise bad_input(root, "exists and is not a synth data set (no recipe.json); use an empty or new folder")
     else:
@@ -336,21 +357,29 @@ def report_json(report: SynthReport, rows: list[LabelRow]) -> dict:
     return {
         "recipe": report.recipe.to_json(),
         "complete": not report.failed and not report.problems,
-        "images": report.images, "planned": sum(s.wanted for s in report.scenes),
-        "scenes": len(report.scenes), "failed_scenes": {s.scene_id: s.error for s in report.failed},
+        "images": report.images,
+        "planned": sum(s.wanted for s in report.scenes),
+        "scenes": len(report.scenes),
+        "failed_scenes": {s.scene_id: s.error for s in report.failed},
         "objects": len({r.object_id for r in rows}),
         "subsets": dict(Counter(r.subset for r in rows)),
         "objects_per_subset": dict(Counter(subset for _, subset in {(r.object_id, r.subset) for r in rows})),
-        "plants": sum(r.is_plant for r in rows), "zoom_levels": dict(sorted(Counter(r.zoom for r in rows).items())),
+        "plants": sum(r.is_plant for r in rows),
+        "zoom_levels": dict(sorted(Counter(r.zoom for r in rows).items())),
         "failed_attempts": sum(s.failed_attempts for s in report.scenes),
-        "label_error_px": {"median": float(np.median(error_px)) if error_px else None,
-                           "p95": float(np.percentile(error_px, 95)) if error_px else None,
-                           "note": "SIFT label against the world's truth, in pixels of the stored images"},
+        "label_error_px": {
+            "median": float(np.median(error_px)) if error_px else None,
+            "p95": float(np.percentile(error_px, 95)) if error_px else None,
+            "note": "SIFT label against the world's truth, in pixels of the stored images",
+        },
         # Without ../shared/data the "photo" plants are drawn as rosettes: the same recipe gives other images.
         "arabidopsis_photos": len(textures.arabidopsis_series()),
-        "this_run": {"seconds": round(report.seconds, 1), "images": report.made_now,
-                     "images_per_second": round(report.images_per_second, 3),
-                     "cpu_seconds_per_image": round(report.cpu_seconds_per_image, 4)},
+        "this_run": {
+            "seconds": round(report.seconds, 1),
+            "images": report.made_now,
+            "images_per_second": round(report.images_per_second, 3),
+            "cpu_seconds_per_image": round(report.cpu_seconds_per_image, 4),
+        },
         "set_problems": [str(p) for p in report.problems],
         "capture_problems": [p for s in report.scenes for p in s.problems],
     }

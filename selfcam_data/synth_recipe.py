@@ -75,26 +75,52 @@ class SynthRecipe:
             message = rule.problem(getattr(self, name))
             if message:
                 problems.add(message, key=key(name), value=getattr(self, name))
-        if min(self.width, self.height, self.capture_width, self.capture_height) > 0 and \
-                abs(self.width / self.height - self.capture_width / self.capture_height) > 0.01:
-            problems.add(f"the stored size must keep the capture's aspect ratio "
-                         f"({self.capture_width}×{self.capture_height}); images are resized, not cropped",
-                         key=key("width"), value=f"{self.width}×{self.height}")
+        if (
+            min(self.width, self.height, self.capture_width, self.capture_height) > 0
+            and abs(self.width / self.height - self.capture_width / self.capture_height) > 0.01
+        ):
+            problems.add(
+                f"the stored size must keep the capture's aspect ratio "
+                f"({self.capture_width}×{self.capture_height}); images are resized, not cropped",
+                key=key("width"),
+                value=f"{self.width}×{self.height}",
+            )
         if self.generator != GENERATOR_VERSION:
-            problems.add(f"this selfcam makes sets with generator {GENERATOR_VERSION}; an older recipe cannot be "
-                         f"rebuilt exactly by it", key=key("generator"), value=self.generator)
+            problems.add(
+                f"this selfcam makes sets with generator {GENERATOR_VERSION}; an older recipe cannot be "
+                f"rebuilt exactly by it",
+                key=key("generator"),
+                value=self.generator,
+            )
         problems.raise_if_any()
 
 
 # What each setting may be (the whole numbers must be whole; the shares are numbers).
-_RANGES = {"images": (1, 10**7), "width": (16, 8192), "height": (16, 8192), "capture_width": (64, 8192),
-           "capture_height": (64, 8192), "offsets": (0, 1000), "angles": (1, 36), "attempts": (1, 100),
-           "max_subjects": (1, 8), "max_day": (0, 365), "reach": (0.05, 1.0), "plain_share": (0, 1),
-           "plant_share": (0, 1), "test_share": (0, 1), "val_share": (0, 1)}
+_RANGES = {
+    "images": (1, 10**7),
+    "width": (16, 8192),
+    "height": (16, 8192),
+    "capture_width": (64, 8192),
+    "capture_height": (64, 8192),
+    "offsets": (0, 1000),
+    "angles": (1, 36),
+    "attempts": (1, 100),
+    "max_subjects": (1, 8),
+    "max_day": (0, 365),
+    "reach": (0.05, 1.0),
+    "plain_share": (0, 1),
+    "plant_share": (0, 1),
+    "test_share": (0, 1),
+    "val_share": (0, 1),
+}
 RECIPE_FIELDS: dict[str, Field] = {
-    f.name: Field((int, float) if isinstance(f.default, float) else (type(f.default),), default=f.default,
-                  check=in_range(*_RANGES[f.name]) if f.name in _RANGES else None)
-    for f in fields(SynthRecipe)}
+    f.name: Field(
+        (int, float) if isinstance(f.default, float) else (type(f.default),),
+        default=f.default,
+        check=in_range(*_RANGES[f.name]) if f.name in _RANGES else None,
+    )
+    for f in fields(SynthRecipe)
+}
 
 
 @dataclass(frozen=True)
@@ -132,24 +158,37 @@ def _draw_scene(recipe: SynthRecipe, index: int) -> ScenePlan:
     rng = np.random.default_rng([recipe.seed, index, 7])
     cluttered = bool(rng.random() >= recipe.plain_share)
     return ScenePlan(
-        index=index, world_seed=recipe.seed * 1_000_000 + index, cluttered=cluttered,
-        clutter=int(rng.integers(10, 71)) if cluttered else 0, rig_height_m=float(rng.uniform(0.35, 1.1)),
-        day=int(rng.integers(0, recipe.max_day + 1)), lighting=_lighting(rng, cluttered),
+        index=index,
+        world_seed=recipe.seed * 1_000_000 + index,
+        cluttered=cluttered,
+        clutter=int(rng.integers(10, 71)) if cluttered else 0,
+        rig_height_m=float(rng.uniform(0.35, 1.1)),
+        day=int(rng.integers(0, recipe.max_day + 1)),
+        lighting=_lighting(rng, cluttered),
         jpeg_quality=int(rng.integers(55, 96)) if rng.random() < 0.5 else 0,
-        zoom_targets=tuple(int(z) for z in rng.integers(0, Z_MAX + 1,
-                                                       size=int(rng.integers(1, recipe.max_subjects + 1)))))
+        zoom_targets=tuple(
+            int(z) for z in rng.integers(0, Z_MAX + 1, size=int(rng.integers(1, recipe.max_subjects + 1)))
+        ),
+    )
 
 
 def _lighting(rng: np.random.Generator, cluttered: bool) -> Lighting:
     """Wide for cluttered scenes; the plain ones had 'a strong overhead lamp' (thesis 3.1.4.1)."""
     if not cluttered:
-        return Lighting(gain=float(rng.uniform(0.9, 1.2)),
-                        white_balance=tuple(float(v) for v in rng.uniform(0.95, 1.05, 3)),
-                        vignette=float(rng.uniform(0.0, 0.15)), blur_sigma=float(rng.choice([0.0, 0.0, 1.0])),
-                        noise_sigma=float(rng.uniform(0.5, 3.0)))
-    return Lighting(gain=float(rng.uniform(0.45, 1.5)), white_balance=tuple(float(v) for v in rng.uniform(0.7, 1.3, 3)),
-                    vignette=float(rng.uniform(0.0, 0.5)), blur_sigma=float(rng.choice([0.0, 0.0, 0.0, 1.0, 2.0, 3.5])),
-                    noise_sigma=float(rng.uniform(0.5, 8.0)))
+        return Lighting(
+            gain=float(rng.uniform(0.9, 1.2)),
+            white_balance=tuple(float(v) for v in rng.uniform(0.95, 1.05, 3)),
+            vignette=float(rng.uniform(0.0, 0.15)),
+            blur_sigma=float(rng.choice([0.0, 0.0, 1.0])),
+            noise_sigma=float(rng.uniform(0.5, 3.0)),
+        )
+    return Lighting(
+        gain=float(rng.uniform(0.45, 1.5)),
+        white_balance=tuple(float(v) for v in rng.uniform(0.7, 1.3, 3)),
+        vignette=float(rng.uniform(0.0, 0.5)),
+        blur_sigma=float(rng.choice([0.0, 0.0, 0.0, 1.0, 2.0, 3.5])),
+        noise_sigma=float(rng.uniform(0.5, 8.0)),
+    )
 
 
 def _assign_subsets(recipe: SynthRecipe, scenes: list[ScenePlan]) -> list[ScenePlan]:
@@ -163,5 +202,13 @@ def _assign_subsets(recipe: SynthRecipe, scenes: list[ScenePlan]) -> list[SceneP
     objects = [(s.index, k) for s in scenes if s.index not in test for k in range(len(s.zoom_targets))]
     val_count = round(recipe.val_share * len(objects))
     val = {objects[i] for i in rng.permutation(len(objects))[:val_count].tolist()}
-    return [replace(s, subsets=tuple("test" if s.index in test else "val" if (s.index, k) in val else "train"
-                                     for k in range(len(s.zoom_targets)))) for s in scenes]
+    return [
+        replace(
+            s,
+            subsets=tuple(
+                "test" if s.index in test else "val" if (s.index, k) in val else "train"
+                for k in range(len(s.zoom_targets))
+            ),
+        )
+        for s in scenes
+    ]

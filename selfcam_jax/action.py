@@ -45,17 +45,31 @@ class Action:
         return self.pan_dir == NONE and self.tilt_dir == NONE and self.zoom_dir == NONE
 
     @classmethod
-    def from_offsets(cls, dx: float, dy: float, dz: int, bands: DeadBands = DeadBands(),
-                     saliency_found: bool = True) -> Action:
+    def from_offsets(
+        cls, dx: float, dy: float, dz: int, bands: DeadBands = DeadBands(), saliency_found: bool = True
+    ) -> Action:
         pan_dir = bands.direction(dx, bands.x)
         tilt_dir = bands.direction(dy, bands.y)
         zoom_dir = bands.direction(float(dz), bands.zoom + 0.5)  # zoom steps are whole: |dz| <= zoom is "none"
         # A "none" direction means no move on that axis, so its magnitude is zeroed.
-        return cls(dx=dx if pan_dir else 0.0, dy=dy if tilt_dir else 0.0,
-                   dz=int(dz) if zoom_dir else 0, pan_dir=pan_dir, tilt_dir=tilt_dir,
-                   zoom_dir=zoom_dir, saliency_found=saliency_found)
+        return cls(
+            dx=dx if pan_dir else 0.0,
+            dy=dy if tilt_dir else 0.0,
+            dz=int(dz) if zoom_dir else 0,
+            pan_dir=pan_dir,
+            tilt_dir=tilt_dir,
+            zoom_dir=zoom_dir,
+            saliency_found=saliency_found,
+        )
 
     def as_dict(self) -> dict[str, object]:
-        return {"dx": self.dx, "dy": self.dy, "dz": self.dz, "pan_dir": self.pan_dir,
-                "tilt_dir": self.tilt_dir, "zoom_dir": self.zoom_dir,
-                "converged": self.converged, "saliency_found": self.saliency_found}
+        return {
+            "dx": self.dx,
+            "dy": self.dy,
+            "dz": self.dz,
+            "pan_dir": self.pan_dir,
+            "tilt_dir": self.tilt_dir,
+            "zoom_dir": self.zoom_dir,
+            "converged": self.converged,
+            "saliency_found": self.saliency_found,
+        }

@@ -44,12 +44,15 @@ class BenchModel:
     saliency: str | None = None  # saliency backbone, None for an RGB-only net
 
 
-MODELS = {model.name: model for model in (
-    BenchModel("saliency+resnet101", "resnet101", "resnet50"),
-    BenchModel("resnet101", "resnet101"),
-    BenchModel("resnet50", "resnet50"),
-    BenchModel("mobilenet_v2", "mobilenet_v2"),
-)}
+MODELS = {
+    model.name: model
+    for model in (
+        BenchModel("saliency+resnet101", "resnet101", "resnet50"),
+        BenchModel("resnet101", "resnet101"),
+        BenchModel("resnet50", "resnet50"),
+        BenchModel("mobilenet_v2", "mobilenet_v2"),
+    )
+}
 
 
 @dataclass(frozen=True)
@@ -80,8 +83,7 @@ def _random_frame(size: int) -> np.ndarray:
     return np.random.default_rng(0).integers(0, 256, (1, size, size, 3)).astype(np.float32)
 
 
-def _flax_models(model: BenchModel, settings: BenchSettings
-                 ) -> tuple[SaliencyAugmentedNet, dict[str, Any]]:
+def _flax_models(model: BenchModel, settings: BenchSettings) -> tuple[SaliencyAugmentedNet, dict[str, Any]]:
     """The Flax nets of a row and their (random) variables."""
     in_channels = 3 if model.saliency is None else 4
     net = build_frame_to_action(model.arch, in_channels, width=settings.width)
@@ -93,8 +95,7 @@ def _flax_models(model: BenchModel, settings: BenchSettings
     return SaliencyAugmentedNet(net, saliency), variables
 
 
-def _torch_twin(model: BenchModel, settings: BenchSettings, augmented: SaliencyAugmentedNet,
-                variables: dict[str, Any]):
+def _torch_twin(model: BenchModel, settings: BenchSettings, augmented: SaliencyAugmentedNet, variables: dict[str, Any]):
     """The PyTorch twin of ``augmented``, given the very same weights."""
     import torch
 
@@ -127,8 +128,7 @@ def build_contenders(model: BenchModel, settings: BenchSettings) -> Contenders:
     lowered = jax.jit(augmented.apply).lower(variables, jax_frame)
     flops = float((lowered.cost_analysis() or {}).get("flops", float("nan")))
     jax_apply = lowered.compile(options or None)
-    torch_frame = torch.from_numpy(frame.transpose(0, 3, 1, 2).copy()).contiguous(
-        memory_format=torch.channels_last)
+    torch_frame = torch.from_numpy(frame.transpose(0, 3, 1, 2).copy()).contiguous(memory_format=torch.channels_last)
 
     def jax_step() -> dict[str, np.ndarray]:
         outputs, _ = jax_apply(variables, jax_frame)
@@ -139,8 +139,9 @@ def build_contenders(model: BenchModel, settings: BenchSettings) -> Contenders:
             outputs, _ = twin(torch_frame)
         return {name: value.numpy() for name, value in outputs.items()}
 
-    params = sum(int(np.prod(leaf.shape)) for leaf in jax.tree.leaves(
-        {name: v["params"] for name, v in variables.items()}))
+    params = sum(
+        int(np.prod(leaf.shape)) for leaf in jax.tree.leaves({name: v["params"] for name, v in variables.items()})
+    )
     return Contenders(jax_step, torch_step, params, flops, options)
 
 
@@ -191,27 +192,39 @@ def benchmark_model(model: BenchModel, settings: BenchSettings) -> dict[str, Any
     contenders = build_contenders(model, settings)
     difference, relative = output_difference(contenders)
     jax_timings, torch_timings = time_contenders(contenders, settings)
-    (jax_ms, jax_cpu_ms), (torch_ms, torch_cpu_ms) = (jax_timings.medians_ms(),
-                                                      torch_timings.medians_ms())
-    return {"model": model.name, "jax_ms": round(jax_ms, 2), "torch_ms": round(torch_ms, 2),
-            "ratio": round(jax_ms / torch_ms, 3), "params": contenders.params,
-            "gflops": round(contenders.flops / 1e9, 3),
-            "jax_cpu_ms": round(jax_cpu_ms, 2), "torch_cpu_ms": round(torch_cpu_ms, 2),
-            "cpu_ratio": round(jax_cpu_ms / torch_cpu_ms, 3), "max_abs_diff": difference,
-            "max_rel_diff": relative,
-            "size": settings.size, "width": settings.width, "frames_timed":
-                settings.frames * settings.rounds, "xla_options": contenders.compiler_options,
-            "machine": machine.describe(with_torch=True), "load_avg_1min": round(os.getloadavg()[0], 2)}
+    (jax_ms, jax_cpu_ms), (torch_ms, torch_cpu_ms) = (jax_timings.medians_ms(), torch_timings.medians_ms())
+    return {
+        "model": model.name,
+        "jax_ms": round(jax_ms, 2),
+        "torch_ms": round(torch_ms, 2),
+        "ratio": round(jax_ms / torch_ms, 3),
+        "params": contenders.params,
+        "gflops": round(contenders.flops / 1e9, 3),
+        "jax_cpu_ms": round(jax_cpu_ms, 2),
+        "torch_cpu_ms": round(torch_cpu_ms, 2),
+        "cpu_ratio": round(jax_cpu_ms / torch_cpu_ms, 3),
+        "max_abs_diff": difference,
+        "max_rel_diff": relative,
+        "size": settings.size,
+        "width": settings.width,
+        "frames_timed": settings.frames * settings.rounds,
+        "xla_options": contenders.compiler_options,
+        "machine": machine.describe(with_torch=True),
+        "load_avg_1min": round(os.getloadavg()[0], 2),
+    }
 
 
 def format_table(rows: list[dict[str, Any]]) -> str:
-    header = (f"{'model':<20} {'JAX ms':>8} {'PyTorch ms':>10} {'ratio':>6} {'CPU ratio':>9} "
-              f"{'params':>11} {'GFLOPs':>7}")
+    header = (
+        f"{'model':<20} {'JAX ms':>8} {'PyTorch ms':>10} {'ratio':>6} {'CPU ratio':>9} {'params':>11} {'GFLOPs':>7}"
+    )
     lines = [header, "-" * len(header)]
     for row in rows:
-        lines.append(f"{row['model']:<20} {row['jax_ms']:>8.1f} {row['torch_ms']:>10.1f} "
-                     f"{row['ratio']:>6.2f} {row['cpu_ratio']:>9.2f} {row['params']:>11,} "
-                     f"{row['gflops']:>7.2f}")
+        lines.append(
+            f"{row['model']:<20} {row['jax_ms']:>8.1f} {row['torch_ms']:>10.1f} "
+            f"{row['ratio']:>6.2f} {row['cpu_ratio']:>9.2f} {row['params']:>11,} "
+            f"{row['gflops']:>7.2f}"
+        )
     loads = ", ".join(f"{row['load_avg_1min']:.1f}" for row in rows)
     lines.append(f"(medians per frame; ratio = JAX / PyTorch; load average during the rows: {loads})")
     if rows:

@@ -54,8 +54,7 @@ class BinSpec:
         directions = {name: NUM_DIRECTIONS for name in DIRECTION_HEADS}
         if head_kind == "regression":
             return directions | {name: 1 for name in MAGNITUDE_HEADS}
-        return directions | {"pan_mag": self.x_bins, "tilt_mag": self.y_bins,
-                             "zoom_mag": self.zoom_max + 1}
+        return directions | {"pan_mag": self.x_bins, "tilt_mag": self.y_bins, "zoom_mag": self.zoom_max + 1}
 
 
 def direction_class(value: Array, band: float) -> Array:
@@ -111,8 +110,7 @@ def encode(dx: Array, dy: Array, dz: Array, spec: BinSpec = BinSpec()) -> dict[s
     }
 
 
-def regression_targets(dx: Array, dy: Array, dz: Array,
-                       spec: BinSpec = BinSpec()) -> dict[str, Array]:
+def regression_targets(dx: Array, dy: Array, dz: Array, spec: BinSpec = BinSpec()) -> dict[str, Array]:
     """Targets for the regression variant: the same direction classes, and the
     magnitudes |dx|, |dy| (normalised, in [0, 1]) and |dz| (in zoom steps)."""
     targets = encode(dx, dy, dz, spec)
@@ -123,8 +121,9 @@ def regression_targets(dx: Array, dy: Array, dz: Array,
     return targets
 
 
-def decode(targets: Mapping[str, Array], spec: BinSpec = BinSpec(),
-           head_kind: str = "classification") -> tuple[Array, Array, Array]:
+def decode(
+    targets: Mapping[str, Array], spec: BinSpec = BinSpec(), head_kind: str = "classification"
+) -> tuple[Array, Array, Array]:
     """(dx, dy, dz) from direction classes and magnitudes (bin indices for
     classification, scalars for regression). "none" decodes to 0."""
     xp = _xp(*targets.values())
@@ -154,15 +153,19 @@ def predictions(outputs: Mapping[str, Array], head_kind: str = "classification")
     return chosen
 
 
-def decode_outputs(outputs: Mapping[str, Array], spec: BinSpec = BinSpec(),
-                   head_kind: str = "classification") -> tuple[Array, Array, Array]:
+def decode_outputs(
+    outputs: Mapping[str, Array], spec: BinSpec = BinSpec(), head_kind: str = "classification"
+) -> tuple[Array, Array, Array]:
     """(dx, dy, dz) per frame from the network's six head outputs."""
     return decode(predictions(outputs, head_kind), spec, head_kind)
 
 
-def actions_from_outputs(outputs: Mapping[str, Array], spec: BinSpec = BinSpec(),
-                         head_kind: str = "classification",
-                         saliency_found: Array | None = None) -> list[Action]:
+def actions_from_outputs(
+    outputs: Mapping[str, Array],
+    spec: BinSpec = BinSpec(),
+    head_kind: str = "classification",
+    saliency_found: Array | None = None,
+) -> list[Action]:
     """One Action per frame. The directions are the network's own choices (not
     re-derived from the decoded offsets through the dead-bands, which would turn
     a "positive, bin 0" prediction into "none" whenever the bin centre sits on
@@ -171,7 +174,15 @@ def actions_from_outputs(outputs: Mapping[str, Array], spec: BinSpec = BinSpec()
     dx, dy, dz = (np.asarray(v) for v in decode(chosen, spec, head_kind))
     found = np.ones(dx.shape, bool) if saliency_found is None else np.asarray(saliency_found)
     signs = {name: direction_sign(chosen[name]) for name in DIRECTION_HEADS}
-    return [Action(dx=float(dx[i]), dy=float(dy[i]), dz=int(dz[i]),
-                   pan_dir=int(signs["pan_dir"][i]), tilt_dir=int(signs["tilt_dir"][i]),
-                   zoom_dir=int(signs["zoom_dir"][i]), saliency_found=bool(found[i]))
-            for i in range(dx.shape[0])]
+    return [
+        Action(
+            dx=float(dx[i]),
+            dy=float(dy[i]),
+            dz=int(dz[i]),
+            pan_dir=int(signs["pan_dir"][i]),
+            tilt_dir=int(signs["tilt_dir"][i]),
+            zoom_dir=int(signs["zoom_dir"][i]),
+            saliency_found=bool(found[i]),
+        )
+        for i in range(dx.shape[0])
+    ]

@@ -39,8 +39,7 @@ def load_variables(folder: Path, like: Any | None = None) -> Any:
     with ocp.StandardCheckpointer() as checkpointer:
         if like is None:
             return checkpointer.restore(folder.resolve())
-        return checkpointer.restore(folder.resolve(),
-                                    jax.tree.map(ocp.utils.to_shape_dtype_struct, like))
+        return checkpointer.restore(folder.resolve(), jax.tree.map(ocp.utils.to_shape_dtype_struct, like))
 
 
 def write_model(folder: Path, variables: dict, description: dict[str, Any]) -> None:
@@ -54,8 +53,7 @@ def read_description(folder: Path) -> dict[str, Any]:
     """model.json of a trained model folder; FileNotFoundError when there is none."""
     described = folder / MODEL_JSON
     if not described.is_file():
-        raise FileNotFoundError(f"{folder} is not a trained model: no {MODEL_JSON} "
-                                f"(train one with `selfcam train`)")
+        raise FileNotFoundError(f"{folder} is not a trained model: no {MODEL_JSON} (train one with `selfcam train`)")
     try:
         return json.loads(described.read_text())
     except json.JSONDecodeError as error:
@@ -68,8 +66,13 @@ def model_from_description(description: dict[str, Any]) -> SaliencyAugmentedNet:
     saliency = None
     if saliency_cfg:
         saliency = build_saliency(saliency_cfg["backbone"], float(saliency_cfg["width"]))
-    network = build_frame_to_action(description["arch"], int(description["in_channels"]),
-                                    description["head_kind"], float(description["width"]), bins)
+    network = build_frame_to_action(
+        description["arch"],
+        int(description["in_channels"]),
+        description["head_kind"],
+        float(description["width"]),
+        bins,
+    )
     return SaliencyAugmentedNet(network, saliency)
 
 
@@ -78,20 +81,23 @@ class Checkpoints:
 
     def __init__(self, folder: Path, keep: int = 2):
         self.manager = ocp.CheckpointManager(
-            folder.resolve(), options=ocp.CheckpointManagerOptions(max_to_keep=keep, create=True))
+            folder.resolve(), options=ocp.CheckpointManagerOptions(max_to_keep=keep, create=True)
+        )
 
     def latest(self) -> int | None:
         return self.manager.latest_step()
 
     def save(self, epoch: int, state: Any, meta: dict) -> None:
-        self.manager.save(epoch, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
-                                                         meta=ocp.args.JsonSave(meta)))
+        self.manager.save(
+            epoch, args=ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta))
+        )
         self.manager.wait_until_finished()
 
     def restore(self, epoch: int, like: Any) -> tuple[Any, dict]:
         abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, like)
-        restored = self.manager.restore(epoch, args=ocp.args.Composite(
-            state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()))
+        restored = self.manager.restore(
+            epoch, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore())
+        )
         return restored.state, restored.meta
 
     def close(self) -> None:

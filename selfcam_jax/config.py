@@ -95,24 +95,48 @@ class TrainConfig:
 
     def with_changes(self, **sections: dict[str, Any]) -> TrainConfig:
         """A copy with some keys of some sections replaced: ``data={"labels": ...}``."""
-        changed = {name: dataclasses.replace(getattr(self, name), **values)
-                   for name, values in sections.items()}
+        changed = {name: dataclasses.replace(getattr(self, name), **values) for name, values in sections.items()}
         return dataclasses.replace(self, **changed)
 
 
-SECTIONS = {"data": DataSection, "augment": AugmentConfig, "saliency": SaliencySection,
-            "network": NetworkSection, "train": TrainSection}
-CHOICES = {("saliency", "backbone"): SALIENCY_BACKBONES, ("network", "arch"): ARCHITECTURES,
-           ("network", "head_kind"): HEAD_KINDS, ("train", "dtype"): ("float32", "bfloat16")}
-POSITIVE = {("data", "image_size"), ("data", "batch_size"), ("data", "workers"),
-            ("saliency", "width"), ("saliency", "batch_size"), ("network", "width"),
-            ("saliency", "lr"), ("train", "lr"), ("train", "epochs")}
-FRACTIONS = {("data", "val_fraction"), ("train", "decay_at"), ("train", "decay"),
-             ("saliency", "momentum"), ("train", "momentum"), ("augment", "zoom_gate_x"),
-             ("augment", "zoom_gate_y"), ("augment", "brightness"), ("augment", "contrast"),
-             ("augment", "saturation"), ("augment", "hue")}
-PATHS = {("data", "labels"), ("saliency", "pretrained"), ("saliency", "from_run"),
-         ("network", "pretrained")}
+SECTIONS = {
+    "data": DataSection,
+    "augment": AugmentConfig,
+    "saliency": SaliencySection,
+    "network": NetworkSection,
+    "train": TrainSection,
+}
+CHOICES = {
+    ("saliency", "backbone"): SALIENCY_BACKBONES,
+    ("network", "arch"): ARCHITECTURES,
+    ("network", "head_kind"): HEAD_KINDS,
+    ("train", "dtype"): ("float32", "bfloat16"),
+}
+POSITIVE = {
+    ("data", "image_size"),
+    ("data", "batch_size"),
+    ("data", "workers"),
+    ("saliency", "width"),
+    ("saliency", "batch_size"),
+    ("network", "width"),
+    ("saliency", "lr"),
+    ("train", "lr"),
+    ("train", "epochs"),
+}
+FRACTIONS = {
+    ("data", "val_fraction"),
+    ("train", "decay_at"),
+    ("train", "decay"),
+    ("saliency", "momentum"),
+    ("train", "momentum"),
+    ("augment", "zoom_gate_x"),
+    ("augment", "zoom_gate_y"),
+    ("augment", "brightness"),
+    ("augment", "contrast"),
+    ("augment", "saturation"),
+    ("augment", "hue"),
+}
+PATHS = {("data", "labels"), ("saliency", "pretrained"), ("saliency", "from_run"), ("network", "pretrained")}
 
 
 def _field(section: str, key: str, default: Any) -> Field:
@@ -133,7 +157,8 @@ def _field(section: str, key: str, default: Any) -> Field:
 
 SCHEMAS: dict[str, dict[str, Field]] = {
     name: {f.name: _field(name, f.name, getattr(cls(), f.name)) for f in dataclasses.fields(cls)}
-    for name, cls in SECTIONS.items()}
+    for name, cls in SECTIONS.items()
+}
 
 
 def parse_config(document: dict[str, Any], text: str, path: Path) -> TrainConfig:

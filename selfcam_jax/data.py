@@ -93,9 +93,18 @@ class Example:
     @classmethod
     def from_row(cls, csv_path: Path, row: LabelRow) -> Example:
         image = resolve_image(csv_path, row.image)
-        return cls(image=image, mask=resolve_image(csv_path, mask_name(row.image)), object_id=row.object_id,
-                   scene_id=row.scene_id, subset=row.subset, is_plant=row.is_plant,
-                   dx=row.dx, dy=row.dy, zoom=row.zoom, width=row.width)
+        return cls(
+            image=image,
+            mask=resolve_image(csv_path, mask_name(row.image)),
+            object_id=row.object_id,
+            scene_id=row.scene_id,
+            subset=row.subset,
+            is_plant=row.is_plant,
+            dx=row.dx,
+            dy=row.dy,
+            zoom=row.zoom,
+            width=row.width,
+        )
 
 
 def load_examples(csv_path: str | Path) -> list[Example]:
@@ -107,8 +116,9 @@ def load_examples(csv_path: str | Path) -> list[Example]:
     return [Example.from_row(csv_path, row) for row in rows]
 
 
-def object_split(examples: Sequence[Example], val_fraction: float = 0.25, seed: int = 0
-                 ) -> tuple[list[Example], list[Example]]:
+def object_split(
+    examples: Sequence[Example], val_fraction: float = 0.25, seed: int = 0
+) -> tuple[list[Example], list[Example]]:
     """Train/val split at object level (thesis 4.5). A CSV that already has
     val rows (``selfcam synth`` splits its objects 75:25) keeps its split;
     otherwise the non-test objects, in an order fixed by the seed, fill the
@@ -119,8 +129,11 @@ def object_split(examples: Sequence[Example], val_fraction: float = 0.25, seed: 
         train, val = subset(pool, "train"), subset(pool, "val")
         shared = {e.object_id for e in train} & {e.object_id for e in val}
         if shared:
-            raise bad_input("labels CSV", f"objects on both the train and the val side: "
-                                          f"{', '.join(sorted(shared)[:5])}", key="subset")
+            raise bad_input(
+                "labels CSV",
+                f"objects on both the train and the val side: {', '.join(sorted(shared)[:5])}",
+                key="subset",
+            )
         return train, val
     by_object: dict[str, list[Example]] = {}
     for example in pool:
@@ -146,10 +159,14 @@ def scene_kinds(dataset_dir: Path) -> dict[str, str]:
         return {}
     data = json.loads(recipe.read_text())
     if isinstance(data.get("scenes"), list):
-        return {str(s["id"]): "cluttered" if s.get("cluttered", True) else "uncluttered"
-                for s in data["scenes"] if isinstance(s, dict) and "id" in s}
+        return {
+            str(s["id"]): "cluttered" if s.get("cluttered", True) else "uncluttered"
+            for s in data["scenes"]
+            if isinstance(s, dict) and "id" in s
+        }
     try:
         from selfcam_data.synth_recipe import SynthRecipe, plan_scenes
+
         plans = plan_scenes(SynthRecipe.from_json(data, str(recipe)))
     except (ImportError, BadInput):
         return {}
@@ -157,6 +174,7 @@ def scene_kinds(dataset_dir: Path) -> dict[str, str]:
 
 
 # ------------------------------------------------------------------ one example
+
 
 @dataclass(frozen=True)
 class Sample:
@@ -182,11 +200,10 @@ def centre_crop(image: np.ndarray, level: int) -> np.ndarray:
     keep = window_fraction(level)
     w, h = max(1, round(width * keep)), max(1, round(height * keep))
     x0, y0 = (width - w) // 2, (height - h) // 2
-    return image[y0:y0 + h, x0:x0 + w]
+    return image[y0 : y0 + h, x0 : x0 + w]
 
 
-def zoom_choice(example: Example, augment: AugmentConfig, bins: BinSpec,
-                rng: np.random.Generator) -> tuple[int, int]:
+def zoom_choice(example: Example, augment: AugmentConfig, bins: BinSpec, rng: np.random.Generator) -> tuple[int, int]:
     """(crop level n, label dz) for one example (module doc, step 1)."""
     gate_x, gate_y = augment.gate(bins)
     if abs(example.dx) >= gate_x or abs(example.dy) >= gate_y:
@@ -194,8 +211,7 @@ def zoom_choice(example: Example, augment: AugmentConfig, bins: BinSpec,
     if not augment.zoom_crop:
         return 0, example.zoom
     # Levels that keep the subject's centre inside the cropped frame.
-    levels = [n for n in range(Z_MAX + 1)
-              if max(abs(example.dx), abs(example.dy)) < window_fraction(n)]
+    levels = [n for n in range(Z_MAX + 1) if max(abs(example.dx), abs(example.dy)) < window_fraction(n)]
     level = int(rng.choice(levels))
     return level, example.zoom - level
 
@@ -233,8 +249,9 @@ class Draw:
     dz: int
 
 
-def draw_labels(example: Example, augment: AugmentConfig, bins: BinSpec,
-                rng: np.random.Generator, train: bool = True) -> Draw:
+def draw_labels(
+    example: Example, augment: AugmentConfig, bins: BinSpec, rng: np.random.Generator, train: bool = True
+) -> Draw:
     """The zoom crop and flip for one example and the labels they give; also
     used without the pixels (class weights see the labels training sees)."""
     level, dz = zoom_choice(example, augment, bins, rng)
@@ -244,8 +261,15 @@ def draw_labels(example: Example, augment: AugmentConfig, bins: BinSpec,
     return Draw(level, flip, -dx if flip else dx, dy, dz)
 
 
-def make_sample(example: Example, size: int, augment: AugmentConfig, bins: BinSpec,
-                rng: np.random.Generator, with_mask: bool = False, train: bool = True) -> Sample:
+def make_sample(
+    example: Example,
+    size: int,
+    augment: AugmentConfig,
+    bins: BinSpec,
+    rng: np.random.Generator,
+    with_mask: bool = False,
+    train: bool = True,
+) -> Sample:
     """Read, crop, flip, resize and jitter one example; labels updated to match."""
     draw = draw_labels(example, augment, bins, rng, train)
     frame = _crop_flip_resize(read_image(example.image), draw, size)
@@ -267,6 +291,7 @@ def _crop_flip_resize(image: np.ndarray, draw: Draw, size: int) -> np.ndarray:
 
 # ------------------------------------------------------------------ batches
 
+
 @dataclass(frozen=True)
 class PipelineConfig:
     image_size: int = 128
@@ -279,8 +304,9 @@ class PipelineConfig:
     bins: BinSpec = field(default_factory=BinSpec)
 
 
-def epoch_order(examples: Sequence[Example], epoch: int, seed: int, oversample_plants: bool,
-                shuffle: bool = True) -> np.ndarray:
+def epoch_order(
+    examples: Sequence[Example], epoch: int, seed: int, oversample_plants: bool, shuffle: bool = True
+) -> np.ndarray:
     """Example indices of one epoch. With oversampling the index space is
     doubled and the second half is mapped onto plant images (thesis 4.5.1)."""
     n = len(examples)
@@ -300,18 +326,24 @@ class Batches:
     random augmentations; otherwise every image is seen once, in order, with
     a zoom crop seeded by its position."""
 
-    def __init__(self, examples: Sequence[Example], config: PipelineConfig, epoch: int = 0,
-                 train: bool = True, with_mask: bool = False, shard: tuple[int, int] = (0, 1),
-                 drop_last: bool | None = None):
+    def __init__(
+        self,
+        examples: Sequence[Example],
+        config: PipelineConfig,
+        epoch: int = 0,
+        train: bool = True,
+        with_mask: bool = False,
+        shard: tuple[int, int] = (0, 1),
+        drop_last: bool | None = None,
+    ):
         self.examples = list(examples)
         self.config, self.epoch, self.train, self.with_mask = config, epoch, train, with_mask
         self.shard = shard  # (this process, processes): each reads its slice of every batch
-        order = epoch_order(self.examples, epoch, config.seed, train and config.oversample_plants,
-                            shuffle=train)
+        order = epoch_order(self.examples, epoch, config.seed, train and config.oversample_plants, shuffle=train)
         drop_last = train if drop_last is None else drop_last
         batch = config.batch_size
         count = len(order) // batch if drop_last else math.ceil(len(order) / batch)
-        self.batches = [order[i * batch:(i + 1) * batch] for i in range(count)]
+        self.batches = [order[i * batch : (i + 1) * batch] for i in range(count)]
 
     def __len__(self) -> int:
         return len(self.batches)
@@ -323,36 +355,58 @@ class Batches:
     def augment(self) -> AugmentConfig:
         if self.train:
             return self.config.augment
-        return replace(EVAL_AUGMENT, zoom_crop=self.config.augment.zoom_crop,
-                       zoom_gate_x=self.config.augment.zoom_gate_x,
-                       zoom_gate_y=self.config.augment.zoom_gate_y)
+        return replace(
+            EVAL_AUGMENT,
+            zoom_crop=self.config.augment.zoom_crop,
+            zoom_gate_x=self.config.augment.zoom_gate_x,
+            zoom_gate_y=self.config.augment.zoom_gate_y,
+        )
 
     def _sample(self, position: int, index: int) -> Sample:
-        return make_sample(self.examples[index], self.config.image_size, self.augment,
-                           self.config.bins, self._rng(position), self.with_mask, self.train)
+        return make_sample(
+            self.examples[index],
+            self.config.image_size,
+            self.augment,
+            self.config.bins,
+            self._rng(position),
+            self.with_mask,
+            self.train,
+        )
 
     def draws(self) -> list[Draw]:
         """What the augmentations draw for every sample of the epoch, in batch
         order, as its batches will carry them, without reading a pixel."""
-        return [draw_labels(self.examples[int(index)], self.augment, self.config.bins,
-                            self._rng(number * self.config.batch_size + offset), self.train)
-                for number, batch in enumerate(self.batches) for offset, index in enumerate(batch)]
+        return [
+            draw_labels(
+                self.examples[int(index)],
+                self.augment,
+                self.config.bins,
+                self._rng(number * self.config.batch_size + offset),
+                self.train,
+            )
+            for number, batch in enumerate(self.batches)
+            for offset, index in enumerate(batch)
+        ]
 
     def labels(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(dx, dy, dz) of every sample of the epoch, as its batches will carry them."""
         draws = self.draws()
-        return (np.array([d.dx for d in draws], np.float32), np.array([d.dy for d in draws], np.float32),
-                np.array([d.dz for d in draws], np.int32))
+        return (
+            np.array([d.dx for d in draws], np.float32),
+            np.array([d.dy for d in draws], np.float32),
+            np.array([d.dz for d in draws], np.int32),
+        )
 
     def _assemble(self, batch_number: int, pool: futures.Executor) -> dict[str, np.ndarray]:
         indices = self.batches[batch_number]
         process, processes = self.shard
         per_process = math.ceil(len(indices) / processes)
         start = process * per_process
-        positions = range(batch_number * self.config.batch_size + start,
-                          batch_number * self.config.batch_size + min(start + per_process, len(indices)))
-        samples = list(pool.map(lambda p: self._sample(p, int(indices[p % self.config.batch_size])),
-                                positions))
+        positions = range(
+            batch_number * self.config.batch_size + start,
+            batch_number * self.config.batch_size + min(start + per_process, len(indices)),
+        )
+        samples = list(pool.map(lambda p: self._sample(p, int(indices[p % self.config.batch_size])), positions))
         return collate(samples)
 
     def __iter__(self) -> Iterator[dict[str, np.ndarray]]:

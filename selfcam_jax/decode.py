@@ -78,23 +78,39 @@ def within_zoom_range(action: Action, zoom_level: int, settle: DeadBands = SETTL
     return Action.from_offsets(action.dx, action.dy, dz, settle, action.saliency_found)
 
 
-def policy_actions(outputs: dict[str, np.ndarray], bins: BinSpec, head_kind: str,
-                   produced: np.ndarray | None = None, zoom_levels: Sequence[int | None] | None = None,
-                   settle: DeadBands = SETTLE_BANDS) -> list[Action]:
+def policy_actions(
+    outputs: dict[str, np.ndarray],
+    bins: BinSpec,
+    head_kind: str,
+    produced: np.ndarray | None = None,
+    zoom_levels: Sequence[int | None] | None = None,
+    settle: DeadBands = SETTLE_BANDS,
+) -> list[Action]:
     """Steps 2–4 for (mirror-averaged) outputs of N frames; ``zoom_levels``:
     the rig's level for each frame, None where it is not known."""
-    actions = [Action.from_offsets(a.dx, a.dy, a.dz, settle, a.saliency_found)
-               for a in actions_from_outputs(outputs, bins, head_kind, produced)]
+    actions = [
+        Action.from_offsets(a.dx, a.dy, a.dz, settle, a.saliency_found)
+        for a in actions_from_outputs(outputs, bins, head_kind, produced)
+    ]
     if zoom_levels is None:
         return actions
-    return [action if level is None else within_zoom_range(action, int(level), settle)
-            for action, level in zip(actions, zoom_levels, strict=True)]
+    return [
+        action if level is None else within_zoom_range(action, int(level), settle)
+        for action, level in zip(actions, zoom_levels, strict=True)
+    ]
 
 
-def decide(outputs: dict[str, np.ndarray], produced: np.ndarray, bins: BinSpec, head_kind: str,
-           zoom_levels: Sequence[int | None] | None = None, settle: DeadBands = SETTLE_BANDS) -> list[Action]:
+def decide(
+    outputs: dict[str, np.ndarray],
+    produced: np.ndarray,
+    bins: BinSpec,
+    head_kind: str,
+    zoom_levels: Sequence[int | None] | None = None,
+    settle: DeadBands = SETTLE_BANDS,
+) -> list[Action]:
     """The whole route for the outputs of a ``with_mirrors`` batch of 2N frames:
     one Action per frame ("saliency found" is the frame's own, not its mirror's)."""
     half = np.asarray(produced).shape[0] // 2
-    return policy_actions(mirror_averaged(outputs, head_kind), bins, head_kind, np.asarray(produced)[:half],
-                          zoom_levels, settle)
+    return policy_actions(
+        mirror_averaged(outputs, head_kind), bins, head_kind, np.asarray(produced)[:half], zoom_levels, settle
+    )

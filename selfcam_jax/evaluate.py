@@ -31,9 +31,11 @@ from selfcam_jax.action import Action
 from selfcam_jax.binning import DIRECTION_HEADS, BinSpec, direction_sign, encode, magnitude_bin, predictions
 
 DIRECTION_NAMES = ("negative", "none", "positive")
-TABLE_HEADER = ("| model | saliency | transfer | images | model acc. | X acc. | Y acc. | "
-                "X_mag RMSE | Y_mag RMSE | Zoom RMSE | inference (s) |\n"
-                "|---|---|---|---|---|---|---|---|---|---|---|")
+TABLE_HEADER = (
+    "| model | saliency | transfer | images | model acc. | X acc. | Y acc. | "
+    "X_mag RMSE | Y_mag RMSE | Zoom RMSE | inference (s) |\n"
+    "|---|---|---|---|---|---|---|---|---|---|---|"
+)
 
 
 @dataclass(frozen=True)
@@ -46,9 +48,16 @@ class Predictions:
     produced: np.ndarray  # the saliency map survived the threshold
 
     @classmethod
-    def from_outputs(cls, outputs: Mapping[str, np.ndarray], dx: np.ndarray, dy: np.ndarray,
-                     dz: np.ndarray, produced: np.ndarray, head_kind: str,
-                     bins: BinSpec = BinSpec()) -> Predictions:
+    def from_outputs(
+        cls,
+        outputs: Mapping[str, np.ndarray],
+        dx: np.ndarray,
+        dy: np.ndarray,
+        dz: np.ndarray,
+        produced: np.ndarray,
+        head_kind: str,
+        bins: BinSpec = BinSpec(),
+    ) -> Predictions:
         chosen = {k: np.asarray(v) for k, v in predictions(outputs, head_kind).items()}
         if head_kind == "regression":  # scalar magnitudes -> the bins they fall in
             chosen["pan_mag"] = magnitude_bin(chosen["pan_mag"], bins.x_bins)
@@ -57,26 +66,45 @@ class Predictions:
         return cls(chosen, _true_classes(dx, dy, dz, bins), np.asarray(produced, bool))
 
     @classmethod
-    def from_actions(cls, actions: list[Action], dx: np.ndarray, dy: np.ndarray, dz: np.ndarray,
-                     produced: np.ndarray, bins: BinSpec = BinSpec()) -> Predictions:
+    def from_actions(
+        cls,
+        actions: list[Action],
+        dx: np.ndarray,
+        dy: np.ndarray,
+        dz: np.ndarray,
+        produced: np.ndarray,
+        bins: BinSpec = BinSpec(),
+    ) -> Predictions:
         """The policy's Actions as head values: its directions, and the bins
         its moves fall in (a settled axis is direction "none", bin 0)."""
+
         def column(name: str) -> np.ndarray:
             return np.array([getattr(action, name) for action in actions])
-        chosen = {"pan_dir": column("pan_dir") + 1, "tilt_dir": column("tilt_dir") + 1,
-                  "zoom_dir": column("zoom_dir") + 1, "pan_mag": magnitude_bin(column("dx"), bins.x_bins),
-                  "tilt_mag": magnitude_bin(column("dy"), bins.y_bins),
-                  "zoom_mag": np.clip(np.abs(column("dz")), 0, bins.zoom_max).astype(np.int32)}
-        return cls({k: v.astype(np.int32) for k, v in chosen.items()}, _true_classes(dx, dy, dz, bins),
-                   np.asarray(produced, bool))
+
+        chosen = {
+            "pan_dir": column("pan_dir") + 1,
+            "tilt_dir": column("tilt_dir") + 1,
+            "zoom_dir": column("zoom_dir") + 1,
+            "pan_mag": magnitude_bin(column("dx"), bins.x_bins),
+            "tilt_mag": magnitude_bin(column("dy"), bins.y_bins),
+            "zoom_mag": np.clip(np.abs(column("dz")), 0, bins.zoom_max).astype(np.int32),
+        }
+        return cls(
+            {k: v.astype(np.int32) for k, v in chosen.items()},
+            _true_classes(dx, dy, dz, bins),
+            np.asarray(produced, bool),
+        )
 
     def __len__(self) -> int:
         return int(self.produced.shape[0])
 
     def select(self, keep: np.ndarray) -> Predictions:
         keep = np.asarray(keep, bool)
-        return Predictions({k: v[keep] for k, v in self.predicted.items()},
-                           {k: v[keep] for k, v in self.true.items()}, self.produced[keep])
+        return Predictions(
+            {k: v[keep] for k, v in self.predicted.items()},
+            {k: v[keep] for k, v in self.true.items()},
+            self.produced[keep],
+        )
 
     def signed_bins(self, head: str, which: str) -> np.ndarray:
         """direction sign × magnitude bin of one axis (pan, tilt, zoom)."""
@@ -118,18 +146,30 @@ def confusion(p: Predictions, head: str) -> list[list[int]]:
     return matrix.tolist()
 
 
-def report(p: Predictions, kinds: Mapping[str, np.ndarray], inference_s: float,
-           model: Mapping[str, object], network: Predictions | None = None) -> dict:
+def report(
+    p: Predictions,
+    kinds: Mapping[str, np.ndarray],
+    inference_s: float,
+    model: Mapping[str, object],
+    network: Predictions | None = None,
+) -> dict:
     """Everything ``selfcam eval`` writes: overall row, saliency split, subset
     rows (``kinds``: name -> which frames) and confusion matrices of ``p``
     (the policy's), and the overall row of the raw ``network`` when given."""
     rows = {"all": direction_metrics(p)}
     rows["all"]["inference_s"] = inference_s
-    split = {"saliency map produced": direction_metrics(p.select(p.produced)),
-             "no saliency map": direction_metrics(p.select(~p.produced))}
+    split = {
+        "saliency map produced": direction_metrics(p.select(p.produced)),
+        "no saliency map": direction_metrics(p.select(~p.produced)),
+    }
     subsets = {name: direction_metrics(p.select(keep)) for name, keep in kinds.items() if np.any(keep)}
-    result = {"model": dict(model), "all": rows["all"], "by_saliency": split, "by_subset": subsets,
-              "confusion": {h: confusion(p, h) for h in DIRECTION_HEADS}}
+    result = {
+        "model": dict(model),
+        "all": rows["all"],
+        "by_saliency": split,
+        "by_subset": subsets,
+        "confusion": {h: confusion(p, h) for h in DIRECTION_HEADS},
+    }
     if network is not None:
         result["network"] = direction_metrics(network)
     return result
@@ -139,33 +179,50 @@ def table_row(label: str, metrics: Mapping[str, float], saliency: str = "", tran
     if not metrics.get("images"):
         return f"| {label} | {saliency} | {transfer} | 0 | – | – | – | – | – | – | – |"
     inference = metrics.get("inference_s")
-    return (f"| {label} | {saliency} | {transfer} | {metrics['images']} | "
-            f"{metrics['model_accuracy']:.1%} | {metrics['x_accuracy']:.1%} | "
-            f"{metrics['y_accuracy']:.1%} | {metrics['x_mag_rmse']:.2f} | {metrics['y_mag_rmse']:.2f} | "
-            f"{metrics['zoom_rmse']:.2f} | {'–' if inference is None else f'{inference:.4f}'} |")
+    return (
+        f"| {label} | {saliency} | {transfer} | {metrics['images']} | "
+        f"{metrics['model_accuracy']:.1%} | {metrics['x_accuracy']:.1%} | "
+        f"{metrics['y_accuracy']:.1%} | {metrics['x_mag_rmse']:.2f} | {metrics['y_mag_rmse']:.2f} | "
+        f"{metrics['zoom_rmse']:.2f} | {'–' if inference is None else f'{inference:.4f}'} |"
+    )
 
 
 def markdown(result: Mapping) -> str:
     model = result["model"]
     saliency = "yes" if model.get("saliency") else "no"
     transfer = "yes" if model.get("transfer") else "no"
-    lines = [f"# Evaluation of {model.get('name', 'model')} ({model.get('model_id', '')})", "",
-             f"Labels: `{model.get('labels', '')}`, subset `{model.get('subset', '')}`.", "",
-             TABLE_HEADER, table_row(str(model.get("arch", "")), result["all"], saliency, transfer)]
+    lines = [
+        f"# Evaluation of {model.get('name', 'model')} ({model.get('model_id', '')})",
+        "",
+        f"Labels: `{model.get('labels', '')}`, subset `{model.get('subset', '')}`.",
+        "",
+        TABLE_HEADER,
+        table_row(str(model.get("arch", "")), result["all"], saliency, transfer),
+    ]
     if "network" in result:
-        lines.append(table_row(f"{model.get('arch', '')}: network (raw heads, no mirror, no settling)",
-                               result["network"], saliency, transfer))
-    lines += ["", "The first row is the policy the night runs (mirror averaging, settling, zoom range).", "",
-              "## Saliency map produced or not (thesis 6.2)", "", TABLE_HEADER]
+        lines.append(
+            table_row(
+                f"{model.get('arch', '')}: network (raw heads, no mirror, no settling)",
+                result["network"],
+                saliency,
+                transfer,
+            )
+        )
+    lines += [
+        "",
+        "The first row is the policy the night runs (mirror averaging, settling, zoom range).",
+        "",
+        "## Saliency map produced or not (thesis 6.2)",
+        "",
+        TABLE_HEADER,
+    ]
     lines += [table_row(name, m, saliency, transfer) for name, m in result["by_saliency"].items()]
     lines += ["", "## By subset", "", TABLE_HEADER]
     lines += [table_row(name, m, saliency, transfer) for name, m in result["by_subset"].items()]
     lines += ["", "## Confusion matrices (rows: true, columns: predicted)", ""]
     for head, matrix in result["confusion"].items():
-        lines += [f"**{head}**", "", "| true \\ predicted | " + " | ".join(DIRECTION_NAMES) + " |",
-                  "|---|---|---|---|"]
-        lines += [f"| {DIRECTION_NAMES[i]} | " + " | ".join(str(c) for c in row) + " |"
-                  for i, row in enumerate(matrix)]
+        lines += [f"**{head}**", "", "| true \\ predicted | " + " | ".join(DIRECTION_NAMES) + " |", "|---|---|---|---|"]
+        lines += [f"| {DIRECTION_NAMES[i]} | " + " | ".join(str(c) for c in row) + " |" for i, row in enumerate(matrix)]
         lines.append("")
     return "\n".join(lines)
 
@@ -184,6 +241,7 @@ def time_policy(policy, frames: list[np.ndarray], repeats: int = 1) -> float:
 
 def write_report(result: Mapping, out_prefix: Path) -> tuple[Path, Path]:
     from rig.files import atomic_write_text
+
     json_path, md_path = out_prefix.with_suffix(".json"), out_prefix.with_suffix(".md")
     atomic_write_text(json_path, json.dumps(result, indent=1) + "\n")
     atomic_write_text(md_path, markdown(result) + "\n")
@@ -194,16 +252,25 @@ def subset_kinds(examples, dataset_dir: Path) -> dict[str, np.ndarray]:
     """Which frames are plants, and (where the data set's recipe.json says
     which scenes are cluttered) which are cluttered / uncluttered."""
     from selfcam_jax.data import scene_kinds
+
     kinds = scene_kinds(dataset_dir)
-    found = {"plants": np.array([e.is_plant for e in examples]),
-             "objects": np.array([not e.is_plant for e in examples])}
+    found = {
+        "plants": np.array([e.is_plant for e in examples]),
+        "objects": np.array([not e.is_plant for e in examples]),
+    }
     for kind in ("cluttered", "uncluttered"):
         found[kind] = np.array([kinds.get(e.scene_id) == kind for e in examples])
     return found
 
 
-def evaluate_policy(policy, labels: str | Path, subset_name: str = "test", batch_size: int = 32,
-                    timing_frames: int = 20, quiet: bool = False) -> dict:
+def evaluate_policy(
+    policy,
+    labels: str | Path,
+    subset_name: str = "test",
+    batch_size: int = 32,
+    timing_frames: int = 20,
+    quiet: bool = False,
+) -> dict:
     """The full report of a LearnedPolicy on one subset of a labels CSV (module
     doc). Each frame is cut to its evaluation zoom crop (no random
     augmentation; the level seeded per image, as for validation) and handed
@@ -220,18 +287,26 @@ def evaluate_policy(policy, labels: str | Path, subset_name: str = "test", batch
     actions, outputs, produced = _decide_all(policy, examples, draws, batch_size, f"eval {subset_name}", quiet)
     truth = [np.array([getattr(d, k) for d in draws]) for k in ("dx", "dy", "dz")]
     network = Predictions.from_outputs(outputs, *truth, produced, policy.head_kind, policy.bins)
-    frames = [read_image(e.image) for e in examples[:max(1, timing_frames)]]
-    model = {**{k: policy.description.get(k) for k in ("name", "model_id", "arch", "width", "head_kind",
-                                                       "image_size")},
-             "saliency": bool(policy.description.get("saliency")),
-             "transfer": bool(policy.description.get("pretrained")),
-             "labels": str(labels), "subset": subset_name}
-    return report(Predictions.from_actions(actions, *truth, produced, policy.bins),
-                  subset_kinds(examples, Path(labels).parent), time_policy(policy, frames), model, network)
+    frames = [read_image(e.image) for e in examples[: max(1, timing_frames)]]
+    model = {
+        **{k: policy.description.get(k) for k in ("name", "model_id", "arch", "width", "head_kind", "image_size")},
+        "saliency": bool(policy.description.get("saliency")),
+        "transfer": bool(policy.description.get("pretrained")),
+        "labels": str(labels),
+        "subset": subset_name,
+    }
+    return report(
+        Predictions.from_actions(actions, *truth, produced, policy.bins),
+        subset_kinds(examples, Path(labels).parent),
+        time_policy(policy, frames),
+        model,
+        network,
+    )
 
 
-def _decide_all(policy, examples, draws, batch_size: int, desc: str, quiet: bool
-                ) -> tuple[list[Action], dict[str, np.ndarray], np.ndarray]:
+def _decide_all(
+    policy, examples, draws, batch_size: int, desc: str, quiet: bool
+) -> tuple[list[Action], dict[str, np.ndarray], np.ndarray]:
     """The policy's Actions, the network's head outputs and "saliency
     produced" for every example, each cut to its draw's zoom crop."""
     from concurrent.futures import ThreadPoolExecutor

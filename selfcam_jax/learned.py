@@ -40,8 +40,9 @@ class Analysis:
     produced: bool
 
 
-def resize_frame(frame_bgr: np.ndarray, size: int, zoom_level: int | None = None,
-                 source_width: int | None = None) -> np.ndarray:
+def resize_frame(
+    frame_bgr: np.ndarray, size: int, zoom_level: int | None = None, source_width: int | None = None
+) -> np.ndarray:
     """Any H×W×3 uint8 BGR frame -> size×size, as the training pipeline does.
 
     Training frames at zoom level n are centred crops of level-0 images
@@ -50,14 +51,14 @@ def resize_frame(frame_bgr: np.ndarray, size: int, zoom_level: int | None = None
     frame is first brought to that width, so the net sees the sharpness it
     learned for that level (a sharp frame reads as "not zoomed in yet")."""
     if frame_bgr.ndim != 3 or frame_bgr.shape[2] != 3 or frame_bgr.dtype != np.uint8:
-        raise ValueError(f"expected an H×W×3 uint8 BGR frame, got {frame_bgr.dtype} "
-                         f"{frame_bgr.shape}")
+        raise ValueError(f"expected an H×W×3 uint8 BGR frame, got {frame_bgr.dtype} {frame_bgr.shape}")
     if zoom_level is not None and source_width:
         height, width = frame_bgr.shape[:2]
         across = max(1, round(source_width * window_fraction(zoom_level)))
         if across < width:
-            frame_bgr = cv2.resize(frame_bgr, (across, max(1, round(across * height / width))),
-                                   interpolation=cv2.INTER_AREA)
+            frame_bgr = cv2.resize(
+                frame_bgr, (across, max(1, round(across * height / width))), interpolation=cv2.INTER_AREA
+            )
     return cv2.resize(frame_bgr, (size, size), interpolation=cv2.INTER_AREA)
 
 
@@ -66,8 +67,14 @@ class LearnedPolicy:
 
     name = "learned"
 
-    def __init__(self, description: dict[str, Any], model: SaliencyAugmentedNet, variables: dict,
-                 folder: Path, settle: DeadBands = SETTLE_BANDS):
+    def __init__(
+        self,
+        description: dict[str, Any],
+        model: SaliencyAugmentedNet,
+        variables: dict,
+        folder: Path,
+        settle: DeadBands = SETTLE_BANDS,
+    ):
         self.description = description
         self.model = model
         self.variables = variables
@@ -98,14 +105,19 @@ class LearnedPolicy:
         outputs, produced, saliency = self._forward(self.variables, jnp.asarray(frames))
         return jax.tree.map(np.asarray, outputs), np.asarray(produced), np.asarray(saliency)
 
-    def decide_batch(self, frames_bgr: Sequence[np.ndarray], zoom_levels: Sequence[int | None]
-                     ) -> tuple[list[Action], dict[str, np.ndarray], np.ndarray, np.ndarray]:
+    def decide_batch(
+        self, frames_bgr: Sequence[np.ndarray], zoom_levels: Sequence[int | None]
+    ) -> tuple[list[Action], dict[str, np.ndarray], np.ndarray, np.ndarray]:
         """The policy's Actions for frames of any size, given the rig's zoom
         level of each (None where unknown), in one forward pass; also the
         network's own head outputs, "saliency produced" and the maps of the
         frames themselves (without their mirrors)."""
-        frames = np.stack([resize_frame(frame, self.image_size, level, self.source_width)
-                           for frame, level in zip(frames_bgr, zoom_levels, strict=True)])
+        frames = np.stack(
+            [
+                resize_frame(frame, self.image_size, level, self.source_width)
+                for frame, level in zip(frames_bgr, zoom_levels, strict=True)
+            ]
+        )
         outputs, produced, saliency = self.predict_batch(with_mirrors(frames))
         actions = decide(outputs, produced, self.bins, self.head_kind, zoom_levels, self.settle)
         count = len(frames)

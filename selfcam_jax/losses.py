@@ -44,14 +44,14 @@ ClassWeights = dict[str, jax.Array]
 
 # ---------------------------------------------------------------- class weights
 
+
 def inverse_support_weights(labels: np.ndarray, num_classes: int) -> np.ndarray:
     """Weights w_k = N / (K·n_k) for one head's integer labels (see module doc)."""
     labels = np.asarray(labels)
     if labels.size == 0:
         raise ValueError("cannot compute class weights from zero labels")
     if labels.min() < 0 or labels.max() >= num_classes:
-        raise ValueError(f"labels must lie in 0..{num_classes - 1}, "
-                         f"got {labels.min()}..{labels.max()}")
+        raise ValueError(f"labels must lie in 0..{num_classes - 1}, got {labels.min()}..{labels.max()}")
     counts = np.bincount(labels.ravel(), minlength=num_classes).astype(np.float64)
     present = counts > 0
     weights = np.zeros(num_classes)
@@ -60,16 +60,14 @@ def inverse_support_weights(labels: np.ndarray, num_classes: int) -> np.ndarray:
     return weights.astype(np.float32)
 
 
-def class_weights(dx: np.ndarray, dy: np.ndarray, dz: np.ndarray,
-                  spec: BinSpec = BinSpec()) -> dict[str, np.ndarray]:
+def class_weights(dx: np.ndarray, dy: np.ndarray, dz: np.ndarray, spec: BinSpec = BinSpec()) -> dict[str, np.ndarray]:
     """Per-head class weights from training offsets and zoom steps."""
     targets = encode(np.asarray(dx), np.asarray(dy), np.asarray(dz), spec)
     sizes = spec.num_classes("classification")
     return {name: inverse_support_weights(targets[name], sizes[name]) for name in HEAD_NAMES}
 
 
-def class_weights_from_csv(path: str | Path, spec: BinSpec = BinSpec(),
-                           subset: str = "train") -> dict[str, np.ndarray]:
+def class_weights_from_csv(path: str | Path, spec: BinSpec = BinSpec(), subset: str = "train") -> dict[str, np.ndarray]:
     """Class weights from a labels CSV (docs/conventions.md, Labels CSV; read and checked by
     ``selfcam_data.labels.read_labels``): the rows of ``subset``, their ``dx``, ``dy``
     and ``zoom`` (the optimal view's level, i.e. the zoom step from the image
@@ -77,14 +75,15 @@ def class_weights_from_csv(path: str | Path, spec: BinSpec = BinSpec(),
     rows = [row for row in read_labels(path) if row.subset == subset]
     if not rows:
         raise bad_input(path, f"no rows with subset = {subset!r}", key="subset", value=subset)
-    return class_weights(np.array([r.dx for r in rows]), np.array([r.dy for r in rows]),
-                         np.array([r.zoom for r in rows]), spec)
+    return class_weights(
+        np.array([r.dx for r in rows]), np.array([r.dy for r in rows]), np.array([r.zoom for r in rows]), spec
+    )
 
 
 # ------------------------------------------------------------ frame-to-action
 
-def weighted_cross_entropy(logits: jax.Array, labels: jax.Array,
-                           weights: jax.Array | None = None) -> jax.Array:
+
+def weighted_cross_entropy(logits: jax.Array, labels: jax.Array, weights: jax.Array | None = None) -> jax.Array:
     """Batch mean of w_{y_i} · (−log softmax(logits_i)[y_i]); unweighted
     without ``weights``."""
     per_example = optax.softmax_cross_entropy_with_integer_labels(logits, labels)
@@ -97,39 +96,44 @@ def rmse(predicted: jax.Array, target: jax.Array) -> jax.Array:
     return jnp.sqrt(jnp.mean(jnp.square(predicted - target)) + RMSE_EPSILON)
 
 
-def classification_loss(outputs: Mapping[str, jax.Array], targets: Mapping[str, jax.Array],
-                        weights: Mapping[str, jax.Array] | None = None) -> jax.Array:
+def classification_loss(
+    outputs: Mapping[str, jax.Array], targets: Mapping[str, jax.Array], weights: Mapping[str, jax.Array] | None = None
+) -> jax.Array:
     """Sum over the six heads of their weighted cross-entropies."""
-    return sum(weighted_cross_entropy(outputs[name], targets[name],
-                                      None if weights is None else weights[name])
-               for name in HEAD_NAMES)
+    return sum(
+        weighted_cross_entropy(outputs[name], targets[name], None if weights is None else weights[name])
+        for name in HEAD_NAMES
+    )
 
 
-def regression_loss(outputs: Mapping[str, jax.Array], targets: Mapping[str, jax.Array],
-                    weights: Mapping[str, jax.Array] | None = None,
-                    l2_weight: float = REGRESSION_L2_WEIGHT) -> jax.Array:
+def regression_loss(
+    outputs: Mapping[str, jax.Array],
+    targets: Mapping[str, jax.Array],
+    weights: Mapping[str, jax.Array] | None = None,
+    l2_weight: float = REGRESSION_L2_WEIGHT,
+) -> jax.Array:
     """L1 + 0.125·L2: L1 = the three direction cross-entropies (weighted when
     ``weights`` has direction weights), L2 = the three magnitude RMSEs
     (targets from ``binning.regression_targets``)."""
-    l1 = sum(weighted_cross_entropy(outputs[name], targets[name],
-                                    None if weights is None else weights[name])
-             for name in DIRECTION_HEADS)
+    l1 = sum(
+        weighted_cross_entropy(outputs[name], targets[name], None if weights is None else weights[name])
+        for name in DIRECTION_HEADS
+    )
     l2 = sum(rmse(outputs[name], targets[name]) for name in MAGNITUDE_HEADS)
     return l1 + l2_weight * l2
 
 
 # ------------------------------------------------------------------ saliency
 
+
 def laplacian_edges(maps: jax.Array) -> jax.Array:
     """relu(tanh(Laplacian(maps))) of (N, H, W, 1) maps, zero-padded 'SAME'."""
     kernel = jnp.asarray(LAPLACE_KERNEL, maps.dtype)[:, :, None, None]
-    edges = jax.lax.conv_general_dilated(maps, kernel, (1, 1), "SAME",
-                                         dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    edges = jax.lax.conv_general_dilated(maps, kernel, (1, 1), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC"))
     return jax.nn.relu(jnp.tanh(edges))
 
 
-def weighted_bce_with_logits(logits: jax.Array, targets: jax.Array,
-                             positive_weight: float = 1.0) -> jax.Array:
+def weighted_bce_with_logits(logits: jax.Array, targets: jax.Array, positive_weight: float = 1.0) -> jax.Array:
     """Mean of TensorFlow's ``weighted_cross_entropy_with_logits``:
     −(pw·t·log σ(x) + (1−t)·log(1−σ(x)))."""
     log_p, log_not_p = jax.nn.log_sigmoid(logits), jax.nn.log_sigmoid(-logits)
@@ -141,8 +145,7 @@ def edge_hold_loss(logits: jax.Array, masks: jax.Array) -> jax.Array:
     logits + 0.3 · BCE between the Laplacian edges of the predicted map and of
     the true mask, both (N, H, W, 1), masks in [0, 1]."""
     saliency = weighted_bce_with_logits(logits, masks, SALIENCY_POSITIVE_WEIGHT)
-    predicted_edges = jnp.clip(laplacian_edges(jax.nn.sigmoid(logits)),
-                               KERAS_EPSILON, 1.0 - KERAS_EPSILON)
+    predicted_edges = jnp.clip(laplacian_edges(jax.nn.sigmoid(logits)), KERAS_EPSILON, 1.0 - KERAS_EPSILON)
     edge_logits = jnp.log(predicted_edges / (1.0 - predicted_edges))
     edges = weighted_bce_with_logits(edge_logits, laplacian_edges(masks))
     return (1.0 - EDGE_LOSS_WEIGHT) * saliency + EDGE_LOSS_WEIGHT * edges

@@ -12,8 +12,18 @@ from pathlib import Path
 from typing import Any
 
 # The extensions that change the convolution and matmul kernels on x86.
-ISA_EXTENSIONS = ("fma", "avx2", "avx512f", "avx512bw", "avx512_vnni", "avx512_bf16", "avx_vnni",
-                  "amx_tile", "amx_bf16", "amx_int8")
+ISA_EXTENSIONS = (
+    "fma",
+    "avx2",
+    "avx512f",
+    "avx512bw",
+    "avx512_vnni",
+    "avx512_bf16",
+    "avx_vnni",
+    "amx_tile",
+    "amx_bf16",
+    "amx_int8",
+)
 CPUINFO = Path("/proc/cpuinfo")
 
 
@@ -55,25 +65,37 @@ def describe(with_torch: bool = False) -> dict[str, Any]:
     import jaxlib
 
     info: dict[str, Any] = {
-        "cpu": cpu_model(), "architecture": platform.machine(), "cores": os.cpu_count(),
-        "usable_cores": usable_cores(), "isa": isa_extensions(), "jax": jax.__version__,
-        "jaxlib": jaxlib.__version__, "jax_backend": jax.default_backend(),
-        "xla_flags": os.environ.get("XLA_FLAGS", ""), "omp_num_threads": os.environ.get("OMP_NUM_THREADS", ""),
+        "cpu": cpu_model(),
+        "architecture": platform.machine(),
+        "cores": os.cpu_count(),
+        "usable_cores": usable_cores(),
+        "isa": isa_extensions(),
+        "jax": jax.__version__,
+        "jaxlib": jaxlib.__version__,
+        "jax_backend": jax.default_backend(),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "omp_num_threads": os.environ.get("OMP_NUM_THREADS", ""),
     }
     if with_torch:
         import torch
 
-        info.update(torch=torch.__version__, torch_threads=torch.get_num_threads(),
-                    torch_onednn=bool(torch.backends.mkldnn.is_available()),
-                    omp_wait_policy=os.environ.get("OMP_WAIT_POLICY", "default"))
+        info.update(
+            torch=torch.__version__,
+            torch_threads=torch.get_num_threads(),
+            torch_onednn=bool(torch.backends.mkldnn.is_available()),
+            omp_wait_policy=os.environ.get("OMP_WAIT_POLICY", "default"),
+        )
     return info
 
 
 def summary(info: dict[str, Any]) -> str:
     """One line: 'AMD EPYC, 2 cores (fma, avx2), JAX 0.10.2 on cpu, PyTorch 2.13.0 (2 threads, oneDNN)'."""
     isa = ", ".join(info["isa"]) or "no AVX2/AVX-512/AMX reported"
-    cores = f"{info['usable_cores']} of {info['cores']} cores" if info["usable_cores"] != info["cores"] \
+    cores = (
+        f"{info['usable_cores']} of {info['cores']} cores"
+        if info["usable_cores"] != info["cores"]
         else f"{info['cores']} cores"
+    )
     line = f"{info['cpu']} ({info['architecture']}), {cores} ({isa}), JAX {info['jax']} on {info['jax_backend']}"
     if "torch" in info:
         onednn = ", oneDNN" if info["torch_onednn"] else ""

@@ -29,6 +29,7 @@ def write_metrics(run: Path, history: list[dict]) -> None:
 
 def plot_curves(history: list[dict]) -> bytes:
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 

@@ -28,6 +28,7 @@ def draw_prediction(frame_bgr: np.ndarray, action: Action, saliency: np.ndarray 
     if target != centre:
         cv2.arrowedLine(image, centre, target, (0, 255, 255), 2 * scale, cv2.LINE_AA, tipLength=0.15)
     text = "converged" if action.converged else f"zoom {action.dz:+d}"
-    cv2.putText(image, text, (8 * scale, 20 * scale), cv2.FONT_HERSHEY_SIMPLEX, 0.5 * scale,
-                (255, 255, 255), scale, cv2.LINE_AA)
+    cv2.putText(
+        image, text, (8 * scale, 20 * scale), cv2.FONT_HERSHEY_SIMPLEX, 0.5 * scale, (255, 255, 255), scale, cv2.LINE_AA
+    )
     return image

@@ -57,5 +57,9 @@ def shard_of_process() -> tuple[int, int]:
 
 def check_batch_size(batch_size: int, placement: Placement, where: str) -> None:
     if batch_size % placement.devices:
-        raise bad_input(where, f"must be a multiple of the {placement.devices} devices the batch is "
-                               f"split over", key="batch_size", value=batch_size)
+        raise bad_input(
+            where,
+            f"must be a multiple of the {placement.devices} devices the batch is split over",
+            key="batch_size",
+            value=batch_size,
+        )

@@ -30,7 +30,9 @@ class Policy(Protocol):
 def load_policy(name_or_path: str | Path | None = None) -> Policy:
     if name_or_path == "classical":
         from selfcam_jax.classical import ClassicalPolicy
+
         return ClassicalPolicy()
     path = SHIPPED_MODEL_DIR if name_or_path is None else Path(name_or_path)
     from selfcam_jax.learned import LearnedPolicy
+
     return LearnedPolicy.from_checkpoint(path)

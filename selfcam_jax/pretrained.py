@@ -56,6 +56,7 @@ class ImportReport:
 
 # ---------------------------------------------------------------- file reading
 
+
 def load_state_dict_file(path: str | Path) -> StateDict:
     """A state dict from ``.safetensors`` (no torch needed) or ``.pth``/``.pt``
     (needs torch; read with ``weights_only=True``). A checkpoint wrapping it
@@ -66,6 +67,7 @@ def load_state_dict_file(path: str | Path) -> StateDict:
         raise bad_input(path, "no such file (expected a .pth or .safetensors state dict)")
     if path.suffix == ".safetensors":
         from safetensors.numpy import load_file
+
         raw: Mapping[str, Any] = load_file(str(path))
     elif path.suffix in (".pth", ".pt"):
         raw = _load_torch_file(path)
@@ -82,8 +84,9 @@ def _load_torch_file(path: Path) -> Mapping[str, Any]:
     try:
         import torch
     except ImportError:
-        raise bad_input(path, "reading .pth needs torch (pip install torch); "
-                              "or convert the file to .safetensors") from None
+        raise bad_input(
+            path, "reading .pth needs torch (pip install torch); or convert the file to .safetensors"
+        ) from None
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as error:  # torch raises many types for a bad file
@@ -93,14 +96,14 @@ def _load_torch_file(path: Path) -> Mapping[str, Any]:
 def _to_numpy(value: Any) -> np.ndarray | None:
     """Tensors -> float32/int arrays; non-tensor entries (e.g. metadata) -> None."""
     if hasattr(value, "detach"):
-        value = value.detach().cpu().float().numpy() if value.is_floating_point() \
-            else value.detach().cpu().numpy()
+        value = value.detach().cpu().float().numpy() if value.is_floating_point() else value.detach().cpu().numpy()
     if not isinstance(value, np.ndarray):
         return None
     return value.astype(np.float32) if np.issubdtype(value.dtype, np.floating) else value
 
 
 # ------------------------------------------------------------------ key names
+
 
 def _resnet_names(path: LayerPath) -> str:
     """('layer1_0', 'downsample_bn') -> 'layer1.0.downsample.1'."""
@@ -118,8 +121,7 @@ def _mobilenet_names(path: LayerPath, params: Mapping[str, Any]) -> str:
     if rest[0] in ("conv", "bn"):  # the stem and the last 1×1 conv
         return f"features.{index}.{'0' if rest[0] == 'conv' else '1'}"
     offset = 1 if "expand" in params[block] else 0
-    position = {"expand": 0, "depthwise": offset, "project_conv": offset + 1,
-                "project_bn": offset + 2}[rest[0]]
+    position = {"expand": 0, "depthwise": offset, "project_conv": offset + 1, "project_bn": offset + 2}[rest[0]]
     suffix = "" if rest[0].startswith("project") else (".0" if rest[1] == "conv" else ".1")
     return f"features.{index}.conv.{position}{suffix}"
 
@@ -156,12 +158,16 @@ def _get(tree: Mapping[str, Any], path: LayerPath) -> Mapping[str, Any]:
 
 # ----------------------------------------------------------- tensor layouts
 
-def _torch_tensors(layer: Mapping[str, Any], stats: Mapping[str, Any] | None
-                   ) -> dict[str, np.ndarray]:
+
+def _torch_tensors(layer: Mapping[str, Any], stats: Mapping[str, Any] | None) -> dict[str, np.ndarray]:
     """One Flax layer as torch tensors, keyed by torch's parameter suffix."""
     if "scale" in layer:  # BatchNorm
-        return {"weight": np.asarray(layer["scale"]), "bias": np.asarray(layer["bias"]),
-                "running_mean": np.asarray(stats["mean"]), "running_var": np.asarray(stats["var"])}
+        return {
+            "weight": np.asarray(layer["scale"]),
+            "bias": np.asarray(layer["bias"]),
+            "running_mean": np.asarray(stats["mean"]),
+            "running_var": np.asarray(stats["var"]),
+        }
     kernel = np.asarray(layer["kernel"])
     # Flax conv (kh, kw, in, out) -> torch (out, in, kh, kw); Dense (in, out) -> (out, in).
     tensors = {"weight": kernel.transpose(3, 2, 0, 1) if kernel.ndim == 4 else kernel.T}
@@ -180,8 +186,12 @@ def _flax_value(name: str, torch_value: np.ndarray) -> np.ndarray:
 
 
 # torch suffix -> (variable collection, Flax name) for BatchNorm layers.
-BN_NAMES = {"weight": ("params", "scale"), "bias": ("params", "bias"),
-            "running_mean": ("batch_stats", "mean"), "running_var": ("batch_stats", "var")}
+BN_NAMES = {
+    "weight": ("params", "scale"),
+    "bias": ("params", "bias"),
+    "running_mean": ("batch_stats", "mean"),
+    "running_var": ("batch_stats", "var"),
+}
 
 
 def export_state_dict(model: nn.Module, variables: Mapping[str, Any]) -> StateDict:
@@ -199,6 +209,7 @@ def export_state_dict(model: nn.Module, variables: Mapping[str, Any]) -> StateDi
 
 # -------------------------------------------------------------------- import
 
+
 def expand_stem(kernel: np.ndarray, in_channels: int, saliency_init: str) -> np.ndarray:
     """An RGB stem kernel (out, 3, kh, kw) widened to ``in_channels`` = 4."""
     if saliency_init not in SALIENCY_INITS:
@@ -208,9 +219,13 @@ def expand_stem(kernel: np.ndarray, in_channels: int, saliency_init: str) -> np.
     return np.concatenate([kernel] + [fill] * extra, axis=1)
 
 
-def import_state_dict(model: nn.Module, variables: Mapping[str, Any], state: StateDict,
-                      source: str = "state dict", saliency_init: str = "zeros"
-                      ) -> tuple[dict[str, Any], ImportReport]:
+def import_state_dict(
+    model: nn.Module,
+    variables: Mapping[str, Any],
+    state: StateDict,
+    source: str = "state dict",
+    saliency_init: str = "zeros",
+) -> tuple[dict[str, Any], ImportReport]:
     """Copy ``state`` into a copy of ``variables`` (from ``init_variables``).
     Every backbone tensor must be present with the right shape; problems are
     collected and raised together as BadInput naming ``source`` and the key."""
@@ -218,8 +233,9 @@ def import_state_dict(model: nn.Module, variables: Mapping[str, Any], state: Sta
     params, stats = target["params"], target.get("batch_stats", {})
     state = _as_model_keys(model, state)
     problems, used = ProblemList(source), set()
-    fresh = tuple(part for part in OPTIONAL_PARTS
-                  if part in params and not any(key.startswith(part + ".") for key in state))
+    fresh = tuple(
+        part for part in OPTIONAL_PARTS if part in params and not any(key.startswith(part + ".") for key in state)
+    )
     stem_expanded = False
     for path, layer in _layers(params):
         if path[0] in fresh:
@@ -229,15 +245,13 @@ def import_state_dict(model: nn.Module, variables: Mapping[str, Any], state: Sta
         for suffix, expected in _torch_tensors(layer, layer_stats).items():
             key = f"{prefix}.{suffix}"
             if key not in state:
-                problems.add("missing from the state dict (is it a torchvision-format "
-                             f"{_arch_label(model)}?)", key=key)
+                problems.add(f"missing from the state dict (is it a torchvision-format {_arch_label(model)}?)", key=key)
                 continue
             value = state[key]
             if key in STEM_KEYS and value.ndim == 4 and value.shape[1] < expected.shape[1]:
                 value, stem_expanded = expand_stem(value, expected.shape[1], saliency_init), True
             if value.shape != expected.shape:
-                problems.add(f"shape {tuple(value.shape)} does not fit the model's "
-                             f"{tuple(expected.shape)}", key=key)
+                problems.add(f"shape {tuple(value.shape)} does not fit the model's {tuple(expected.shape)}", key=key)
                 continue
             used.add(key)
             _put(layer, layer_stats, suffix, _flax_value(suffix, value))
@@ -254,8 +268,7 @@ def _as_model_keys(model: nn.Module, state: StateDict) -> StateDict:
     backbone: its keys move under ``encoder.`` (the decoder stays fresh)."""
     if not isinstance(model, PFA) or any(key.startswith(("encoder.", "decoder.")) for key in state):
         return state
-    return {(key if key.startswith(IGNORED_PREFIXES) else "encoder." + key): value
-            for key, value in state.items()}
+    return {(key if key.startswith(IGNORED_PREFIXES) else "encoder." + key): value for key, value in state.items()}
 
 
 def _put(layer: dict, stats: dict | None, suffix: str, value: np.ndarray) -> None:
@@ -272,7 +285,8 @@ def _arch_label(model: nn.Module) -> str:
     return type(model).__name__
 
 
-def load_pretrained(model: nn.Module, variables: Mapping[str, Any], path: str | Path,
-                    saliency_init: str = "zeros") -> tuple[dict[str, Any], ImportReport]:
+def load_pretrained(
+    model: nn.Module, variables: Mapping[str, Any], path: str | Path, saliency_init: str = "zeros"
+) -> tuple[dict[str, Any], ImportReport]:
     """``import_state_dict`` from a ``.pth`` / ``.safetensors`` file."""
     return import_state_dict(model, variables, load_state_dict_file(path), str(path), saliency_init)

@@ -147,8 +147,9 @@ def write_video(path, frames: int = 20) -> None:
 
 @pytest.fixture
 def real_site(tmp_path):
-    with GrblEmulator(tmp_path / "ttyGRBL", speedup=50, boot_delay=0.2,
-                      settings={110: 1800, 111: 1200, 120: 60, 121: 40}) as emulator:
+    with GrblEmulator(
+        tmp_path / "ttyGRBL", speedup=50, boot_delay=0.2, settings={110: 1800, 111: 1200, 120: 60, 121: 40}
+    ) as emulator:
         write_video(tmp_path / "bench.avi")
         Calibration.ideal(320, 180, 800.0, rig_id="uno-grbl-1").save(tmp_path / "cal.json")
         site = tmp_path / "site.toml"

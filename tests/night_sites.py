@@ -6,8 +6,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-SIX_PLANTS = "".join(f'\n[[plant]]\nid = "P{i}"\nname = "pot {i}"\npan = {-15 + 8 * i}.0\ntilt = -33.0\nzoom = 4\n'
-                     for i in range(6))
+SIX_PLANTS = "".join(
+    f'\n[[plant]]\nid = "P{i}"\nname = "pot {i}"\npan = {-15 + 8 * i}.0\ntilt = -33.0\nzoom = 4\n' for i in range(6)
+)
 
 
 def small_frames(site_text: str) -> str:

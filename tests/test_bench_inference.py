@@ -33,8 +33,7 @@ def test_json_rows_on_a_tiny_saliency_model(monkeypatch, capsys):
     assert row["jax_ms"] > 0 and row["torch_ms"] > 0
     # Ratios are rounded to 3 decimals, the times to 2.
     assert row["ratio"] == pytest.approx(row["jax_ms"] / row["torch_ms"], rel=0.02, abs=1e-3)
-    assert row["cpu_ratio"] == pytest.approx(row["jax_cpu_ms"] / row["torch_cpu_ms"], rel=0.02,
-                                             abs=1e-3)
+    assert row["cpu_ratio"] == pytest.approx(row["jax_cpu_ms"] / row["torch_cpu_ms"], rel=0.02, abs=1e-3)
     assert row["params"] > 0 and row["gflops"] > 0
     assert "xla_cpu_experimental_ynn_fusion_type" in row["xla_options"]
     # Both sides ran the same weights: the outputs agree.
@@ -49,18 +48,30 @@ def test_the_table_names_its_machine():
     from selfcam_jax import machine
 
     info = machine.describe(with_torch=True)
-    row = {"model": "m", "jax_ms": 1.0, "torch_ms": 2.0, "ratio": 0.5, "cpu_ratio": 0.5, "params": 1,
-           "gflops": 0.1, "load_avg_1min": 0.5, "machine": info}
+    row = {
+        "model": "m",
+        "jax_ms": 1.0,
+        "torch_ms": 2.0,
+        "ratio": 0.5,
+        "cpu_ratio": 0.5,
+        "params": 1,
+        "gflops": 0.1,
+        "load_avg_1min": 0.5,
+        "machine": info,
+    }
     table = bench_inference.format_table([row])
     assert table.splitlines()[-1] == f"machine: {machine.summary(info)}"
     assert info["cpu"] in table and f"JAX {info['jax']}" in table and "PyTorch" in table
 
 
-@pytest.mark.parametrize("argv, message", [
-    (["--models", "resnet9000"], "--models = 'resnet9000': unknown model"),
-    (["--size", "16"], "--size = 16"),
-    (["--frames", "0"], "--frames = 0"),
-])
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--models", "resnet9000"], "--models = 'resnet9000': unknown model"),
+        (["--size", "16"], "--size = 16"),
+        (["--frames", "0"], "--frames = 0"),
+    ],
+)
 def test_bad_options_exit_2(argv, message, capsys):
     assert main(["bench", "inference", *argv]) == 2
     assert message in capsys.readouterr().err

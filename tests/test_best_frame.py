@@ -39,9 +39,15 @@ def one_plant(sim_site, policy, tmp_path):
     built = build_rig(site, roster, 3)
     store = CaptureStore(tmp_path / "captures")
     start = dt.datetime(2026, 12, 4, 22, tzinfo=dt.UTC)
-    ctx = NightContext(built.rig, built.calibration, policy, store, dt.date(2026, 12, 4),
-                       clock_to_time=lambda t: start + dt.timedelta(seconds=t),
-                       settings=LoopSettings(max_steps=4))
+    ctx = NightContext(
+        built.rig,
+        built.calibration,
+        policy,
+        store,
+        dt.date(2026, 12, 4),
+        clock_to_time=lambda t: start + dt.timedelta(seconds=t),
+        settings=LoopSettings(max_steps=4),
+    )
     try:
         camera = built.rig.camera
         result = image_plant(ctx, roster.plants[0], lambda pid: {"dx": camera.truth(pid).dx})
@@ -55,7 +61,8 @@ def test_the_best_view_is_saved_when_the_policy_never_converges(sim_site, tmp_pa
     assert result.status == "not_converged" and result.fallback == BEST_FRAME
     best = result.trace[2]
     assert (result.pose.pan, result.pose.tilt, result.pose.zoom) == pytest.approx(
-        (best["pan"], best["tilt"], best["zoom"]))
+        (best["pan"], best["tilt"], best["zoom"])
+    )
     assert result.action.dx == pytest.approx(0.04), "the action recorded is the best view's"
     row = store.rows()[0]
     assert row["fallback"] == BEST_FRAME and float(row["pan"]) == pytest.approx(best["pan"])

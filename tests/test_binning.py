@@ -25,27 +25,48 @@ BINS = BinSpec()
 
 
 def test_head_sizes_follow_spec():
-    assert BINS.num_classes() == {"pan_dir": 3, "tilt_dir": 3, "zoom_dir": 3,
-                                  "pan_mag": 30, "tilt_mag": 15, "zoom_mag": 17}
+    assert BINS.num_classes() == {
+        "pan_dir": 3,
+        "tilt_dir": 3,
+        "zoom_dir": 3,
+        "pan_mag": 30,
+        "tilt_mag": 15,
+        "zoom_mag": 17,
+    }
     assert BINS.num_classes("regression")["pan_mag"] == 1
     with pytest.raises(ValueError, match="head_kind"):
         BINS.num_classes("ordinal")
 
 
-@pytest.mark.parametrize("dx, direction, bin_", [
-    (0.0, DIR_NONE, 0), (0.016, DIR_NONE, 0), (-0.016, DIR_NONE, 0),
-    (0.017, DIR_POSITIVE, 0), (-0.034, DIR_NEGATIVE, 1), (0.5, DIR_POSITIVE, 15),
-    (-0.999, DIR_NEGATIVE, 29), (1.0, DIR_POSITIVE, 29), (1.3, DIR_POSITIVE, 29),
-])
+@pytest.mark.parametrize(
+    "dx, direction, bin_",
+    [
+        (0.0, DIR_NONE, 0),
+        (0.016, DIR_NONE, 0),
+        (-0.016, DIR_NONE, 0),
+        (0.017, DIR_POSITIVE, 0),
+        (-0.034, DIR_NEGATIVE, 1),
+        (0.5, DIR_POSITIVE, 15),
+        (-0.999, DIR_NEGATIVE, 29),
+        (1.0, DIR_POSITIVE, 29),
+        (1.3, DIR_POSITIVE, 29),
+    ],
+)
 def test_pan_known_values(dx, direction, bin_):
     targets = encode(np.array([dx]), np.zeros(1), np.zeros(1))
     assert (targets["pan_dir"][0], targets["pan_mag"][0]) == (direction, bin_)
 
 
-@pytest.mark.parametrize("dy, direction, bin_", [
-    (0.033, DIR_NONE, 0), (0.034, DIR_POSITIVE, 0), (-0.07, DIR_NEGATIVE, 1),
-    (0.5, DIR_POSITIVE, 7), (-1.0, DIR_NEGATIVE, 14),
-])
+@pytest.mark.parametrize(
+    "dy, direction, bin_",
+    [
+        (0.033, DIR_NONE, 0),
+        (0.034, DIR_POSITIVE, 0),
+        (-0.07, DIR_NEGATIVE, 1),
+        (0.5, DIR_POSITIVE, 7),
+        (-1.0, DIR_NEGATIVE, 14),
+    ],
+)
 def test_tilt_known_values(dy, direction, bin_):
     targets = encode(np.zeros(1), np.array([dy]), np.zeros(1))
     assert (targets["tilt_dir"][0], targets["tilt_mag"][0]) == (direction, bin_)
@@ -72,10 +93,15 @@ def test_offsets_round_trip_within_half_a_bin():
 def test_every_bin_round_trips_through_its_centre():
     for sign in (DIR_NEGATIVE, DIR_POSITIVE):
         bins = np.arange(30)
-        targets = {"pan_dir": np.full(30, sign), "pan_mag": bins,
-                   "tilt_dir": np.full(30, sign), "tilt_mag": bins % 15,
-                   # dz = 0 is "none" itself, so a zoom move has at least one step.
-                   "zoom_dir": np.full(30, sign), "zoom_mag": 1 + bins % 16}
+        targets = {
+            "pan_dir": np.full(30, sign),
+            "pan_mag": bins,
+            "tilt_dir": np.full(30, sign),
+            "tilt_mag": bins % 15,
+            # dz = 0 is "none" itself, so a zoom move has at least one step.
+            "zoom_dir": np.full(30, sign),
+            "zoom_mag": 1 + bins % 16,
+        }
         again = encode(*decode(targets))
         for name, value in targets.items():
             np.testing.assert_array_equal(again[name], value, err_msg=name)
@@ -122,9 +148,14 @@ def one_hot_logits(index: int, size: int) -> np.ndarray:
 
 
 def test_head_outputs_decode_to_offsets_and_actions():
-    outputs = {"pan_dir": one_hot_logits(DIR_POSITIVE, 3), "pan_mag": one_hot_logits(0, 30),
-               "tilt_dir": one_hot_logits(DIR_NONE, 3), "tilt_mag": one_hot_logits(4, 15),
-               "zoom_dir": one_hot_logits(DIR_NEGATIVE, 3), "zoom_mag": one_hot_logits(2, 17)}
+    outputs = {
+        "pan_dir": one_hot_logits(DIR_POSITIVE, 3),
+        "pan_mag": one_hot_logits(0, 30),
+        "tilt_dir": one_hot_logits(DIR_NONE, 3),
+        "tilt_mag": one_hot_logits(4, 15),
+        "zoom_dir": one_hot_logits(DIR_NEGATIVE, 3),
+        "zoom_mag": one_hot_logits(2, 17),
+    }
     dx, dy, dz = decode_outputs(outputs)
     assert (dx[0], dy[0], dz[0]) == (pytest.approx(1 / 60), 0.0, -2)
     (action,) = actions_from_outputs(outputs)
@@ -135,35 +166,51 @@ def test_head_outputs_decode_to_offsets_and_actions():
 
 
 def test_regression_outputs_decode_clipped():
-    outputs = {"pan_dir": one_hot_logits(DIR_NEGATIVE, 3), "pan_mag": np.array([1.7]),
-               "tilt_dir": one_hot_logits(DIR_POSITIVE, 3), "tilt_mag": np.array([0.25]),
-               "zoom_dir": one_hot_logits(DIR_POSITIVE, 3), "zoom_mag": np.array([2.6])}
+    outputs = {
+        "pan_dir": one_hot_logits(DIR_NEGATIVE, 3),
+        "pan_mag": np.array([1.7]),
+        "tilt_dir": one_hot_logits(DIR_POSITIVE, 3),
+        "tilt_mag": np.array([0.25]),
+        "zoom_dir": one_hot_logits(DIR_POSITIVE, 3),
+        "zoom_mag": np.array([2.6]),
+    }
     dx, dy, dz = decode_outputs(outputs, head_kind="regression")
     assert (dx[0], dy[0], dz[0]) == (-1.0, 0.25, 3)
 
 
-@pytest.mark.parametrize("pan_bin, tilt_bin, zoom_step, settled", [
-    (0, 0, 0, True), (0, 0, 1, True), (1, 0, 0, False), (0, 1, 0, False), (0, 0, 2, False)])
+@pytest.mark.parametrize(
+    "pan_bin, tilt_bin, zoom_step, settled",
+    [(0, 0, 0, True), (0, 0, 1, True), (1, 0, 0, False), (0, 1, 0, False), (0, 0, 2, False)],
+)
 def test_the_learned_policy_settles_inside_the_first_magnitude_bin(pan_bin, tilt_bin, zoom_step, settled):
     """A move the net proposes in its first bin (it cannot resolve finer) is
     "no movement" for the learned policy; one bin further it moves."""
     from selfcam_jax.decode import policy_actions
+
     logits = {name: np.full((1, size), -9.0) for name, size in BINS.num_classes().items()}
-    for head, index in (("pan_dir", DIR_POSITIVE), ("tilt_dir", DIR_NEGATIVE), ("zoom_dir", DIR_POSITIVE),
-                        ("pan_mag", pan_bin), ("tilt_mag", tilt_bin), ("zoom_mag", zoom_step)):
+    for head, index in (
+        ("pan_dir", DIR_POSITIVE),
+        ("tilt_dir", DIR_NEGATIVE),
+        ("zoom_dir", DIR_POSITIVE),
+        ("pan_mag", pan_bin),
+        ("tilt_mag", tilt_bin),
+        ("zoom_mag", zoom_step),
+    ):
         logits[head][0, index] = 9.0
     (action,) = policy_actions(logits, BINS, "classification")
     assert action.converged == settled
     assert (action.pan_dir == 0) == (pan_bin == 0) and (action.tilt_dir == 0) == (tilt_bin == 0)
 
 
-@pytest.mark.parametrize("level, dz, reachable", [
-    (16, 3, 0), (15, 3, 0), (14, 3, 2), (2, -5, -2), (0, -1, 0), (8, 4, 4), (8, -4, -4)])
+@pytest.mark.parametrize(
+    "level, dz, reachable", [(16, 3, 0), (15, 3, 0), (14, 3, 2), (2, -5, -2), (0, -1, 0), (8, 4, 4), (8, -4, -4)]
+)
 def test_the_learned_policy_never_asks_for_zoom_past_the_last_level(level, dz, reachable):
     """A zoom step is cut to the levels there are (a cut step of one level is
     inside the zoom dead-band), so a plant at the end of the range with pan
     and tilt settled converges instead of asking for zoom forever."""
     from selfcam_jax.decode import SETTLE_BANDS, within_zoom_range
+
     action = within_zoom_range(Action.from_offsets(0.0, 0.0, dz, SETTLE_BANDS), level)
     assert action.dz == reachable
     assert action.converged == (reachable == 0)

@@ -20,8 +20,9 @@ from validation.problems import BadInput
 
 REPO = Path(__file__).resolve().parents[1]
 CHESSBOARDS = REPO / ".." / "shared" / "data" / "opencv-chessboard-left"
-needs_chessboards = pytest.mark.skipif(not CHESSBOARDS.is_dir(),
-                                       reason=f"the shared chessboard photos are not at {CHESSBOARDS}")
+needs_chessboards = pytest.mark.skipif(
+    not CHESSBOARDS.is_dir(), reason=f"the shared chessboard photos are not at {CHESSBOARDS}"
+)
 STEPS = StepSize()  # the thesis rig: 0.107° pan, 0.057° tilt
 PATTERN = fit.Pattern(9, 6, 24.5)
 
@@ -48,8 +49,9 @@ def plain_opencv(folder: Path) -> tuple[np.ndarray, float]:
 @needs_chessboards
 def test_photo_calibration_agrees_with_plain_opencv(tmp_path, capsys):
     out = tmp_path / "cal.json"
-    code = main(["calibrate", "--images", str(CHESSBOARDS), "--pattern", "9x6", "--square", "1",
-                 "--out", str(out), "--quiet"])
+    code = main(
+        ["calibrate", "--images", str(CHESSBOARDS), "--pattern", "9x6", "--square", "1", "--out", str(out), "--quiet"]
+    )
     assert code == 0
     data = json.loads(out.read_text())
     K, reference = np.array(data["K"]), plain_opencv(CHESSBOARDS)[0]
@@ -64,7 +66,7 @@ def test_photo_calibration_agrees_with_plain_opencv(tmp_path, capsys):
     assert len(data["per_view"]) == 13 and all(v["rms_px"] > 0 for v in data["per_view"])
     assert len(data["degrees_per_pixel"]) == 2
     # Hand-held photos are no rotation-only sweep: the user is told not to trust the thesis figure.
-    assert "keep conversion = \"ray\"" in capsys.readouterr().out
+    assert 'keep conversion = "ray"' in capsys.readouterr().out
     loaded = Calibration.load(out)
     np.testing.assert_allclose(loaded.K, K)
 
@@ -89,8 +91,21 @@ def test_board_missing_from_most_images_is_bad_input(tmp_path, capsys):
 
 @needs_chessboards
 def test_counting_squares_instead_of_corners_gets_a_hint(tmp_path, capsys):
-    assert main(["calibrate", "--images", str(CHESSBOARDS), "--pattern", "10x7", "--quiet",
-                 "--out", str(tmp_path / "c.json")]) == 2
+    assert (
+        main(
+            [
+                "calibrate",
+                "--images",
+                str(CHESSBOARDS),
+                "--pattern",
+                "10x7",
+                "--quiet",
+                "--out",
+                str(tmp_path / "c.json"),
+            ]
+        )
+        == 2
+    )
     assert "try --pattern 9x6" in capsys.readouterr().err
 
 
@@ -105,19 +120,24 @@ def test_mixed_resolutions_are_bad_input(tmp_path, capsys):
     assert "left04.jpg" in err and "320×240" in err and "640×480" in err
 
 
-@pytest.mark.parametrize("argv, expected", [
-    (["--images", "/no/such/folder"], "is not a folder"),
-    (["--images", "{empty}"], "holds no images"),
-    (["--images", "{empty}", "--pattern", "9by6"], "COLUMNSxROWS"),
-    (["--images", "{empty}", "--square", "-2"], "positive side"),
-    (["--site", "{site}", "--centre", "left"], "PAN,TILT"),
-    (["--site", "{site}", "--poses", "3"], "at least 9 poses"),
-    (["--site", "{empty}/site.toml"], "site.toml"),
-])
+@pytest.mark.parametrize(
+    "argv, expected",
+    [
+        (["--images", "/no/such/folder"], "is not a folder"),
+        (["--images", "{empty}"], "holds no images"),
+        (["--images", "{empty}", "--pattern", "9by6"], "COLUMNSxROWS"),
+        (["--images", "{empty}", "--square", "-2"], "positive side"),
+        (["--site", "{site}", "--centre", "left"], "PAN,TILT"),
+        (["--site", "{site}", "--poses", "3"], "at least 9 poses"),
+        (["--site", "{empty}/site.toml"], "site.toml"),
+    ],
+)
 def test_bad_arguments_exit_2(tmp_path, capsys, argv, expected):
     (tmp_path / "empty").mkdir()
-    argv = [a.replace("{empty}", str(tmp_path / "empty"))
-            .replace("{site}", str(REPO / "configs" / "site.example.toml")) for a in argv]
+    argv = [
+        a.replace("{empty}", str(tmp_path / "empty")).replace("{site}", str(REPO / "configs" / "site.example.toml"))
+        for a in argv
+    ]
     assert main(["calibrate", *argv, "--quiet"]) == 2
     assert expected in capsys.readouterr().err
 
@@ -132,13 +152,12 @@ def test_json_round_trip_and_bad_fields(tmp_path):
     loaded = Calibration.load(path)
     np.testing.assert_allclose(loaded.K, calibration.K)
     assert loaded.image_size == (1920, 1080) and loaded.id == calibration.id
-    path.write_text(json.dumps({"K": [[1, 0], [0, 1]], "image_size": [640], "dist": ["a"],
-                                "degrees_per_pixel": [0.1]}))
+    path.write_text(json.dumps({"K": [[1, 0], [0, 1]], "image_size": [640], "dist": ["a"], "degrees_per_pixel": [0.1]}))
     with pytest.raises(BadInput) as error:
         Calibration.load(path)
     keys = {p.key for p in error.value.problems}
     assert keys == {"K", "image_size", "dist", "degrees_per_pixel"}
-    path.write_text("{\n  \"K\": ,\n}")
+    path.write_text('{\n  "K": ,\n}')
     with pytest.raises(BadInput) as error:
         Calibration.load(path)
     assert error.value.problems[0].line == 2
@@ -168,25 +187,32 @@ def test_ray_is_exact_across_the_field(tilt, zoom_level):
     true_K = calibration.camera_matrix(1920, 1080, zoom_level)
     for _, dx, dy in recentring.FIELD_POINTS:
         exact = recentring.exact_centring_pose(true_K, 1920, 1080, 10.0, tilt, dx, dy)
-        pan, tilt_to = calibration.offset_to_target(dx, dy, width=1920, height=1080, zoom_level=zoom_level,
-                                                    pan=10.0, tilt=tilt)
+        pan, tilt_to = calibration.offset_to_target(
+            dx, dy, width=1920, height=1080, zoom_level=zoom_level, pan=10.0, tilt=tilt
+        )
         assert abs(pan - exact[0]) < 1e-6 and abs(tilt_to - exact[1]) < 1e-6
 
 
 def test_atan_and_thesis_follow_their_formulas_and_err_where_expected():
     calibration = Calibration.ideal(1920, 1080, 4800.0)
-    pan, tilt = calibration.offset_to_target(0.5, -0.25, width=1920, height=1080, zoom_level=0, pan=3.0,
-                                             tilt=-35.0, method="atan")
+    pan, tilt = calibration.offset_to_target(
+        0.5, -0.25, width=1920, height=1080, zoom_level=0, pan=3.0, tilt=-35.0, method="atan"
+    )
     assert pan == pytest.approx(3.0 + math.degrees(math.atan(480 / 4800)))
     assert tilt == pytest.approx(-35.0 + math.degrees(math.atan(-135 / 4800)))
-    pan, _ = calibration.offset_to_target(0.5, 0.0, width=960, height=540, zoom_level=4, pan=0.0, tilt=0.0,
-                                          method="thesis")
+    pan, _ = calibration.offset_to_target(
+        0.5, 0.0, width=960, height=540, zoom_level=4, pan=0.0, tilt=0.0, method="thesis"
+    )
     # 240 px of a half-size frame at zoom 4 are 240·2·0.8 px of the calibrated frame.
     assert pan == pytest.approx(240 * 2 * 0.8 * calibration.degrees_per_pixel[0])
-    level = {(e.point, e.method): e for e in recentring.recentring_errors(calibration, calibration.K, 1920, 1080,
-                                                                     0.0, 0.0, STEPS)}
-    tilted = {(e.point, e.method): e for e in recentring.recentring_errors(calibration, calibration.K, 1920, 1080,
-                                                                      0.0, -35.0, STEPS)}
+    level = {
+        (e.point, e.method): e
+        for e in recentring.recentring_errors(calibration, calibration.K, 1920, 1080, 0.0, 0.0, STEPS)
+    }
+    tilted = {
+        (e.point, e.method): e
+        for e in recentring.recentring_errors(calibration, calibration.K, 1920, 1080, 0.0, -35.0, STEPS)
+    }
     assert level[("right edge", "atan")].worst_steps < 0.01  # exact on the axes when level
     assert level[("top-right corner", "atan")].worst_steps > 1  # not off the axes
     assert tilted[("right edge", "atan")].worst_steps > 10  # panning at a tilt is no straight shift
@@ -198,12 +224,12 @@ def test_ray_undoes_lens_distortion():
     dist = np.array([-0.265, -0.047, 0.0018, -0.0003, 0.252])
     calibration = Calibration(K=K, image_size=(640, 480), dist=dist)
     direction = np.array([0.3, -0.2, 1.0])  # a scene point, camera frame
-    (u, v), = cv2.projectPoints(direction[None], np.zeros(3), np.zeros(3), K, dist)[0].reshape(-1, 2)
+    ((u, v),) = cv2.projectPoints(direction[None], np.zeros(3), np.zeros(3), K, dist)[0].reshape(-1, 2)
     dx, dy = (u - 320) / 320, -(v - 240) / 240
     pan, tilt = calibration.offset_to_target(dx, dy, width=640, height=480, zoom_level=0, pan=0.0, tilt=0.0)
     # Seen from the new pose, through the same lens, the point sits on the image centre.
     seen = geometry.camera_to_world(pan, tilt).T @ geometry.camera_to_world(0.0, 0.0) @ direction
-    (u, v), = cv2.projectPoints(seen[None], np.zeros(3), np.zeros(3), K, dist)[0].reshape(-1, 2)
+    ((u, v),) = cv2.projectPoints(seen[None], np.zeros(3), np.zeros(3), K, dist)[0].reshape(-1, 2)
     assert abs(u - 320) < 1e-3 and abs(v - 240) < 1e-3
 
 
@@ -212,20 +238,28 @@ def test_ray_undoes_lens_distortion():
 
 def test_euler_zyx_inverts_its_composition():
     roll, yaw, pitch = 7.0, -12.0, 25.0
-    R = (_rotation("z", roll) @ _rotation("y", yaw) @ _rotation("x", pitch))
+    R = _rotation("z", roll) @ _rotation("y", yaw) @ _rotation("x", pitch)
     assert fit.euler_zyx(R) == pytest.approx((roll, yaw, pitch))
 
 
 def _rotation(axis: str, degrees: float) -> np.ndarray:
     c, s = math.cos(math.radians(degrees)), math.sin(math.radians(degrees))
-    return {"x": np.array([[1, 0, 0], [0, c, -s], [0, s, c]]),
-            "y": np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]]),
-            "z": np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])}[axis]
+    return {
+        "x": np.array([[1, 0, 0], [0, c, -s], [0, s, c]]),
+        "y": np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]]),
+        "z": np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]),
+    }[axis]
 
 
-def synthetic_sweep(K: np.ndarray, size: tuple[int, int], centre: tuple[float, float],
-                    origin: np.ndarray, axis_u: np.ndarray, axis_v: np.ndarray,
-                    reach: tuple[float, float] = (4.0, 2.5)) -> list[fit.View]:
+def synthetic_sweep(
+    K: np.ndarray,
+    size: tuple[int, int],
+    centre: tuple[float, float],
+    origin: np.ndarray,
+    axis_u: np.ndarray,
+    axis_v: np.ndarray,
+    reach: tuple[float, float] = (4.0, 2.5),
+) -> list[fit.View]:
     """Exact corner positions of a board seen from a grid of gimbal poses."""
     board = origin + PATTERN.object_points()[:, :1] * axis_u + PATTERN.object_points()[:, 1:2] * axis_v
     views = []
@@ -262,13 +296,13 @@ def test_a_board_that_hardly_moves_leaves_the_thesis_figure_out():
     K = np.array([[2400.0, 0, 480], [0, 2400.0, 270], [0, 0, 1]])
     forward = geometry.camera_to_world(0.0, -35.0)[:, 2] * 1500.0
     axis_u, axis_v = np.array([1.0, 0, 0]), np.array([0, -1.0, 0])
-    views = synthetic_sweep(K, (960, 540), (0.0, -35.0), forward - 98 * axis_u - 61 * axis_v, axis_u, axis_v,
-                            reach=(0.3, 0.2))
+    views = synthetic_sweep(
+        K, (960, 540), (0.0, -35.0), forward - 98 * axis_u - 61 * axis_v, axis_u, axis_v, reach=(0.3, 0.2)
+    )
     calibration = fit.build_calibration(views, PATTERN, (960, 540), rig_id="t", source="synthetic")
     assert calibration.degrees_per_pixel is None and calibration.K[0, 0] == pytest.approx(2400, rel=1e-3)
     with pytest.raises(BadInput, match="ray"):
-        calibration.offset_to_target(0.1, 0.0, width=960, height=540, zoom_level=0, pan=0, tilt=-35,
-                                     method="thesis")
+        calibration.offset_to_target(0.1, 0.0, width=960, height=540, zoom_level=0, pan=0, tilt=-35, method="thesis")
 
 
 def test_grid_poses_start_at_the_centre_and_snake():
@@ -286,10 +320,14 @@ def test_grid_poses_start_at_the_centre_and_snake():
 def small_site(tmp_path: Path) -> Path:
     """The example site at half resolution and without clutter (same optics: f scales with width)."""
     text = (REPO / "configs" / "site.example.toml").read_text()
-    text = (text.replace("width = 1920", "width = 960").replace("height = 1080", "height = 540")
-            .replace("focal_px = 4800.0", "focal_px = 2400.0").replace("cluttered = true", "cluttered = false")
-            .replace('roster = "roster.example.toml"', f'roster = "{REPO / "configs" / "roster.example.toml"}"')
-            .replace('output = "../captures"', f'output = "{tmp_path / "captures"}"'))
+    text = (
+        text.replace("width = 1920", "width = 960")
+        .replace("height = 1080", "height = 540")
+        .replace("focal_px = 4800.0", "focal_px = 2400.0")
+        .replace("cluttered = true", "cluttered = false")
+        .replace('roster = "roster.example.toml"', f'roster = "{REPO / "configs" / "roster.example.toml"}"')
+        .replace('output = "../captures"', f'output = "{tmp_path / "captures"}"')
+    )
     site = tmp_path / "site.toml"
     site.write_text(text)
     return site
@@ -320,8 +358,14 @@ def test_no_board_in_view_is_bad_input():
     from rig.sim.devices import SimCamera, SimGimbal, SimZoom
     from rig.sim.world import Lighting, World, WorldConfig
 
-    world = World(WorldConfig(clutter=0, cluttered=False, bench_x_m=(-1, 1), bench_y_m=(0.4, 2.0),
-                              focal_px=600.0, reference_width=320), seed=3, things=[], lighting=Lighting())
+    world = World(
+        WorldConfig(
+            clutter=0, cluttered=False, bench_x_m=(-1, 1), bench_y_m=(0.4, 2.0), focal_px=600.0, reference_width=320
+        ),
+        seed=3,
+        things=[],
+        lighting=Lighting(),
+    )
     clock = SimClock()
     gimbal, zoom = SimGimbal(clock), SimZoom()
     rig = Rig(SimCamera(world, gimbal, zoom, clock, 320, 180), gimbal, zoom, clock)

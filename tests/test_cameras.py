@@ -30,9 +30,9 @@ def numbered_frame(index: int, width: int = 160, height: int = 120) -> np.ndarra
     block = width // BITS
     for bit in range(BITS):
         if index >> bit & 1:
-            frame[: height // 2, bit * block:(bit + 1) * block] = 255
+            frame[: height // 2, bit * block : (bit + 1) * block] = 255
         else:
-            frame[: height // 2, bit * block:(bit + 1) * block] = 0
+            frame[: height // 2, bit * block : (bit + 1) * block] = 0
     return frame
 
 
@@ -40,8 +40,7 @@ def frame_number(frame: np.ndarray) -> int:
     height, width = frame.shape[:2]
     block = width // BITS
     top = frame[: height // 2].mean(axis=2)
-    return sum(1 << bit for bit in range(BITS)
-               if top[:, bit * block + 2:(bit + 1) * block - 2].mean() > 127)
+    return sum(1 << bit for bit in range(BITS) if top[:, bit * block + 2 : (bit + 1) * block - 2].mean() > 127)
 
 
 def write_video(path, frames: int, fps: float, fourcc: str = "MJPG") -> str:
@@ -61,6 +60,7 @@ def write_sequence(folder, frames: int) -> str:
 
 
 # -- recordings played on the rig's clock -------------------------------------------------------------
+
 
 @pytest.mark.parametrize("fourcc, suffix", [("MJPG", ".avi"), ("mp4v", ".mp4")])
 def test_a_video_file_plays_on_the_clock_and_drops_stale_frames(tmp_path, fourcc, suffix):
@@ -126,6 +126,7 @@ def test_bad_camera_sources_are_bad_input(tmp_path):
 
 # -- a live stream ---------------------------------------------------------------------------------
 
+
 class MjpegServer:
     """A live camera on HTTP (multipart MJPEG, as IP cameras serve it): numbered
     frames at ``fps``, remembering when each was sent (its "exposure")."""
@@ -160,8 +161,9 @@ class MjpegServer:
                 index, self.next_index = self.next_index % 256, self.next_index + 1
                 jpeg = cv2.imencode(".jpg", numbered_frame(index))[1].tobytes()
                 self.sent_at[index] = time.monotonic()
-                out.write(b"--frame\r\nContent-Type: image/jpeg\r\nContent-Length: %d\r\n\r\n" % len(jpeg)
-                          + jpeg + b"\r\n")
+                out.write(
+                    b"--frame\r\nContent-Type: image/jpeg\r\nContent-Length: %d\r\n\r\n" % len(jpeg) + jpeg + b"\r\n"
+                )
                 sent += 1
                 time.sleep(max(0.0, start + sent / self.fps - time.monotonic()))
         except (BrokenPipeError, ConnectionResetError):
@@ -213,6 +215,7 @@ def test_a_live_stream_that_goes_away_fails_clearly_and_reconnects(live):
 
 
 # -- FLIR Spinnaker ----------------------------------------------------------------------------------
+
 
 def test_spinnaker_backend_imports_without_pyspin_and_says_how_to_install():
     import rig.cameras.spinnaker as spinnaker  # must import with no PySpin anywhere

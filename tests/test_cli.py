@@ -6,8 +6,22 @@ import pytest
 
 from scheduler.cli import COMMAND_MODULES, main
 
-PUBLIC_COMMANDS = {"night", "roster", "schedule", "rig", "calibrate", "collect", "label", "review", "synth",
-                 "train", "eval", "predict", "bench", "report"}
+PUBLIC_COMMANDS = {
+    "night",
+    "roster",
+    "schedule",
+    "rig",
+    "calibrate",
+    "collect",
+    "label",
+    "review",
+    "synth",
+    "train",
+    "eval",
+    "predict",
+    "bench",
+    "report",
+}
 
 
 def test_every_public_command_is_registered_once():
@@ -34,8 +48,11 @@ def test_a_command_loads_only_its_own_module():
     """`selfcam roster list` must not pay for importing JAX."""
     import subprocess
     import sys
-    code = ("import sys; from scheduler.cli import main\n"
-            "try:\n    main(['roster', '--help'])\nexcept SystemExit:\n    pass\n"
-            "print('jax' in sys.modules, 'scheduler.commands.night' in sys.modules)")
+
+    code = (
+        "import sys; from scheduler.cli import main\n"
+        "try:\n    main(['roster', '--help'])\nexcept SystemExit:\n    pass\n"
+        "print('jax' in sys.modules, 'scheduler.commands.night' in sys.modules)"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.split()[-2:] == ["False", "False"]

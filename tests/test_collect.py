@@ -47,11 +47,17 @@ def built(sim_site):
 
 def collect(built, root: Path, settings: CollectSettings, operator=None, labeller=None, store_size=None):
     camera = built.rig.camera
-    return collect_object(built.rig, operator or SimOperator(camera.world, camera.day),
-                          ObjectInfo(SUBJECT, "bench", "train", True, "sim"), settings, Layout(root, store_size),
-                          np.random.default_rng(1), labeller=labeller,
-                          camera_matrix=built.calibration.camera_matrix(*camera.resolution),
-                          witness=SimWitness(camera, SUBJECT))
+    return collect_object(
+        built.rig,
+        operator or SimOperator(camera.world, camera.day),
+        ObjectInfo(SUBJECT, "bench", "train", True, "sim"),
+        settings,
+        Layout(root, store_size),
+        np.random.default_rng(1),
+        labeller=labeller,
+        camera_matrix=built.calibration.camera_matrix(*camera.resolution),
+        witness=SimWitness(camera, SUBJECT),
+    )
 
 
 def test_truth_operator_collects_labels_that_agree_with_the_simulator(built, tmp_path):
@@ -85,6 +91,7 @@ def blanking(times: int):
     def label(centred: np.ndarray, offset: np.ndarray):
         calls.append(1)
         return labeller(centred, np.full_like(offset, 128) if len(calls) <= times else offset)
+
     return label
 
 
@@ -110,6 +117,7 @@ def test_fixed_bounds_keep_offsets_inside_them(built, tmp_path):
     def recording(centred, offset):
         seen.append(built.rig.pose())
         return SiftLabeller()(centred, offset)
+
     settings = CollectSettings(offsets=4, angles=1, bounds=OffsetBounds(pan=1.5, tilt=1.0))
     assert collect(built, tmp_path, settings, labeller=recording).complete
     centre = built.rig.pose()  # the rig returns to the centred pose
@@ -161,8 +169,21 @@ def test_jog_keys_report_limits_and_quit(built, tmp_path):
 
 def test_collect_command_on_the_simulated_rig(sim_site, tmp_path, capsys):
     out = tmp_path / "set"
-    args = ["collect", "--site", str(sim_site), "--object", SUBJECT, "--out", str(out), "--offsets", "1",
-            "--width", "320", "--height", "180"]
+    args = [
+        "collect",
+        "--site",
+        str(sim_site),
+        "--object",
+        SUBJECT,
+        "--out",
+        str(out),
+        "--offsets",
+        "1",
+        "--width",
+        "320",
+        "--height",
+        "180",
+    ]
     assert main(args) == 0
     rows = read_labels(out / "labels.csv")
     assert len(rows) == 4 and {r.source for r in rows} == {"sim"} and all(r.is_plant for r in rows)
@@ -178,8 +199,23 @@ def test_collect_command_with_keys_from_a_script(sim_site, tmp_path, monkeypatch
     # Angle 0: zoom the preview in twice and accept; Enter once the object is turned; angle 1: accept.
     monkeypatch.setattr("sys.stdin", io.StringIO("z\nz\n\n\n\n"))
     out = tmp_path / "keys"
-    code = main(["collect", "--site", str(sim_site), "--object", "B3", "--out", str(out), "--offsets", "1",
-                 "--operator", "keys", "--scene", "bench-2"])
+    code = main(
+        [
+            "collect",
+            "--site",
+            str(sim_site),
+            "--object",
+            "B3",
+            "--out",
+            str(out),
+            "--offsets",
+            "1",
+            "--operator",
+            "keys",
+            "--scene",
+            "bench-2",
+        ]
+    )
     assert code == 0, capsys.readouterr().err
     rows = read_labels(out / "labels.csv")
     assert [r.zoom for r in rows] == [2, 2, 2, 2]
@@ -190,8 +226,9 @@ def test_collect_command_with_keys_from_a_script(sim_site, tmp_path, monkeypatch
 def test_check_dataset_names_orphans_missing_files_and_split_leaks(built, tmp_path):
     result = collect(built, tmp_path, CollectSettings(offsets=2, angles=1))
     centred, first, second = result.rows
-    write_labels(tmp_path / "labels.csv", [first, replace(second, subset="val"),
-                                           replace(centred, image="images/bench/gone.png")])
+    write_labels(
+        tmp_path / "labels.csv", [first, replace(second, subset="val"), replace(centred, image="images/bench/gone.png")]
+    )
     problems = [str(p) for p in check_dataset(tmp_path)]
     assert any(":2: centred_image" in p and "no centred partner" in p for p in problems)
     assert any(":4: image = 'images/bench/gone.png': the image file is missing" in p for p in problems)
@@ -225,17 +262,35 @@ def test_collect_command_on_a_real_rig_grbl_and_a_camera(tmp_path, monkeypatch, 
     scene = cv2.cvtColor(astronaut(), cv2.COLOR_RGB2BGR)
     writer = cv2.VideoWriter(str(tmp_path / "desk.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 10, (320, 180))
     for i in range(40):
-        writer.write(cv2.resize(scene[100 + i:400 + i, 50 + 2 * i:450 + 2 * i], (320, 180)))
+        writer.write(cv2.resize(scene[100 + i : 400 + i, 50 + 2 * i : 450 + 2 * i], (320, 180)))
     writer.release()
     Calibration.ideal(320, 180, 800.0, rig_id="uno-grbl-1").save(tmp_path / "cal.json")
-    with GrblEmulator(tmp_path / "ttyGRBL", speedup=50, boot_delay=0.2,
-                      settings={110: 1800, 111: 1200, 120: 60, 121: 40}) as emulator:
+    with GrblEmulator(
+        tmp_path / "ttyGRBL", speedup=50, boot_delay=0.2, settings={110: 1800, 111: 1200, 120: 60, 121: 40}
+    ) as emulator:
         site = tmp_path / "site.toml"
         site.write_text(SITE.format(port=emulator.port, video=tmp_path / "desk.avi", calibration="cal.json"))
         (tmp_path / "roster.toml").write_text(ROSTER)
         monkeypatch.setattr("sys.stdin", io.StringIO("right\nz\n\n\n\n"))
-        code = main(["collect", "--site", str(site), "--object", "mug01", "--scene", "desk", "--out",
-                     str(tmp_path / "set"), "--offsets", "2", "--pan-bound", "3", "--tilt-bound", "2"])
+        code = main(
+            [
+                "collect",
+                "--site",
+                str(site),
+                "--object",
+                "mug01",
+                "--scene",
+                "desk",
+                "--out",
+                str(tmp_path / "set"),
+                "--offsets",
+                "2",
+                "--pan-bound",
+                "3",
+                "--tilt-bound",
+                "2",
+            ]
+        )
     assert code == 0, capsys.readouterr().err
     rows = read_labels(tmp_path / "set" / "labels.csv")
     assert len(rows) == 6 and {r.source for r in rows} == {"rig"} and {r.zoom for r in rows} == {1}
@@ -256,5 +311,9 @@ def test_the_caching_labeller_gives_what_estimate_offset_gives(built):
         cached = labeller(centred, offset)
         cv2.setRNGSeed(0)
         direct = estimate_offset(centred, offset)
-        assert cached.ok and (cached.x_px, cached.y_px, cached.matches, cached.inliers) == \
-            (direct.x_px, direct.y_px, direct.matches, direct.inliers)
+        assert cached.ok and (cached.x_px, cached.y_px, cached.matches, cached.inliers) == (
+            direct.x_px,
+            direct.y_px,
+            direct.matches,
+            direct.inliers,
+        )

@@ -64,8 +64,13 @@ def browser():
     webdriver = pytest.importorskip("selenium.webdriver", reason="needs selenium (pip install -e '.[dev]')")
     options = webdriver.ChromeOptions()
     options.binary_location = CHROMIUM
-    for flag in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
-                 "--window-size=1300,1000"):
+    for flag in (
+        "--headless=new",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-dev-shm-usage",
+        "--window-size=1300,1000",
+    ):
         options.add_argument(flag)
     driver = webdriver.Chrome(options=options, service=webdriver.ChromeService(executable_path=CHROMEDRIVER))
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
@@ -131,15 +136,21 @@ def test_another_address_needs_the_token(imaged_site):
     elsewhere = {"REMOTE_ADDR": "192.0.2.7"}  # an address of the documentation range, never contacted
     for path in ("/", "/nights", "/roster", "/plants/A1", "/live.jpg"):
         assert remote.get(path, environ_base=elsewhere).status_code == 403, path
-    assert remote.get("/nights", environ_base=elsewhere, headers={"Authorization": f"Bearer {TOKEN}"}).status_code \
-        == 200
+    assert (
+        remote.get("/nights", environ_base=elsewhere, headers={"Authorization": f"Bearer {TOKEN}"}).status_code == 200
+    )
     before = (imaged_site.parent / "roster.toml").read_text()
-    assert remote.post("/roster/A1", data={"name": "x", "pan": "1", "tilt": "-30", "zoom": "3"},
-                       environ_base=elsewhere).status_code == 403
+    assert (
+        remote.post(
+            "/roster/A1", data={"name": "x", "pan": "1", "tilt": "-30", "zoom": "3"}, environ_base=elsewhere
+        ).status_code
+        == 403
+    )
     local = app.test_client()
     assert local.get("/roster").status_code == 200, "reading from this computer needs no token"
-    assert local.post("/roster/A1", data={"name": "x", "pan": "1", "tilt": "-30", "zoom": "3"}).status_code == 403, \
+    assert local.post("/roster/A1", data={"name": "x", "pan": "1", "tilt": "-30", "zoom": "3"}).status_code == 403, (
         "every write needs the token, even from this computer"
+    )
     assert (imaged_site.parent / "roster.toml").read_text() == before
 
 
@@ -152,8 +163,24 @@ def test_no_live_frame_while_a_night_holds_the_rig(imaged_site):
 
 
 def test_serving_beyond_loopback_needs_the_labs_token(imaged_site):
-    result = subprocess.run([sys.executable, "-m", "scheduler.cli", "serve", "--site", str(imaged_site),
-                             "--host", "0.0.0.0", "--port", "0"], capture_output=True, text=True, timeout=120,
-                            env={"PATH": "/usr/bin:/bin"}, cwd=REPO)
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "scheduler.cli",
+            "serve",
+            "--site",
+            str(imaged_site),
+            "--host",
+            "0.0.0.0",
+            "--port",
+            "0",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={"PATH": "/usr/bin:/bin"},
+        cwd=REPO,
+    )
     assert result.returncode == 2
     assert "--host = '0.0.0.0': serving beyond this computer needs the lab's token" in result.stderr

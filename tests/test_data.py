@@ -64,8 +64,9 @@ def test_flip_and_zoom_crop_move_labels_with_pixels(examples, seed):
     rng = np.random.default_rng(seed)
     size = 96
     for example in examples:
-        sample = make_sample(example, size, AugmentConfig(), BINS, np.random.default_rng(rng.integers(1 << 30)),
-                             with_mask=True)
+        sample = make_sample(
+            example, size, AugmentConfig(), BINS, np.random.default_rng(rng.integers(1 << 30)), with_mask=True
+        )
         if sample.mask[[0, -1], :].any() or sample.mask[:, [0, -1]].any():
             continue  # the subject is cut by the frame edge: its visible box is off-centre
         mx, my = mask_offset(sample.mask)
@@ -102,8 +103,9 @@ def test_colour_jitter_changes_pixels_within_range():
     jittered = colour_jitter(frame, AugmentConfig(), np.random.default_rng(1))
     assert jittered.shape == frame.shape and jittered.dtype == np.uint8
     assert not np.array_equal(jittered, frame)
-    bright = colour_jitter(np.full((4, 4, 3), 100, np.uint8),
-                           AugmentConfig(brightness=0.2, contrast=0, saturation=0, hue=0), rng)
+    bright = colour_jitter(
+        np.full((4, 4, 3), 100, np.uint8), AugmentConfig(brightness=0.2, contrast=0, saturation=0, hue=0), rng
+    )
     assert 80 <= bright.mean() <= 120
 
 

@@ -17,9 +17,14 @@ def one_hot_logits(classes: list[int], size: int) -> np.ndarray:
 
 
 def outputs_for(pan_dir, tilt_dir, zoom_dir, pan_mag, tilt_mag, zoom_mag) -> dict:
-    return {"pan_dir": one_hot_logits(pan_dir, 3), "tilt_dir": one_hot_logits(tilt_dir, 3),
-            "zoom_dir": one_hot_logits(zoom_dir, 3), "pan_mag": one_hot_logits(pan_mag, 30),
-            "tilt_mag": one_hot_logits(tilt_mag, 15), "zoom_mag": one_hot_logits(zoom_mag, 17)}
+    return {
+        "pan_dir": one_hot_logits(pan_dir, 3),
+        "tilt_dir": one_hot_logits(tilt_dir, 3),
+        "zoom_dir": one_hot_logits(zoom_dir, 3),
+        "pan_mag": one_hot_logits(pan_mag, 30),
+        "tilt_mag": one_hot_logits(tilt_mag, 15),
+        "zoom_mag": one_hot_logits(zoom_mag, 17),
+    }
 
 
 @pytest.fixture
@@ -29,10 +34,15 @@ def predictions() -> Predictions:
     dy = np.array([-0.2, 0.0, 0.6, 0.3], np.float32)
     dz = np.array([0, 3, -2, 0], np.int32)
     # Frame 0: both right. Frame 1: pan right, tilt wrong. Frame 2: both wrong. Frame 3: tilt right only.
-    outputs = outputs_for(pan_dir=[2, 0, 2, 0], tilt_dir=[0, 2, 1, 2], zoom_dir=[1, 2, 1, 1],
-                          pan_mag=[15, 14, 5, 15], tilt_mag=[3, 1, 0, 4], zoom_mag=[0, 3, 0, 0])
-    return Predictions.from_outputs(outputs, dx, dy, dz, np.array([True, True, False, False]),
-                                    "classification")
+    outputs = outputs_for(
+        pan_dir=[2, 0, 2, 0],
+        tilt_dir=[0, 2, 1, 2],
+        zoom_dir=[1, 2, 1, 1],
+        pan_mag=[15, 14, 5, 15],
+        tilt_mag=[3, 1, 0, 4],
+        zoom_mag=[0, 3, 0, 0],
+    )
+    return Predictions.from_outputs(outputs, dx, dy, dz, np.array([True, True, False, False]), "classification")
 
 
 def test_table_row_numbers_by_hand(predictions):
@@ -62,10 +72,12 @@ def test_saliency_split_and_confusion(predictions):
 
 def test_regression_magnitudes_are_binned(predictions):
     outputs = outputs_for([2], [1], [1], [0], [0], [0])
-    outputs.update(pan_mag=np.array([0.51], np.float32), tilt_mag=np.array([0.0], np.float32),
-                   zoom_mag=np.array([0.2], np.float32))
-    p = Predictions.from_outputs(outputs, np.array([0.5]), np.array([0.0]), np.array([0]),
-                                 np.array([True]), "regression")
+    outputs.update(
+        pan_mag=np.array([0.51], np.float32), tilt_mag=np.array([0.0], np.float32), zoom_mag=np.array([0.2], np.float32)
+    )
+    p = Predictions.from_outputs(
+        outputs, np.array([0.5]), np.array([0.0]), np.array([0]), np.array([True]), "regression"
+    )
     assert p.predicted["pan_mag"][0] == 15
     assert direction_metrics(p)["x_mag_rmse"] == 0.0
 

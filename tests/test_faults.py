@@ -93,14 +93,18 @@ def assert_consistent(site_path: Path, plants: int = 3) -> None:
 
 # -- camera and gimbal ---------------------------------------------------------------------------
 
-@pytest.mark.parametrize("device, fault, kind", [
-    ("camera", Fault("dropout", at_call=2, calls=2), "camera dropout (2 frames lost)"),
-    ("camera", Fault("bad_frame", at_call=3), "camera torn frame"),
-    ("camera", Fault("unplug", at_call=4, seconds=5.0), "camera unplugged 5 s (USB replugged)"),
-    ("gimbal", Fault("dropout", at_call=2), "gimbal serial reply lost"),
-    ("gimbal", Fault("alarm", at_call=3), "gimbal alarm"),
-    ("gimbal", Fault("unplug", at_call=2, seconds=5.0), "gimbal USB serial unplugged 5 s"),
-])
+
+@pytest.mark.parametrize(
+    "device, fault, kind",
+    [
+        ("camera", Fault("dropout", at_call=2, calls=2), "camera dropout (2 frames lost)"),
+        ("camera", Fault("bad_frame", at_call=3), "camera torn frame"),
+        ("camera", Fault("unplug", at_call=4, seconds=5.0), "camera unplugged 5 s (USB replugged)"),
+        ("gimbal", Fault("dropout", at_call=2), "gimbal serial reply lost"),
+        ("gimbal", Fault("alarm", at_call=3), "gimbal alarm"),
+        ("gimbal", Fault("unplug", at_call=2, seconds=5.0), "gimbal USB serial unplugged 5 s"),
+    ],
+)
 def test_a_device_that_drops_out_briefly_is_retried_with_backoff(small_site, device, fault, kind):
     plans: list[FaultPlan] = []
     faults = {"camera": [], "gimbal": [], device: [fault]}
@@ -110,7 +114,7 @@ def test_a_device_that_drops_out_briefly_is_retried_with_backoff(small_site, dev
     store, journal, rows = night_of(small_site)
     retries = [e for e in journal.events() if e["event"] == "retry"]
     assert len(retries) == len(fired)  # every error that ended a try is in the journal
-    assert [r["after_s"] for r in retries] == [2.0 * 2 ** i for i in range(len(retries))]  # 2, 4, 8 s...
+    assert [r["after_s"] for r in retries] == [2.0 * 2**i for i in range(len(retries))]  # 2, 4, 8 s...
     assert all(r["status"] != "failed" for r in rows)
     if fault.kind == "unplug":
         assert sum(plan.reconnects for plan in plans) == 1
@@ -178,9 +182,17 @@ def test_a_rig_absent_when_the_night_starts_is_waited_for_then_given_up(small_si
 
 # -- the model ------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("kind, why", [("nan", "non-finite"), ("raise", "RuntimeError"),
-                                       ("oscillate", "oscillating"), ("wander", "max_wander_deg"),
-                                       ("stall", "not converged")])
+
+@pytest.mark.parametrize(
+    "kind, why",
+    [
+        ("nan", "non-finite"),
+        ("raise", "RuntimeError"),
+        ("oscillate", "oscillating"),
+        ("wander", "max_wander_deg"),
+        ("stall", "not converged"),
+    ],
+)
 def test_a_misbehaving_model_falls_back_to_the_classical_policy(small_site, kind, why):
     outcome = run(small_site, NightHooks(wrap_policy=lambda p: MisbehavingPolicy(p, kind)))
     assert outcome.complete
@@ -196,8 +208,10 @@ def test_a_misbehaving_model_falls_back_to_the_classical_policy(small_site, kind
 
 
 def test_when_the_fallback_misbehaves_too_the_stored_position_is_imaged(small_site):
-    hooks = NightHooks(wrap_policy=lambda p: MisbehavingPolicy(p, "nan"),
-                       wrap_fallback=lambda p: MisbehavingPolicy(p, "oscillate", name=p.name))
+    hooks = NightHooks(
+        wrap_policy=lambda p: MisbehavingPolicy(p, "nan"),
+        wrap_fallback=lambda p: MisbehavingPolicy(p, "oscillate", name=p.name),
+    )
     assert run(small_site, hooks).complete
     store, journal, rows = night_of(small_site)
     roster = {p.id: p for p in load_roster(small_site.parent / "roster.toml", load_site(small_site).limits).plants}
@@ -210,6 +224,7 @@ def test_when_the_fallback_misbehaves_too_the_stored_position_is_imaged(small_si
 
 
 # -- the disk -------------------------------------------------------------------------------------
+
 
 def test_too_little_disk_stops_the_night_before_a_capture_with_a_clear_message(small_site, capsys):
     edit_site(small_site, min_free_mb=10**7)  # 10 TB: more than this disk has
@@ -238,6 +253,7 @@ def _limit_file_size(max_bytes: int):
     def limit() -> None:
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit then fails with EFBIG
         resource.setrlimit(resource.RLIMIT_FSIZE, (max_bytes, max_bytes))
+
     return limit
 
 
@@ -245,8 +261,9 @@ def test_a_write_that_fails_for_space_leaves_nothing_half_written(small_site):
     """A real failing write: the kernel refuses files over 40 kB in the child,
     so the first image (a 320×180 PNG is about 90 kB) cannot be written."""
     command = [sys.executable, "-m", "scheduler.cli", "night", "--site", str(small_site), "--day", "7", "--quiet"]
-    done = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=120,
-                          preexec_fn=_limit_file_size(40_000))
+    done = subprocess.run(
+        command, cwd=REPO, capture_output=True, text=True, timeout=120, preexec_fn=_limit_file_size(40_000)
+    )
     assert done.returncode == 1, done.stderr
     assert "STOPPED (disk)" in done.stdout and "File too large" in done.stdout
     store, journal, rows = night_of(small_site)
@@ -258,7 +275,6 @@ def test_a_write_that_fails_for_space_leaves_nothing_half_written(small_site):
 
 
 # -- killed processes -----------------------------------------------------------------------------
-
 
 
 def _night_command(site: Path) -> list[str]:
@@ -286,12 +302,16 @@ def test_a_night_killed_at_random_moments_and_rerun_has_every_plant_once(small_s
     night_folder = captures / NIGHT
     kills, latest_kill, finished_by_a_rerun = 0, 0.6, False
     while kills < 2 and not finished_by_a_rerun:
-        child = subprocess.Popen(_night_command(small_site), cwd=REPO, stdout=subprocess.DEVNULL,
-                                 stderr=subprocess.DEVNULL)
+        child = subprocess.Popen(
+            _night_command(small_site), cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+        )
         existing = len(list(night_folder.glob("*"))) if night_folder.exists() else 0
         deadline = time.monotonic() + 60
-        while child.poll() is None and time.monotonic() < deadline and (
-                not night_folder.exists() or len(list(night_folder.glob("*"))) <= existing):
+        while (
+            child.poll() is None
+            and time.monotonic() < deadline
+            and (not night_folder.exists() or len(list(night_folder.glob("*"))) <= existing)
+        ):
             time.sleep(0.005)  # until this run has written something
         time.sleep(rng.uniform(0.0, latest_kill))
         if child.poll() is None:
@@ -328,8 +348,13 @@ sys.exit(main(sys.argv[2:]))
 """
 
 
-@pytest.mark.parametrize("points", [pytest.param((2, 4, 6, 8), id="four-steps"),
-                                    pytest.param(tuple(range(1, 12)), id="every-step", marks=pytest.mark.slow)])
+@pytest.mark.parametrize(
+    "points",
+    [
+        pytest.param((2, 4, 6, 8), id="four-steps"),
+        pytest.param(tuple(range(1, 12)), id="every-step", marks=pytest.mark.slow),
+    ],
+)
 def test_a_night_killed_at_exact_write_steps_recovers_from_each(small_site, points):
     """Death right before the n-th fsync or rename of each rerun: a capture is
     8 of them (sidecar: file, rename, folder; image: the same; manifest row;
@@ -340,8 +365,9 @@ def test_a_night_killed_at_exact_write_steps_recovers_from_each(small_site, poin
     args = ["night", "--site", str(small_site), "--day", "7", "--quiet"]
     kills = 0
     for n in points:
-        killed = subprocess.run([sys.executable, "-c", KILL_AT_WRITE, str(n), *args], cwd=REPO,
-                                capture_output=True, timeout=120)
+        killed = subprocess.run(
+            [sys.executable, "-c", KILL_AT_WRITE, str(n), *args], cwd=REPO, capture_output=True, timeout=120
+        )
         if killed.returncode == 0:
             break  # that run got to the end of the night first
         assert killed.returncode == 137, killed.stderr
@@ -355,10 +381,12 @@ def test_a_night_killed_at_exact_write_steps_recovers_from_each(small_site, poin
     assert recovered  # some kills left something to put right
     SUMMARY[f"killed at an exact write step ({len(points)} steps on one night): all recovered"] += kills
     SUMMARY["crash leftovers put right (unfinished files removed, rows restored, captures adopted)"] += sum(
-        len(e["removed"]) + len(e["rows_restored"]) + len(e["adopted"]) for e in recovered)
+        len(e["removed"]) + len(e["rows_restored"]) + len(e["adopted"]) for e in recovered
+    )
 
 
 # -- soak -----------------------------------------------------------------------------------------
+
 
 def test_soak_30_nights_with_random_faults_loses_and_duplicates_nothing(tmp_path):
     summary = soak(nights=30, seed=1, out=tmp_path / "soak")
@@ -367,12 +395,20 @@ def test_soak_30_nights_with_random_faults_loses_and_duplicates_nothing(tmp_path
     assert counts["nights"] == 30 and counts["images"] == counts["expected images"] == 90
     for bad in ("images lost", "images duplicated", "images corrupt", "plants without an image"):
         assert counts.get(bad, 0) == 0, bad
-    assert counts["device errors injected"] == (counts["device errors recorded as retries"] +
-                                                counts["device errors recorded as failed plants"])
+    assert counts["device errors injected"] == (
+        counts["device errors recorded as retries"] + counts["device errors recorded as failed plants"]
+    )
     assert counts["power cuts"] >= 3 and counts.get("stopped: disk", 0) >= 3
     SUMMARY["soak: nights with random faults, every failure recorded, 0 lost/dup/corrupt"] += counts["nights"]
     for name, count in summary["faults injected"].items():
         SUMMARY[f"soak: {name}"] += count
-    for name in ("power cuts", "stopped: disk", "stopped: devices", "fallback: classical",
-                 "fallback: stored_position", "device errors injected", "reruns"):
+    for name in (
+        "power cuts",
+        "stopped: disk",
+        "stopped: devices",
+        "fallback: classical",
+        "fallback: stored_position",
+        "device errors injected",
+        "reruns",
+    ):
         SUMMARY[f"soak: {name} (handled)"] += counts.get(name, 0)

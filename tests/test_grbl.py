@@ -54,6 +54,7 @@ def close_to(a, b, tolerance=0.06) -> bool:
 
 # -- the emulator is GRBL 1.1 -------------------------------------------------------------------------
 
+
 def test_opening_the_port_resets_the_board_and_prints_the_banner(emulator):
     with raw_port(emulator) as port:
         assert ask(port, b"?", b">\r\n").startswith("<Idle|MPos:0.000,0.000,0.000|FS:0,0|WCO:0.000,0.000,0.000>")
@@ -88,8 +89,7 @@ def test_status_reports_send_wco_then_overrides_and_buffer_state(emulator):
 
 
 def test_motion_takes_the_trapezoid_time(tmp_path):
-    with GrblEmulator(tmp_path / "tty", speedup=5, boot_delay=0.2, settings=RIG_SETTINGS) as emu, \
-            raw_port(emu) as port:
+    with GrblEmulator(tmp_path / "tty", speedup=5, boot_delay=0.2, settings=RIG_SETTINGS) as emu, raw_port(emu) as port:
         started = time.monotonic()
         ask(port, b"G1 X30 Y-20 F1200\n")
         while "Idle" not in ask(port, b"?", b">\r\n"):
@@ -130,8 +130,7 @@ def test_soft_reset_in_motion_raises_alarm_3(emulator):
 
 def test_rx_buffer_overflow_drops_bytes_unless_the_host_counts_characters(tmp_path):
     lines = ["G4 P0.5"] + [f"G1 X{i} F6000" for i in range(1, 41)]
-    with GrblEmulator(tmp_path / "a", speedup=25, boot_delay=0.2, settings=RIG_SETTINGS) as emu, \
-            raw_port(emu) as port:
+    with GrblEmulator(tmp_path / "a", speedup=25, boot_delay=0.2, settings=RIG_SETTINGS) as emu, raw_port(emu) as port:
         port.write("".join(line + "\n" for line in lines).encode())  # all at once: GRBL is dwelling
         time.sleep(0.3)
         assert emu.dropped_bytes > 0 and len(emu.lines) < len(lines)
@@ -145,6 +144,7 @@ def test_rx_buffer_overflow_drops_bytes_unless_the_host_counts_characters(tmp_pa
 
 
 # -- the driver -------------------------------------------------------------------------------------
+
 
 def test_connect_waits_for_the_banner_and_sets_steps_per_degree(emulator):
     with connect(emulator) as gimbal:
@@ -179,7 +179,7 @@ def test_status_is_polled_at_5_hz_at_most(tmp_path):
         with GrblGimbal(emu.port, banner_timeout=0.5) as gimbal:  # the default interval
             first = len(emu.status_queries)
             gimbal.move_to(15, 0)
-        gaps = [b - a for a, b in zip(emu.status_queries[first:], emu.status_queries[first + 1:])]
+        gaps = [b - a for a, b in zip(emu.status_queries[first:], emu.status_queries[first + 1 :])]
     assert gaps and min(gaps) >= 0.19
 
 
@@ -222,8 +222,9 @@ def test_timeout_stops_the_head_without_losing_position(tmp_path):
 
 def homing_emulator(tmp_path, settings: dict[int, float] | None = None) -> GrblEmulator:
     grbl = {**RIG_SETTINGS, 22: 1, 25: 3000, 130: 190, 131: 110, **(settings or {})}
-    return GrblEmulator(tmp_path / "tty", speedup=25, boot_delay=0.2, settings=grbl,
-                        head=(10.0, -20.0), limit_switches=(95.0, 25.0))
+    return GrblEmulator(
+        tmp_path / "tty", speedup=25, boot_delay=0.2, settings=grbl, head=(10.0, -20.0), limit_switches=(95.0, 25.0)
+    )
 
 
 def test_homing_finds_the_switches_and_declares_the_pose(tmp_path):
@@ -270,6 +271,7 @@ def test_homing_asked_for_but_disabled_in_grbl_is_bad_input(emulator):
 
 # -- bad ports ----------------------------------------------------------------------------------------
 
+
 def test_missing_port_is_bad_input(tmp_path):
     with pytest.raises(BadInput, match="no such serial port") as caught:
         GrblGimbal(str(tmp_path / "ttyACM9"))
@@ -307,12 +309,15 @@ class Chatter:
         os.close(self._slave)
 
 
-@pytest.mark.parametrize("text, message", [
-    (b"", "no GRBL banner"),
-    (b"gimbal sketch v1 ready\r\n", "not GRBL 1.1 at 115200 baud"),
-    (b"\r\nGrbl 0.9j ['$' for help]\r\n", "found Grbl 0.9j"),
-    (b"selfcam-gimbal 1.0\r\n", 'set gimbal.backend = "sketch"'),
-])
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        (b"", "no GRBL banner"),
+        (b"gimbal sketch v1 ready\r\n", "not GRBL 1.1 at 115200 baud"),
+        (b"\r\nGrbl 0.9j ['$' for help]\r\n", "found Grbl 0.9j"),
+        (b"selfcam-gimbal 1.0\r\n", 'set gimbal.backend = "sketch"'),
+    ],
+)
 def test_a_port_that_is_not_grbl_1_1_is_bad_input(text, message):
     device = Chatter(text)
     try:
@@ -323,6 +328,7 @@ def test_a_port_that_is_not_grbl_1_1_is_bad_input(text, message):
 
 
 # -- a USB disconnect ---------------------------------------------------------------------------------
+
 
 def replug_after(emu: GrblEmulator, seconds: float) -> threading.Timer:
     timer = threading.Timer(seconds, emu.plug_in)

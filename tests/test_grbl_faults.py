@@ -25,8 +25,16 @@ HOMED = dict(homing=True, homed_position=(94.0, 24.0), limits=GimbalLimits(-100,
 
 def homing_emulator(tmp_path, alarm_delay: float = 0.5, speedup: float = 25, **kwargs) -> GrblEmulator:
     """Switches at pan 95, tilt 25; GRBL's travel is pan -95..95, tilt -85..25 once homed."""
-    return GrblEmulator(tmp_path / "tty", speedup=speedup, boot_delay=0.2, settings=HOMING,
-                        alarm_delay=alarm_delay, head=(10.0, -20.0), limit_switches=(95.0, 25.0), **kwargs)
+    return GrblEmulator(
+        tmp_path / "tty",
+        speedup=speedup,
+        boot_delay=0.2,
+        settings=HOMING,
+        alarm_delay=alarm_delay,
+        head=(10.0, -20.0),
+        limit_switches=(95.0, 25.0),
+        **kwargs,
+    )
 
 
 def raw_port(emu: GrblEmulator) -> serial.Serial:
@@ -41,6 +49,7 @@ def lines_until(port: serial.Serial, end: bytes, data: bytes = b"") -> list[str]
 
 
 # -- the emulator: what GRBL 1.1h does ------------------------------------------------------------
+
 
 def test_a_soft_limit_alarm_throws_away_a_reset_sent_before_reset_to_continue(tmp_path):
     with homing_emulator(tmp_path, alarm_delay=5.0, speedup=10) as emu, raw_port(emu) as port:  # 0.5 s wall
@@ -62,8 +71,10 @@ def test_a_soft_limit_alarm_throws_away_a_reset_sent_before_reset_to_continue(tm
 
 
 def test_a_reset_in_motion_prints_alarm_3_then_the_banner_after_the_delay(tmp_path):
-    with GrblEmulator(tmp_path / "tty", speedup=10, boot_delay=0.2, alarm_delay=3.0, settings=RIG_SETTINGS) as emu, \
-            raw_port(emu) as port:
+    with (
+        GrblEmulator(tmp_path / "tty", speedup=10, boot_delay=0.2, alarm_delay=3.0, settings=RIG_SETTINGS) as emu,
+        raw_port(emu) as port,
+    ):
         port.write(b"G1 X60 F1200\n")
         assert port.read_until(b"ok\r\n") == b"ok\r\n"
         time.sleep(0.05)
@@ -75,8 +86,7 @@ def test_a_reset_in_motion_prints_alarm_3_then_the_banner_after_the_delay(tmp_pa
 
 
 def test_some_status_queries_go_unanswered(tmp_path):
-    with GrblEmulator(tmp_path / "tty", speedup=25, boot_delay=0.2, status_loss_every=3) as emu, \
-            raw_port(emu) as port:
+    with GrblEmulator(tmp_path / "tty", speedup=25, boot_delay=0.2, status_loss_every=3) as emu, raw_port(emu) as port:
         port.timeout = 0.2
         answered = 0
         for _ in range(6):
@@ -86,6 +96,7 @@ def test_some_status_queries_go_unanswered(tmp_path):
 
 
 # -- the driver --------------------------------------------------------------------------------------
+
 
 def test_connect_resets_a_board_left_locked_by_a_limit_alarm(tmp_path):
     with homing_emulator(tmp_path, reset_on_open=False) as emu:
@@ -129,8 +140,7 @@ def test_a_line_grbl_does_not_answer_is_followed_by_a_hold_a_reset_and_a_resync(
 
 
 def test_an_unanswered_status_query_is_asked_again(tmp_path):
-    with GrblEmulator(tmp_path / "tty", speedup=25, boot_delay=0.2, settings=RIG_SETTINGS,
-                      status_loss_every=4) as emu:
+    with GrblEmulator(tmp_path / "tty", speedup=25, boot_delay=0.2, settings=RIG_SETTINGS, status_loss_every=4) as emu:
         with GrblGimbal(emu.port, **FAST) as gimbal:
             for target in [(10, 5), (-10, -5), (0, 0)]:
                 assert close_to(gimbal.move_to(*target), target)

@@ -36,21 +36,37 @@ FOURTH = '\n[[plant]]\nid = "C4"\nname = "fourth"\npan = 12.0\ntilt = -30.0\nzoo
 
 def emulator(tmp_path: Path) -> GrblEmulator:
     """GRBL's delays (boot, alarm) take their real wall time; motion runs SPEEDUP times faster."""
-    return GrblEmulator(tmp_path / "ttyGRBL", speedup=SPEEDUP, boot_delay=0.5 * SPEEDUP,
-                        alarm_delay=0.5 * SPEEDUP, settings=GRBL_SETTINGS, head=(0.0, -20.0),
-                        limit_switches=(95.0, 25.0))
+    return GrblEmulator(
+        tmp_path / "ttyGRBL",
+        speedup=SPEEDUP,
+        boot_delay=0.5 * SPEEDUP,
+        alarm_delay=0.5 * SPEEDUP,
+        settings=GRBL_SETTINGS,
+        head=(0.0, -20.0),
+        limit_switches=(95.0, 25.0),
+    )
 
 
 def grbl_rigs(emu: GrblEmulator, **driver) -> NightHooks:
     """The simulated rig with its gimbal swapped for the GRBL driver on ``emu``."""
+
     def build(site, roster, day):
         built = build_rig(site, roster, day)
         rig, camera = built.rig, built.rig.camera
-        gimbal = GrblGimbal(emu.port, limits=site.limits, steps=site.steps, homing=True,
-                            homed_position=(94.0, 24.0), status_interval=0.05, **driver)
-        camera = SimCamera(camera.world, gimbal, rig.zoom, rig.clock, camera.width, camera.height,
-                           day=camera.day, seed=camera.seed)
+        gimbal = GrblGimbal(
+            emu.port,
+            limits=site.limits,
+            steps=site.steps,
+            homing=True,
+            homed_position=(94.0, 24.0),
+            status_interval=0.05,
+            **driver,
+        )
+        camera = SimCamera(
+            camera.world, gimbal, rig.zoom, rig.clock, camera.width, camera.height, day=camera.day, seed=camera.seed
+        )
         return dataclasses.replace(built, rig=Rig(camera, gimbal, rig.zoom, rig.clock))
+
     return NightHooks(build_rig=build)
 
 
@@ -93,13 +109,16 @@ def test_a_soft_limit_alarm_on_one_plant_costs_the_night_seconds_not_the_other_p
     assert all(by_plant[p]["image"] for p in ("A1", "A2", "B3"))  # every other plant imaged
     assert not outcome.progress.stopped
     overhead = watcher.done["Z0"] - watcher.done["B3"]  # what the night spent on the plant GRBL refused
-    print(f"\nnight of 3 plants and one beyond GRBL's travel: {night_s:.1f} s, of which the alarmed plant "
-          f"{overhead:.2f} s")
+    print(
+        f"\nnight of 3 plants and one beyond GRBL's travel: {night_s:.1f} s, of which the alarmed plant "
+        f"{overhead:.2f} s"
+    )
     assert overhead < 10.0  # the target is 30 s; GRBL's 500 ms alarm delay and one reset take about 1 s
 
 
-@pytest.mark.parametrize("reconnect_timeout", [
-    1.0, pytest.param(20.0, marks=pytest.mark.slow, id="the-driver's-default-20s")])
+@pytest.mark.parametrize(
+    "reconnect_timeout", [1.0, pytest.param(20.0, marks=pytest.mark.slow, id="the-driver's-default-20s")]
+)
 def test_a_board_unplugged_for_good_stops_the_night_with_every_plant_recorded(sim_site, reconnect_timeout):
     with_plants(sim_site, after=FOURTH)
 
@@ -119,6 +138,8 @@ def test_a_board_unplugged_for_good_stops_the_night_with_every_plant_recorded(si
     assert all(by_plant[p]["status"] == "failed" for p in ("A2", "B3", "C4"))
     assert "GimbalGone" in by_plant["A2"]["error"] and "GimbalGone" in by_plant["B3"]["error"]
     assert by_plant["C4"]["error"].startswith("not tried: the night stopped: the gimbal is gone")
-    print(f"\nboard unplugged for good, reconnect_timeout {reconnect_timeout:g} s: night stopped "
-          f"{stopped_after:.1f} s later")
+    print(
+        f"\nboard unplugged for good, reconnect_timeout {reconnect_timeout:g} s: night stopped "
+        f"{stopped_after:.1f} s later"
+    )
     assert stopped_after < 60.0 and stopped_after < 2 * reconnect_timeout + 10.0

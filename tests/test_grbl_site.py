@@ -47,13 +47,21 @@ def test_gimbal_settings_are_written_to_grbl_where_they_differ_and_logged(tmp_pa
 
 def test_bad_gimbal_settings_are_every_one_named_with_file_line_key_value_and_what_is_allowed(tmp_path, capsys):
     with GrblEmulator(tmp_path / "tty", speedup=50, boot_delay=0.2, settings=RIG) as emu:
-        site = write_site(tmp_path, emu, settings='110 = 200000\n13 = 1\n100 = 250\n55 = 1\nspeed = 3\n'
-                                                 '23 = true\n0 = 2\n20 = 1\n')
+        site = write_site(
+            tmp_path, emu, settings="110 = 200000\n13 = 1\n100 = 250\n55 = 1\nspeed = 3\n23 = true\n0 = 2\n20 = 1\n"
+        )
         assert main(["rig", "check", "--site", str(site)]) == 2
     err = capsys.readouterr().err.splitlines()
-    expected = [(110, "above GRBL's 30000"), (13, "must be 0"), (100, "follows the site's pan_step_deg"),
-                (55, "not a GRBL 1.1 setting"), ("speed", "keys are GRBL setting numbers"),
-                (23, "must be a number"), (0, "from 3 to 255"), (20, "needs homing = true")]
+    expected = [
+        (110, "above GRBL's 30000"),
+        (13, "must be 0"),
+        (100, "follows the site's pan_step_deg"),
+        (55, "not a GRBL 1.1 setting"),
+        ("speed", "keys are GRBL setting numbers"),
+        (23, "must be a number"),
+        (0, "from 3 to 255"),
+        (20, "needs homing = true"),
+    ]
     for key, why in expected:
         located = [e for e in err if f"{site}:" in e and "[gimbal.settings]" in e and f"{key} = " in e]
         assert any(why in e for e in located), (key, why, err)
@@ -62,15 +70,18 @@ def test_bad_gimbal_settings_are_every_one_named_with_file_line_key_value_and_wh
 
 def test_rig_check_names_each_place_grbls_own_limits_contradict_the_site_and_the_fix(tmp_path, capsys):
     settings = {**RIG, 22: 1, 20: 1, 25: 3000, 130: 115, 131: 110}
-    with GrblEmulator(tmp_path / "tty", speedup=50, boot_delay=0.2, settings=settings,
-                      head=(0.0, -20.0), limit_switches=(95.0, 25.0)) as emu:
+    with GrblEmulator(
+        tmp_path / "tty", speedup=50, boot_delay=0.2, settings=settings, head=(0.0, -20.0), limit_switches=(95.0, 25.0)
+    ) as emu:
         emu.coordinate_systems[0] = [-95.0, -25.0, 0.0]  # G54 in EEPROM: homed, the head reads pan 94, tilt 24
         site = write_site(tmp_path, emu, gimbal_lines="homing = true\n")
         assert main(["rig", "check", "--site", str(site)]) == 1
     out = capsys.readouterr().out
     # GRBL allows pan -20..95 and tilt -85..25; the site asks for pan -60..60 and tilt -60..10.
-    assert (f"PROBLEM: {site}:{line_of(site, 'pan_min')}: [gimbal] pan_min = -60.0: GRBL's soft limits ($20=1) "
-            "stop pan at -20.000°") in out
+    assert (
+        f"PROBLEM: {site}:{line_of(site, 'pan_min')}: [gimbal] pan_min = -60.0: GRBL's soft limits ($20=1) "
+        "stop pan at -20.000°"
+    ) in out
     assert "send $130=155.000" in out and "1 problem(s)" in out
 
 
@@ -80,5 +91,7 @@ def test_rig_check_turns_a_failing_connect_into_a_located_problem(tmp_path, caps
         assert main(["rig", "check", "--site", str(site)]) == 1
     captured = capsys.readouterr()
     assert "Traceback" not in captured.out + captured.err
-    assert (f"PROBLEM: {site}:{line_of(site, 'port')}: [gimbal] port = '{emu.port}': GrblAlarm: GRBL ALARM:9"
-            in captured.out)
+    assert (
+        f"PROBLEM: {site}:{line_of(site, 'port')}: [gimbal] port = '{emu.port}': GrblAlarm: GRBL ALARM:9"
+        in captured.out
+    )

@@ -19,9 +19,22 @@ from validation.problems import BadInput
 
 
 def row(image: str = "offset/mug_1.jpg", **changes) -> LabelRow:
-    values = dict(image=image, object_id="mug", scene_id="kitchen", subset="train", is_plant=False,
-                  x_px=-96.0, y_px=36.0, width=1280, height=720, zoom=4, source="phone",
-                  centred_image="centred/mug.jpg", matches=412, inliers=398)
+    values = dict(
+        image=image,
+        object_id="mug",
+        scene_id="kitchen",
+        subset="train",
+        is_plant=False,
+        x_px=-96.0,
+        y_px=36.0,
+        width=1280,
+        height=720,
+        zoom=4,
+        source="phone",
+        centred_image="centred/mug.jpg",
+        matches=412,
+        inliers=398,
+    )
     values.update(changes)
     return LabelRow.from_pixels(**values)
 
@@ -39,8 +52,11 @@ def test_from_pixels_normalises_by_half_the_image_size():
 
 
 def test_rows_survive_a_write_and_read(tmp_path):
-    rows = [row(), row("centred/mug.jpg", x_px=0.0, y_px=0.0, centred_image="", matches=None, inliers=None),
-            row("sim/0001.png", source="sim", true_dx=-0.15, true_dy=0.1, is_plant=True)]
+    rows = [
+        row(),
+        row("centred/mug.jpg", x_px=0.0, y_px=0.0, centred_image="", matches=None, inliers=None),
+        row("sim/0001.png", source="sim", true_dx=-0.15, true_dy=0.1, is_plant=True),
+    ]
     path = tmp_path / "labels.csv"
     write_labels(path, rows)
     assert path.read_text().splitlines()[0] == ",".join(COLUMNS)
@@ -60,8 +76,10 @@ def test_missing_and_unknown_columns_are_named(tmp_path):
     path = tmp_path / "labels.csv"
     path.write_text("image,object_id,dx,dy,colour\nmug.jpg,mug,0.1,0.2,red\n")
     found = problems_of(path)
-    assert any("missing column(s) scene_id, subset, is_plant, x_px, y_px, zoom, width, height, source"
-               in p and ":1" in p for p in found)
+    assert any(
+        "missing column(s) scene_id, subset, is_plant, x_px, y_px, zoom, width, height, source" in p and ":1" in p
+        for p in found
+    )
     assert any("colour" in p and "unknown column" in p for p in found)
 
 
@@ -139,10 +157,15 @@ def test_relative_images_resolve_against_the_csv_folder(tmp_path):
 
 
 def test_rebase_keeps_rows_pointing_at_the_same_files(tmp_path):
-    moved = rebase([row("offset/a.jpg", centred_image="centred/a.jpg"), row("/data/b.jpg", centred_image="")],
-                   tmp_path / "set" / "labels.csv", tmp_path / "out" / "deep" / "clean.csv")
-    assert [(r.image, r.centred_image) for r in moved] == [("../../set/offset/a.jpg", "../../set/centred/a.jpg"),
-                                                           ("/data/b.jpg", "")]
+    moved = rebase(
+        [row("offset/a.jpg", centred_image="centred/a.jpg"), row("/data/b.jpg", centred_image="")],
+        tmp_path / "set" / "labels.csv",
+        tmp_path / "out" / "deep" / "clean.csv",
+    )
+    assert [(r.image, r.centred_image) for r in moved] == [
+        ("../../set/offset/a.jpg", "../../set/centred/a.jpg"),
+        ("/data/b.jpg", ""),
+    ]
 
 
 # -- `selfcam label`: photos paired by file name (selfcam_data/autolabel.py) -------------------------
@@ -160,8 +183,11 @@ def shoot(tmp_path_factory) -> tuple[Path, dict[str, tuple[float, float]]]:
     offset_dir.mkdir()
     library, rng = rp.PhotoLibrary(), np.random.default_rng(3)
     truth = {}
-    for name, scene, turns in (("mug01@kitchen", "cluttered", [(4, 2), (-5, -3)]),
-                               ("fern", "cluttered", [(2, -4)]), ("wall", "blank", [(3, 1)])):
+    for name, scene, turns in (
+        ("mug01@kitchen", "cluttered", [(4, 2), (-5, -3)]),
+        ("fern", "cluttered", [(2, -4)]),
+        ("wall", "blank", [(3, 1)]),
+    ):
         centred = replace(PHONE, pan=10.0, tilt=-35.0)
         offsets = [replace(PHONE, pan=10.0 + pan, tilt=-35.0 + tilt) for pan, tilt in turns]
         images = rp.render_views([centred, *offsets], scene, rng, library)
@@ -170,7 +196,7 @@ def shoot(tmp_path_factory) -> tuple[Path, dict[str, tuple[float, float]]]:
             cv2.imwrite(str(offset_dir / f"{name}_{index}.jpg"), image)
             truth[f"{name}_{index}"] = rp.true_offset(centred, view)
     whole = (offset_dir / "mug01@kitchen_0.jpg").read_bytes()
-    (offset_dir / "mug01@kitchen_cut.jpg").write_bytes(whole[:len(whole) // 2])
+    (offset_dir / "mug01@kitchen_cut.jpg").write_bytes(whole[: len(whole) // 2])
     (offset_dir / "mug01@kitchen_text.jpg").write_text("not a picture")
     (offset_dir / "cup_1.jpg").write_bytes(whole)
     (offset_dir / "lonely.jpg").write_bytes(whole)
@@ -184,8 +210,19 @@ def shoot(tmp_path_factory) -> tuple[Path, dict[str, tuple[float, float]]]:
 
 
 def label(root: Path, out: Path, *extra: str) -> int:
-    return main(["label", "--centred", str(root / "desk" / "centred"), "--offset", str(root / "desk" / "offset"),
-                 "--out", str(out), "--no-progress", *extra])
+    return main(
+        [
+            "label",
+            "--centred",
+            str(root / "desk" / "centred"),
+            "--offset",
+            str(root / "desk" / "offset"),
+            "--out",
+            str(out),
+            "--no-progress",
+            *extra,
+        ]
+    )
 
 
 def test_label_writes_the_good_pairs_and_names_every_other_file(shoot, tmp_path, capsys):
@@ -203,10 +240,17 @@ def test_label_writes_the_good_pairs_and_names_every_other_file(shoot, tmp_path,
     assert rows["fern_0"].centred_image == f"{Path(os.path.relpath(root, tmp_path)).as_posix()}/desk/centred/fern.jpg"
     assert (rows["wall"].x_px, rows["wall"].centred_image) == (0.0, "")
     errors = capsys.readouterr().err
-    expected = {"mug01@kitchen_cut.jpg": "truncated", "mug01@kitchen_text.jpg": "unreadable",
-                "cup_1.jpg": "no centred partner", "lonely.jpg": "no centred partner",
-                "fern_a.jpg": "duplicate name", "fern_a.png": "duplicate name", "box.jpg": "duplicate name",
-                "box_1.jpg": "ambiguous", "wall_0.jpg": "too few features"}
+    expected = {
+        "mug01@kitchen_cut.jpg": "truncated",
+        "mug01@kitchen_text.jpg": "unreadable",
+        "cup_1.jpg": "no centred partner",
+        "lonely.jpg": "no centred partner",
+        "fern_a.jpg": "duplicate name",
+        "fern_a.png": "duplicate name",
+        "box.jpg": "duplicate name",
+        "box_1.jpg": "ambiguous",
+        "wall_0.jpg": "too few features",
+    }
     for name, reason in expected.items():
         assert any(name + ":" in line and reason in line for line in errors.splitlines()), (name, errors)
     assert "notes.txt" in errors  # a note, not a problem
@@ -229,8 +273,21 @@ def test_label_refuses_to_overwrite_and_appends_only_new_images(shoot, tmp_path,
 
 
 def test_label_reports_bad_options_together(tmp_path, capsys):
-    code = main(["label", "--centred", str(tmp_path / "none"), "--offset", str(tmp_path / "nada"),
-                 "--out", str(tmp_path / "l.csv"), "--zoom", "30", "--scene", "my scene"])
+    code = main(
+        [
+            "label",
+            "--centred",
+            str(tmp_path / "none"),
+            "--offset",
+            str(tmp_path / "nada"),
+            "--out",
+            str(tmp_path / "l.csv"),
+            "--zoom",
+            "30",
+            "--scene",
+            "my scene",
+        ]
+    )
     assert code == 2
     errors = capsys.readouterr().err
     assert all(key in errors for key in ("--centred", "--offset", "--zoom", "--scene"))

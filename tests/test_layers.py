@@ -13,8 +13,12 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 OURS = ("validation", "rig", "selfcam_data", "selfcam_jax", "scheduler", "bench")
 # What each package may import of ours (besides itself).
-ALLOWED = {"validation": set(), "rig": {"validation"}, "selfcam_data": {"validation", "rig"},
-           "selfcam_jax": {"validation", "rig", "selfcam_data"}}
+ALLOWED = {
+    "validation": set(),
+    "rig": {"validation"},
+    "selfcam_data": {"validation", "rig"},
+    "selfcam_jax": {"validation", "rig", "selfcam_data"},
+}
 
 
 def imported_packages(path: Path) -> set[str]:
@@ -30,13 +34,17 @@ def imported_packages(path: Path) -> set[str]:
 
 @pytest.mark.parametrize("package", sorted(ALLOWED))
 def test_no_package_imports_one_above_it(package):
-    wrong = {str(path.relative_to(REPO)): sorted(imported_packages(path) - ALLOWED[package] - {package})
-             for path in sorted((REPO / package).rglob("*.py"))}
+    wrong = {
+        str(path.relative_to(REPO)): sorted(imported_packages(path) - ALLOWED[package] - {package})
+        for path in sorted((REPO / package).rglob("*.py"))
+    }
     assert {name: above for name, above in wrong.items() if above} == {}
 
 
 def test_the_capture_protocol_needs_no_terminal():
-    check = ("import sys, selfcam_data.collect; "
-             "print(sorted(m for m in ('termios', 'tty', 'selfcam_data.collect_ui') if m in sys.modules))")
+    check = (
+        "import sys, selfcam_data.collect; "
+        "print(sorted(m for m in ('termios', 'tty', 'selfcam_data.collect_ui') if m in sys.modules))"
+    )
     done = subprocess.run([sys.executable, "-c", check], capture_output=True, text=True, check=True, cwd=REPO)
     assert done.stdout.strip() == "[]"

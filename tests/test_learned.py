@@ -15,8 +15,9 @@ from selfcam_jax import Action, load_policy
 from selfcam_jax.learned import LearnedPolicy
 from selfcam_jax.policy import SHIPPED_MODEL_DIR
 
-pytestmark = pytest.mark.skipif(not (SHIPPED_MODEL_DIR / "model.json").is_file(),
-                                reason="no model shipped in selfcam_jax/shipped/ yet")
+pytestmark = pytest.mark.skipif(
+    not (SHIPPED_MODEL_DIR / "model.json").is_file(), reason="no model shipped in selfcam_jax/shipped/ yet"
+)
 
 
 @pytest.fixture(scope="module")
@@ -58,21 +59,31 @@ def test_the_policy_is_mirror_symmetric(policy):
         frame, _ = draw_frame(np.random.default_rng(seed), 320, 180, 0.3 - 0.2 * seed, 0.1, 15, seed % 2 == 0)
         action, mirrored = policy(frame, zoom_level=2), policy(np.ascontiguousarray(frame[:, ::-1]), zoom_level=2)
         assert (mirrored.pan_dir, mirrored.dx) == (-action.pan_dir, pytest.approx(-action.dx))
-        assert (mirrored.tilt_dir, mirrored.dy, mirrored.zoom_dir, mirrored.dz) == \
-            (action.tilt_dir, pytest.approx(action.dy), action.zoom_dir, action.dz)
+        assert (mirrored.tilt_dir, mirrored.dy, mirrored.zoom_dir, mirrored.dz) == (
+            action.tilt_dir,
+            pytest.approx(action.dy),
+            action.zoom_dir,
+            action.dz,
+        )
 
 
 def test_mirror_averaging_reads_the_mirror_back_through_the_flip():
     from selfcam_jax.decode import mirror_averaged
-    logits = {"pan_dir": np.array([[2.0, 0.0, -1.0], [-1.0, 0.0, 2.0]]),  # mirror: the same, flipped
-              "tilt_dir": np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 3.0]]),
-              "pan_mag": np.array([[1.0, 0.0], [1.0, 0.0]])}
+
+    logits = {
+        "pan_dir": np.array([[2.0, 0.0, -1.0], [-1.0, 0.0, 2.0]]),  # mirror: the same, flipped
+        "tilt_dir": np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 3.0]]),
+        "pan_mag": np.array([[1.0, 0.0], [1.0, 0.0]]),
+    }
     averaged = mirror_averaged(logits, "classification")
+
     def softmax(z):
         return np.exp(z) / np.exp(z).sum()
+
     np.testing.assert_allclose(np.exp(averaged["pan_dir"][0]), softmax(logits["pan_dir"][0]))
-    np.testing.assert_allclose(np.exp(averaged["tilt_dir"][0]),
-                               (softmax(logits["tilt_dir"][0]) + softmax(logits["tilt_dir"][1])) / 2)
+    np.testing.assert_allclose(
+        np.exp(averaged["tilt_dir"][0]), (softmax(logits["tilt_dir"][0]) + softmax(logits["tilt_dir"][1])) / 2
+    )
     regression = mirror_averaged({"pan_mag": np.array([0.2, 0.4])}, "regression")
     np.testing.assert_allclose(regression["pan_mag"], [0.3])
 
@@ -81,8 +92,7 @@ def test_a_batch_decides_as_the_policy_does_frame_by_frame(policy):
     """``decide_batch`` (what ``selfcam eval`` scores) gives each frame the
     Action the night's one-frame call gives it, zoom-range cut included."""
     rng = np.random.default_rng(5)
-    frames = [draw_frame(rng, 320, 180, float(dx), float(dy), 14, True)[0]
-              for dx, dy in rng.uniform(-0.6, 0.6, (5, 2))]
+    frames = [draw_frame(rng, 320, 180, float(dx), float(dy), 14, True)[0] for dx, dy in rng.uniform(-0.6, 0.6, (5, 2))]
     levels = [0, 3, 16, None, 9]
     actions, outputs, produced, _ = policy.decide_batch(frames, levels)
     assert actions == [policy(frame, zoom_level=level) for frame, level in zip(frames, levels)]
@@ -91,6 +101,7 @@ def test_a_batch_decides_as_the_policy_does_frame_by_frame(policy):
 
 def test_eval_scores_the_policy_with_the_network_beside_it(policy, tmp_path):
     from selfcam_jax.evaluate import evaluate_policy, markdown
+
     labels = make_dataset(tmp_path, objects=4, views=3, width=160, height=90, test_objects=2)
     result = evaluate_policy(policy, labels, "test", batch_size=4, timing_frames=1, quiet=True)
     assert result["all"]["images"] == result["network"]["images"] == 6
@@ -100,6 +111,7 @@ def test_eval_scores_the_policy_with_the_network_beside_it(policy, tmp_path):
 def test_loading_a_policy_does_not_import_training():
     import subprocess
     import sys
+
     check = "import selfcam_jax, sys; selfcam_jax.load_policy(); print('selfcam_jax.train' in sys.modules)"
     done = subprocess.run([sys.executable, "-c", check], capture_output=True, text=True, check=True)
     assert done.stdout.strip() == "False"
@@ -135,8 +147,25 @@ def test_predict_on_a_missing_image_is_bad_input(tmp_path, capsys):
 @pytest.mark.slow
 def test_a_night_with_the_learned_policy(sim_site, tmp_path):
     out = tmp_path / "captures"
-    assert main(["night", "--site", str(sim_site), "--out", str(out), "--day", "7", "--quiet",
-                 "--policy", "learned", "--max-steps", "4"]) == 0
+    assert (
+        main(
+            [
+                "night",
+                "--site",
+                str(sim_site),
+                "--out",
+                str(out),
+                "--day",
+                "7",
+                "--quiet",
+                "--policy",
+                "learned",
+                "--max-steps",
+                "4",
+            ]
+        )
+        == 0
+    )
     sidecars = [json.loads(p.read_text()) for p in out.glob("*/*.json")]
     assert len(sidecars) == 3
     assert {s["policy"] for s in sidecars} == {"learned"}
@@ -148,11 +177,14 @@ def test_rig_frames_are_brought_to_the_training_images_sharpness():
     source_width-wide image; a rig frame at level n is first brought to that
     many pixels across, then to the net's input."""
     from selfcam_jax.learned import resize_frame
+
     frame = np.random.default_rng(3).integers(0, 256, (1080, 1920, 3), np.uint8)
     as_trained = resize_frame(frame, 32, zoom_level=10, source_width=320)
     softened = cv2.resize(frame, (160, 90), interpolation=cv2.INTER_AREA)
     np.testing.assert_array_equal(as_trained, cv2.resize(softened, (32, 32), interpolation=cv2.INTER_AREA))
     direct = cv2.resize(frame, (32, 32), interpolation=cv2.INTER_AREA)
     np.testing.assert_array_equal(resize_frame(frame, 32), direct)
-    np.testing.assert_array_equal(resize_frame(frame[:100, :150], 32, 10, 320),
-                                  cv2.resize(frame[:100, :150], (32, 32), interpolation=cv2.INTER_AREA))
+    np.testing.assert_array_equal(
+        resize_frame(frame[:100, :150], 32, 10, 320),
+        cv2.resize(frame[:100, :150], (32, 32), interpolation=cv2.INTER_AREA),
+    )

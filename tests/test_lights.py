@@ -70,6 +70,7 @@ def test_a_night_lights_the_bench_before_its_first_frame_and_darkens_it_after(re
         frame = grab(self, not_before)
         frames.append(time.monotonic())
         return frame
+
     monkeypatch.setattr(OpenCVCamera, "grab", timed_grab)
     assert main(["night", "--site", str(site_path), "--date", "2026-12-08", "--quiet"]) in (0, 1)
     (on_at, on), (off_at, off) = emulator.coolant_changes
@@ -81,8 +82,12 @@ def test_a_night_lights_the_bench_before_its_first_frame_and_darkens_it_after(re
 def test_a_killed_night_leaves_the_lamp_on_until_the_service_starts(real_site):
     site_path, emulator = real_site
     with_lights(site_path, GIMBAL_LAMP.format(settle=30))  # long enough to be killed while lit
-    night = subprocess.Popen([sys.executable, "-m", "scheduler.cli", "night", "--site", str(site_path), "--quiet"],
-                             cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    night = subprocess.Popen(
+        [sys.executable, "-m", "scheduler.cli", "night", "--site", str(site_path), "--quiet"],
+        cwd=REPO,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     deadline = time.monotonic() + 60
     while not emulator.coolant and time.monotonic() < deadline:
         time.sleep(0.05)
@@ -112,8 +117,11 @@ def test_the_lamp_is_left_alone_at_start_while_a_night_holds_the_rig(real_site):
 def test_a_serial_relay_gets_its_bytes(sim_site):
     master, slave = os.openpty()
     try:
-        with_lights(shrink(sim_site), f'\n[lights]\nswitch = "relay"\nrelay_port = "{os.ttyname(slave)}"\n'
-                                      'relay_on = "A0 01 01 A2"\nrelay_off = "A0 01 00 A1"\nsettle_s = 0.5\n')
+        with_lights(
+            shrink(sim_site),
+            f'\n[lights]\nswitch = "relay"\nrelay_port = "{os.ttyname(slave)}"\n'
+            'relay_on = "A0 01 01 A2"\nrelay_off = "A0 01 00 A1"\nsettle_s = 0.5\n',
+        )
         assert main(["night", "--site", str(sim_site), "--day", "2", "--quiet"]) in (0, 1)
         assert os.read(master, 64) == bytes.fromhex("A00101A2A00100A1"), "on before the night, off after it"
     finally:
@@ -137,6 +145,7 @@ def simulated_night(site_path: Path, lamp_works: bool = True):
         built.rig.gimbal.lamp.working = lamp_works
         lamps.append(built.rig.gimbal.lamp)
         return built
+
     outcome = run_night(NightRequest(site, roster, dt.date(2026, 12, 4), 3), hooks=NightHooks(build_rig=build))
     return outcome, lamps[0]
 

@@ -56,20 +56,34 @@ def test_each_head_is_weighted_by_its_own_labels():
 
 
 def label_row(index: int, dx: float, dy: float, zoom: int, subset: str) -> LabelRow:
-    return LabelRow(image=f"img{index}.png", object_id=f"obj{index % 3}", scene_id="s1",
-                    subset=subset, is_plant=False, x_px=dx * 320, y_px=dy * 240, dx=dx, dy=dy,
-                    zoom=zoom, width=640, height=480, source="rig")
+    return LabelRow(
+        image=f"img{index}.png",
+        object_id=f"obj{index % 3}",
+        scene_id="s1",
+        subset=subset,
+        is_plant=False,
+        x_px=dx * 320,
+        y_px=dy * 240,
+        dx=dx,
+        dy=dy,
+        zoom=zoom,
+        width=640,
+        height=480,
+        source="rig",
+    )
 
 
 def test_weights_from_a_labels_csv_equal_the_array_form(tmp_path):
-    rows = [label_row(i, dx, dy, z, s) for i, (dx, dy, z, s) in enumerate(
-        [(0.5, -0.25, 3, "train"), (0.0, 0.0, 0, "train"), (-0.75, 0.5, 5, "train"),
-         (0.25, 0.25, 2, "val")])]
+    rows = [
+        label_row(i, dx, dy, z, s)
+        for i, (dx, dy, z, s) in enumerate(
+            [(0.5, -0.25, 3, "train"), (0.0, 0.0, 0, "train"), (-0.75, 0.5, 5, "train"), (0.25, 0.25, 2, "val")]
+        )
+    ]
     path = tmp_path / "labels.csv"
     write_labels(path, rows)
     from_csv = class_weights_from_csv(path)
-    expected = class_weights(np.array([0.5, 0.0, -0.75]), np.array([-0.25, 0.0, 0.5]),
-                             np.array([3, 0, 5]))
+    expected = class_weights(np.array([0.5, 0.0, -0.75]), np.array([-0.25, 0.0, 0.5]), np.array([3, 0, 5]))
     for name in HEAD_NAMES:
         np.testing.assert_allclose(from_csv[name], expected[name], err_msg=name)
     with pytest.raises(BadInput, match="subset"):
@@ -88,8 +102,7 @@ def test_weighted_cross_entropy_by_hand():
 
 def uniform_outputs(batch: int, head_kind: str = "classification") -> dict[str, jax.Array]:
     sizes = BinSpec().num_classes(head_kind)
-    return {name: (jnp.zeros((batch, size)) if size > 1 else jnp.zeros(batch))
-            for name, size in sizes.items()}
+    return {name: (jnp.zeros((batch, size)) if size > 1 else jnp.zeros(batch)) for name, size in sizes.items()}
 
 
 def test_classification_loss_sums_six_heads():
@@ -98,8 +111,7 @@ def test_classification_loss_sums_six_heads():
     expected = 3 * math.log(3) + math.log(30) + math.log(15) + math.log(17)
     assert float(classification_loss(uniform_outputs(2), targets)) == pytest.approx(expected, rel=1e-6)
     weights = {name: jnp.full(size, 2.0) for name, size in BinSpec().num_classes().items()}
-    assert float(classification_loss(uniform_outputs(2), targets, weights)) == \
-        pytest.approx(2 * expected, rel=1e-6)
+    assert float(classification_loss(uniform_outputs(2), targets, weights)) == pytest.approx(2 * expected, rel=1e-6)
 
 
 def test_regression_loss_by_hand():
@@ -107,9 +119,9 @@ def test_regression_loss_by_hand():
     outputs = uniform_outputs(2, "regression")  # direction CE = log 3 each, magnitudes 0
     outputs["pan_mag"] = jnp.array([0.3, 0.1])  # errors 0.2, 0.0
     l1 = 3 * math.log(3)
-    rmse_pan = math.sqrt((0.2 ** 2 + 0.0) / 2)
-    rmse_tilt = math.sqrt((0.2 ** 2 + 0.4 ** 2) / 2)
-    rmse_zoom = math.sqrt((2 ** 2 + 4 ** 2) / 2)
+    rmse_pan = math.sqrt((0.2**2 + 0.0) / 2)
+    rmse_tilt = math.sqrt((0.2**2 + 0.4**2) / 2)
+    rmse_zoom = math.sqrt((2**2 + 4**2) / 2)
     expected = l1 + 0.125 * (rmse_pan + rmse_tilt + rmse_zoom)
     assert float(regression_loss(outputs, targets)) == pytest.approx(expected, rel=1e-5)
 
@@ -169,8 +181,7 @@ def test_edge_hold_loss_on_a_full_mask_by_hand():
     saliency = 1.12 * math.log(2.0)
     # True edges: Laplacian of 1 → corners 5, edge middles 3, centre 0;
     # predicted: of 0.5 → 2.5, 1.5, 0 (clipped to 1e-7); both through relu∘tanh.
-    pairs = [(math.tanh(5.0), math.tanh(2.5))] * 4 + [(math.tanh(3.0), math.tanh(1.5))] * 4 \
-        + [(0.0, 1e-7)]
+    pairs = [(math.tanh(5.0), math.tanh(2.5))] * 4 + [(math.tanh(3.0), math.tanh(1.5))] * 4 + [(0.0, 1e-7)]
     edges = sum(bce(t, p) for t, p in pairs) / 9
     expected = 0.7 * saliency + 0.3 * edges
     assert float(edge_hold_loss(logits, mask)) == pytest.approx(expected, rel=1e-4)

@@ -38,9 +38,12 @@ def abstract_variables(net, in_channels: int, size: int = 224):
 
 # torchvision's parameter counts minus its 1000-class classifier (fc / classifier.1).
 TORCHVISION_BACKBONE_PARAMS = {
-    "resnet18": 11_689_512 - 513_000, "resnet34": 21_797_672 - 513_000,
-    "resnet50": 25_557_032 - 2_049_000, "resnet101": 44_549_160 - 2_049_000,
-    "resnet152": 60_192_808 - 2_049_000, "mobilenet_v2": 3_504_872 - 1_281_000,
+    "resnet18": 11_689_512 - 513_000,
+    "resnet34": 21_797_672 - 513_000,
+    "resnet50": 25_557_032 - 2_049_000,
+    "resnet101": 44_549_160 - 2_049_000,
+    "resnet152": 60_192_808 - 2_049_000,
+    "mobilenet_v2": 3_504_872 - 1_281_000,
 }
 
 
@@ -61,8 +64,7 @@ def test_parameter_counts_match_torchvision(arch):
 def test_head_shapes(arch, head_kind):
     net = build_frame_to_action(arch, in_channels=4, head_kind=head_kind, width=TINY)
     variables = abstract_variables(net, 4, 64)
-    outputs = jax.eval_shape(lambda v, x: net.apply(v, x), variables,
-                             jax.ShapeDtypeStruct((2, 64, 64, 4), jnp.float32))
+    outputs = jax.eval_shape(lambda v, x: net.apply(v, x), variables, jax.ShapeDtypeStruct((2, 64, 64, 4), jnp.float32))
     sizes = BinSpec().num_classes(head_kind)
     for name, size in sizes.items():
         expected = (2,) if head_kind == "regression" and name.endswith("_mag") else (2, size)
@@ -78,10 +80,15 @@ def test_four_channel_stem_and_channel_check():
         jax.eval_shape(lambda: net.init(KEY, jnp.zeros((1, 32, 32, 3))))
 
 
-@pytest.mark.parametrize("bad, message", [
-    (dict(arch="resnet20"), "unknown architecture"), (dict(in_channels=2), "in_channels"),
-    (dict(head_kind="ordinal"), "head_kind"), (dict(width=0), "width"),
-])
+@pytest.mark.parametrize(
+    "bad, message",
+    [
+        (dict(arch="resnet20"), "unknown architecture"),
+        (dict(in_channels=2), "in_channels"),
+        (dict(head_kind="ordinal"), "head_kind"),
+        (dict(width=0), "width"),
+    ],
+)
 def test_factory_rejects_bad_configuration(bad, message):
     kwargs = dict(arch="resnet18", in_channels=4) | bad
     with pytest.raises(ValueError, match=message):
@@ -133,8 +140,7 @@ def augmented():
     """A tiny saliency + ResNet-18 pair, with its jitted functions compiled once."""
     saliency = build_saliency("resnet18", width=TINY)
     net = build_frame_to_action("resnet18", in_channels=4, width=TINY)
-    variables = {"saliency": init_variables(saliency, KEY, 3, 32),
-                 "network": init_variables(net, KEY, 4, 32)}
+    variables = {"saliency": init_variables(saliency, KEY, 3, 32), "network": init_variables(net, KEY, 4, 32)}
     model = SaliencyAugmentedNet(net, saliency)
     return model, variables, jax.jit(model.inputs), jax.jit(model.apply)
 
@@ -152,8 +158,7 @@ def test_batchnorm_training_versus_evaluation(augmented):
     evaluate = jax.jit(lambda v, b: net.apply(v, b, train=False)["pan_dir"][0])
     train = jax.jit(lambda v, b: net.apply(v, b, train=True, mutable=["batch_stats"]))
     # Evaluation: running averages, so a frame's output ignores its batch-mates.
-    np.testing.assert_allclose(evaluate(net_variables, x), evaluate(net_variables, other),
-                               rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(evaluate(net_variables, x), evaluate(net_variables, other), rtol=1e-5, atol=1e-6)
     # Training: batch statistics, which move the running averages.
     (first, updates), (second, _) = train(net_variables, x), train(net_variables, other)
     assert not np.allclose(first["pan_dir"][0], second["pan_dir"][0])
@@ -186,8 +191,7 @@ def test_saliency_stays_frozen_in_evaluation_mode(augmented):
     assert all(float(jnp.abs(g).max()) == 0.0 for g in jax.tree.leaves(grads))
     # Evaluation mode: a frame's map does not depend on its batch-mates.
     others = batch.at[1:].set(255.0 - batch[1:])
-    np.testing.assert_allclose(inputs(variables, batch)[0][0], inputs(variables, others)[0][0],
-                               rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(inputs(variables, batch)[0][0], inputs(variables, others)[0][0], rtol=1e-5, atol=1e-6)
 
 
 def test_forward_gives_actions(augmented):
@@ -215,5 +219,4 @@ def test_bilinear_upsampling_matches_jax_image_resize(shape, size):
     # Whole factors (×4, ×2) take the fused path; 9×10 from 6×4 falls back.
     x = np.random.default_rng(3).normal(size=shape).astype(np.float32)
     expected = jax.jit(lambda x: jax.image.resize(x, (shape[0], *size, shape[3]), "bilinear"))(x)
-    np.testing.assert_allclose(jax.jit(lambda x: resize_to(x, *size))(x), expected,
-                               rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(jax.jit(lambda x: resize_to(x, *size))(x), expected, rtol=1e-5, atol=1e-6)

@@ -24,6 +24,7 @@ PLANTCV_NAME = re.compile(r"^(?P<id>[A-Za-z0-9-]+)_(?P<timestamp>\d{4}-\d{2}-\d{
 @pytest.fixture(scope="module")
 def night_run(tmp_path_factory):
     from tests.conftest import ROSTER_TEMPLATE, SITE_TEMPLATE
+
     folder = tmp_path_factory.mktemp("night")
     (folder / "site.toml").write_text(SITE_TEMPLATE)
     (folder / "roster.toml").write_text(ROSTER_TEMPLATE)
@@ -78,6 +79,7 @@ def test_a_crash_while_saving_leaves_no_partial_file(tmp_path, monkeypatch):
 
     def crash(*args):
         raise OSError("disk pulled out")
+
     monkeypatch.setattr(os, "replace", crash)
     with pytest.raises(OSError):
         atomic_write_image(target, np.zeros((8, 8, 3), np.uint8))

@@ -34,9 +34,15 @@ def kernel(tmp_path_factory) -> str:
     folder = tmp_path_factory.mktemp("jupyter")
     spec = folder / "kernels" / KERNEL
     spec.mkdir(parents=True)
-    (spec / "kernel.json").write_text(json.dumps({
-        "argv": [sys.executable, "-m", "ipykernel_launcher", "-f", "{connection_file}"],
-        "display_name": "selfcam tests", "language": "python"}))
+    (spec / "kernel.json").write_text(
+        json.dumps(
+            {
+                "argv": [sys.executable, "-m", "ipykernel_launcher", "-f", "{connection_file}"],
+                "display_name": "selfcam tests",
+                "language": "python",
+            }
+        )
+    )
     patch = pytest.MonkeyPatch()
     patch.setenv("JUPYTER_PATH", str(folder))
     yield KERNEL
@@ -51,8 +57,13 @@ def run_notebook(captures: Path, kernel: str, workdir: Path, monkeypatch) -> nbf
 
 
 def outputs(notebook: nbformat.NotebookNode, mime: str) -> list:
-    return [o["data"][mime] for cell in notebook.cells if cell.cell_type == "code"
-            for o in cell.get("outputs", []) if mime in o.get("data", {})]
+    return [
+        o["data"][mime]
+        for cell in notebook.cells
+        if cell.cell_type == "code"
+        for o in cell.get("outputs", [])
+        if mime in o.get("data", {})
+    ]
 
 
 @pytest.fixture(scope="module")
@@ -71,8 +82,9 @@ def sim_series(tmp_path_factory) -> Path:
 def test_the_notebook_shows_and_measures_a_14_night_simulated_series(sim_series, kernel, tmp_path, monkeypatch):
     notebook = run_notebook(sim_series, kernel, tmp_path, monkeypatch)
     assert len(outputs(notebook, "image/png")) == 3  # the grid, the grid with outlines, the growth curves
-    assert "42 images of 3 plants over 14 nights" in "".join(outputs(notebook, "text/plain") + [
-        o.get("text", "") for c in notebook.cells for o in c.get("outputs", [])])
+    assert "42 images of 3 plants over 14 nights" in "".join(
+        outputs(notebook, "text/plain") + [o.get("text", "") for c in notebook.cells for o in c.get("outputs", [])]
+    )
     summary = outputs(notebook, "application/json")[0]
     assert sorted(summary) == ["A1", "A2", "B3"]
     for plant, data in summary.items():
@@ -88,8 +100,14 @@ def real_series(folder: Path) -> Path:
     for photo in sorted(shared_data("arabidopsis-topview").glob("*.jpg")):
         taken = dt.datetime.strptime(photo.name.split("_")[2], "%Y-%m-%d-%H-%M").replace(tzinfo=dt.UTC)
         paths = store.paths(taken.date(), "arabidopsis-17", taken)
-        sidecar = {"plant_id": "arabidopsis-17", "night": taken.date().isoformat(), "time": taken.isoformat(),
-                   "status": "converged", "zoom": 0, "source": photo.name}
+        sidecar = {
+            "plant_id": "arabidopsis-17",
+            "night": taken.date().isoformat(),
+            "time": taken.isoformat(),
+            "status": "converged",
+            "zoom": 0,
+            "source": photo.name,
+        }
         store.save(paths, cv2.imread(str(photo)), sidecar)
         store.append(row_from_sidecar(sidecar, store.relative(paths.image), store.relative(paths.sidecar)))
     return store.root
@@ -106,6 +124,7 @@ def test_on_the_real_arabidopsis_series_the_area_rises_over_the_12_days(kernel, 
 
 # -- the measurement ------------------------------------------------------------------------------
 
+
 def soil_with(plant_radius: int, rim: bool, size: tuple[int, int] = (240, 320)) -> np.ndarray:
     image = np.zeros((*size, 3), np.uint8)
     image[:] = (40, 60, 90)  # brown soil (BGR)
@@ -120,7 +139,7 @@ def soil_with(plant_radius: int, rim: bool, size: tuple[int, int] = (240, 320)) 
 def test_the_plant_area_is_the_green_disc_and_not_a_green_pot_rim(rim):
     image = soil_with(40, rim)
     pixels, at_zoom0 = projected_area(image, zoom=10)
-    assert pixels == pytest.approx(np.pi * 40 ** 2, rel=0.03)
+    assert pixels == pytest.approx(np.pi * 40**2, rel=0.03)
     assert at_zoom0 == pytest.approx(pixels * 0.25)  # level 10 shows half the width and height
 
 

@@ -44,18 +44,26 @@ def self_signed(folder: Path) -> tuple[Path, Path]:
     key = ec.generate_private_key(ec.SECP256R1())
     name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "localhost")])
     now = dt.datetime.now(dt.UTC)
-    certificate = (x509.CertificateBuilder().subject_name(name).issuer_name(name).public_key(key.public_key())
-                   .serial_number(x509.random_serial_number()).not_valid_before(now - dt.timedelta(minutes=5))
-                   .not_valid_after(now + dt.timedelta(days=1))
-                   .add_extension(x509.SubjectAlternativeName([x509.DNSName("localhost"),
-                                                               x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]),
-                                  critical=False)
-                   .add_extension(x509.BasicConstraints(ca=True, path_length=None), critical=True)
-                   .sign(key, hashes.SHA256()))
+    certificate = (
+        x509.CertificateBuilder()
+        .subject_name(name)
+        .issuer_name(name)
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - dt.timedelta(minutes=5))
+        .not_valid_after(now + dt.timedelta(days=1))
+        .add_extension(
+            x509.SubjectAlternativeName([x509.DNSName("localhost"), x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]),
+            critical=False,
+        )
+        .add_extension(x509.BasicConstraints(ca=True, path_length=None), critical=True)
+        .sign(key, hashes.SHA256())
+    )
     cert_path, key_path = folder / "cert.pem", folder / "key.pem"
     cert_path.write_bytes(certificate.public_bytes(serialization.Encoding.PEM))
-    key_path.write_bytes(key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
-                                           serialization.NoEncryption()))
+    key_path.write_bytes(
+        key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption())
+    )
     return cert_path, key_path
 
 
@@ -92,8 +100,15 @@ def smtp_server(tmp_path: Path):
         good = auth_data.login == b"lab" and auth_data.password == b"s3cret"
         return AuthResult(success=good)
 
-    controller = Controller(inbox, hostname="127.0.0.1", port=free_port(), tls_context=context, require_starttls=True,
-                            authenticator=authenticate, auth_require_tls=True)
+    controller = Controller(
+        inbox,
+        hostname="127.0.0.1",
+        port=free_port(),
+        tls_context=context,
+        require_starttls=True,
+        authenticator=authenticate,
+        auth_require_tls=True,
+    )
     controller.start()
     try:
         yield controller.port, cert, inbox
@@ -134,9 +149,16 @@ def webhook():
 
 
 def summary(**changes) -> NightSummary:
-    fields = dict(site="bench", night="2026-12-08", status="finished", imaged=["A1", "A2"],
-                  failed={"B3": "camera gave no frame"}, fallbacks={"A2": "classical"}, disk_free_gb=12.5,
-                  report="selfcam report --night 2026-12-08")
+    fields = dict(
+        site="bench",
+        night="2026-12-08",
+        status="finished",
+        imaged=["A1", "A2"],
+        failed={"B3": "camera gave no frame"},
+        fallbacks={"A2": "classical"},
+        disk_free_gb=12.5,
+        report="selfcam report --night 2026-12-08",
+    )
     return NightSummary(**{**fields, **changes})
 
 
@@ -148,9 +170,16 @@ def with_notify(site_path: Path, table: str) -> Path:
 def test_email_goes_over_starttls_with_login(smtp_server, tmp_path, monkeypatch):
     port, cert, inbox = smtp_server
     monkeypatch.setenv(PASSWORD_ENV, "s3cret")
-    settings = NotifySettings(email_to=("lab@example.org",), email_from="selfcam@example.org",
-                              smtp_host="127.0.0.1", smtp_port=port, smtp_user="lab",
-                              smtp_password_env=PASSWORD_ENV, smtp_ca_file=cert, retries=0)
+    settings = NotifySettings(
+        email_to=("lab@example.org",),
+        email_from="selfcam@example.org",
+        smtp_host="127.0.0.1",
+        smtp_port=port,
+        smtp_user="lab",
+        smtp_password_env=PASSWORD_ENV,
+        smtp_ca_file=cert,
+        retries=0,
+    )
     assert Notifier(settings, tmp_path).notify(summary())
     message, authenticated, recipients = inbox.messages[0]
     assert authenticated and recipients == ["lab@example.org"]
@@ -165,9 +194,16 @@ def test_a_password_file_others_can_read_is_refused(smtp_server, tmp_path):
     secret = tmp_path / "smtp-password"
     secret.write_text("s3cret\n")
     secret.chmod(0o644)
-    settings = NotifySettings(email_to=("lab@example.org",), email_from="selfcam@example.org",
-                              smtp_host="127.0.0.1", smtp_port=port, smtp_user="lab", smtp_password_file=secret,
-                              smtp_ca_file=cert, retries=0)
+    settings = NotifySettings(
+        email_to=("lab@example.org",),
+        email_from="selfcam@example.org",
+        smtp_host="127.0.0.1",
+        smtp_port=port,
+        smtp_user="lab",
+        smtp_password_file=secret,
+        smtp_ca_file=cert,
+        retries=0,
+    )
     notifier = Notifier(settings, tmp_path)
     assert not notifier.notify(summary())
     assert not inbox.messages
@@ -204,11 +240,15 @@ def test_a_failed_night_is_told_by_email_within_a_minute(smtp_server, sim_site, 
     well within 60 s of the start, and the exit code is still the night's."""
     port, cert, inbox = smtp_server
     monkeypatch.setenv(PASSWORD_ENV, "s3cret")
-    sim_site.write_text(sim_site.read_text().replace('output = "captures"', 'output = "captures"\n'
-                                                                           'min_free_mb = 10000000'))
-    with_notify(sim_site, f'email_to = ["lab@example.org"]\nemail_from = "selfcam@example.org"\n'
-                          f'smtp_host = "127.0.0.1"\nsmtp_port = {port}\nsmtp_user = "lab"\n'
-                          f'smtp_password_env = "{PASSWORD_ENV}"\nsmtp_ca_file = "{cert}"\nretries = 1\n')
+    sim_site.write_text(
+        sim_site.read_text().replace('output = "captures"', 'output = "captures"\nmin_free_mb = 10000000')
+    )
+    with_notify(
+        sim_site,
+        f'email_to = ["lab@example.org"]\nemail_from = "selfcam@example.org"\n'
+        f'smtp_host = "127.0.0.1"\nsmtp_port = {port}\nsmtp_user = "lab"\n'
+        f'smtp_password_env = "{PASSWORD_ENV}"\nsmtp_ca_file = "{cert}"\nretries = 1\n',
+    )
     started = time.monotonic()
     assert main(["night", "--site", str(sim_site), "--date", "2026-12-08", "--quiet"]) == 1
     assert inbox.arrived.wait(60 - (time.monotonic() - started))
@@ -220,10 +260,12 @@ def test_a_failed_night_is_told_by_email_within_a_minute(smtp_server, sim_site, 
 def test_a_scheduled_night_that_cannot_start_is_told(webhook, sim_site):
     """The service's night with a gimbal port that is gone: not run, and why."""
     url, handler = webhook
-    sim_site.write_text(sim_site.read_text()
-                        .replace('[gimbal]\nbackend = "sim"', '[gimbal]\nbackend = "grbl"\nport = "/nonexistent/tty"')
-                        .replace('[camera]\nbackend = "sim"', '[camera]\nbackend = "opencv"\nsource = "/none.mp4"')
-                        .replace('output = "captures"', 'output = "captures"\ncalibration = "cal.json"'))
+    sim_site.write_text(
+        sim_site.read_text()
+        .replace('[gimbal]\nbackend = "sim"', '[gimbal]\nbackend = "grbl"\nport = "/nonexistent/tty"')
+        .replace('[camera]\nbackend = "sim"', '[camera]\nbackend = "opencv"\nsource = "/none.mp4"')
+        .replace('output = "captures"', 'output = "captures"\ncalibration = "cal.json"')
+    )
     Calibration.ideal(320, 180, 800.0, rig_id="absent-rig").save(sim_site.parent / "cal.json")
     with_notify(sim_site, f'webhook_url = "{url}"\nretries = 0\n')
     site = load_site(sim_site)
@@ -254,15 +296,26 @@ def test_a_simulated_night_sends_its_summary(webhook, sim_site):
     assert body["report"].startswith("selfcam report --night 2026-12-04")
 
 
-@pytest.mark.parametrize("table, expected", [
-    ('email_to = ["lab@example.org"]\nwebhook_url = "ftp://x"\nretries = 99\n'
-     'smtp_password_env = "A"\nsmtp_password_file = "b"\n',
-     ["[notify] smtp_host: e-mail to ['lab@example.org'] needs smtp_host", "email_from",
-      "[notify] webhook_url = 'ftp://x': must start with http:// or https://",
-      "[notify] retries = 99: must be in 0..10", "not both"]),
-    ('email_to = ["lab@example.org", "room 12"]\n',
-     ["[notify] email_to = ['lab@example.org', 'room 12']: must be a list of e-mail addresses"]),
-])
+@pytest.mark.parametrize(
+    "table, expected",
+    [
+        (
+            'email_to = ["lab@example.org"]\nwebhook_url = "ftp://x"\nretries = 99\n'
+            'smtp_password_env = "A"\nsmtp_password_file = "b"\n',
+            [
+                "[notify] smtp_host: e-mail to ['lab@example.org'] needs smtp_host",
+                "email_from",
+                "[notify] webhook_url = 'ftp://x': must start with http:// or https://",
+                "[notify] retries = 99: must be in 0..10",
+                "not both",
+            ],
+        ),
+        (
+            'email_to = ["lab@example.org", "room 12"]\n',
+            ["[notify] email_to = ['lab@example.org', 'room 12']: must be a list of e-mail addresses"],
+        ),
+    ],
+)
 def test_bad_notify_settings_name_their_keys(sim_site, table, expected):
     with_notify(sim_site, table)
     with pytest.raises(BadInput) as error:
@@ -279,8 +332,15 @@ def test_no_notify_table_sends_nothing(tmp_path):
 
 def test_env_password_is_never_written_to_the_outbox(tmp_path, monkeypatch):
     monkeypatch.setenv(PASSWORD_ENV, "s3cret")
-    settings = NotifySettings(email_to=("lab@example.org",), email_from="s@example.org", smtp_host="127.0.0.1",
-                              smtp_port=9, smtp_password_env=PASSWORD_ENV, retries=0, timeout_s=2)
+    settings = NotifySettings(
+        email_to=("lab@example.org",),
+        email_from="s@example.org",
+        smtp_host="127.0.0.1",
+        smtp_port=9,
+        smtp_password_env=PASSWORD_ENV,
+        retries=0,
+        timeout_s=2,
+    )
     assert not Notifier(settings, tmp_path).notify(summary())
     kept = "".join(p.read_text() for p in (tmp_path / OUTBOX).glob("*.json"))
     assert "s3cret" not in kept and os.environ[PASSWORD_ENV] == "s3cret"

@@ -24,8 +24,15 @@ def library() -> rp.PhotoLibrary:
     return rp.PhotoLibrary()
 
 
-def pair_at(library, pan: float, tilt: float, scene: str = "cluttered", seed: int = 0,
-            centred: rp.View = RIG_720, offset: rp.View = RIG_720) -> rp.Pair:
+def pair_at(
+    library,
+    pan: float,
+    tilt: float,
+    scene: str = "cluttered",
+    seed: int = 0,
+    centred: rp.View = RIG_720,
+    offset: rp.View = RIG_720,
+) -> rp.Pair:
     """A pair whose offset view is turned by exactly (pan, tilt) from the centred
     one, which looks down at the bench a little off to the side."""
     centred = replace(centred, pan=6.0, tilt=-20.0)
@@ -71,7 +78,7 @@ def test_a_rendered_dot_lands_where_the_truth_says(k1):
     centre = (round((u / w - 0.5) * 16), round((v / w - 0.5) * 16))
     cv2.circle(image, centre, 6 * 16, (255, 255, 255), -1, cv2.LINE_AA, shift=4)
     seen = rp.render(image, canvas, offset)[..., 0].astype(float)
-    ys, xs = np.mgrid[0:seen.shape[0], 0:seen.shape[1]]
+    ys, xs = np.mgrid[0 : seen.shape[0], 0 : seen.shape[1]]
     # Centroid in centre-based pixels, + 0.5 for the module's edge-based ones.
     found = ((xs * seen).sum() / seen.sum() + 0.5, (ys * seen).sum() / seen.sum() + 0.5)
     # The dot was drawn at the nearest 1/16 pixel of the canvas.
@@ -146,14 +153,19 @@ def test_a_portrait_photo_against_a_landscape_one_is_refused(library):
 
 def test_stricter_settings_refuse_a_thin_fit(library):
     pair = pair_at(library, 2.0, 1.0, seed=5, centred=RIG_360, offset=RIG_360)
-    estimate = estimate_offset(pair.centred, pair.offset, settings=OffsetSettings(min_inliers=10 ** 6))
+    estimate = estimate_offset(pair.centred, pair.offset, settings=OffsetSettings(min_inliers=10**6))
     assert not estimate.ok and "too few inliers" in estimate.reason
 
 
 def test_local_distortion_of_a_similarity():
     angle = math.radians(10.0)
-    similarity = np.array([[2 * math.cos(angle), -2 * math.sin(angle), 5.0],
-                           [2 * math.sin(angle), 2 * math.cos(angle), -3.0], [0.0, 0.0, 1.0]])
+    similarity = np.array(
+        [
+            [2 * math.cos(angle), -2 * math.sin(angle), 5.0],
+            [2 * math.sin(angle), 2 * math.cos(angle), -3.0],
+            [0.0, 0.0, 1.0],
+        ]
+    )
     rotation, anisotropy, scale = local_distortion(similarity, (100.0, 50.0))
     assert (rotation, anisotropy, scale) == pytest.approx((10.0, 1.0, 2.0))
     mirror = np.diag([-1.0, 1.0, 1.0])

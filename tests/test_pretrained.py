@@ -58,8 +58,7 @@ def torch_outputs(model: torch.nn.Module, x: np.ndarray) -> dict[str, np.ndarray
 
 
 def max_difference(flax_outputs, torch_outputs_) -> float:
-    return max(float(np.abs(np.asarray(flax_outputs[n]) - torch_outputs_[n]).max())
-               for n in torch_outputs_)
+    return max(float(np.abs(np.asarray(flax_outputs[n]) - torch_outputs_[n]).max()) for n in torch_outputs_)
 
 
 def template(model, in_channels: int) -> dict:
@@ -110,24 +109,27 @@ def test_rgb_weights_in_a_four_channel_net_ignore_the_saliency_channel():
     variables, report = import_state_dict(net, fresh, torchvision_style(state_of(rgb_twin), 128))
     assert report.stem_expanded and report.fresh == ("heads",)
     assert "fc.weight" in report.ignored
-    np.testing.assert_array_equal(variables["params"]["heads"]["pan_dir"]["kernel"],
-                                  fresh["params"]["heads"]["pan_dir"]["kernel"])
+    np.testing.assert_array_equal(
+        variables["params"]["heads"]["pan_dir"]["kernel"], fresh["params"]["heads"]["pan_dir"]["kernel"]
+    )
     # Give the torch twin the Flax net's fresh heads, then compare: with the
     # saliency slice at zero the 4-channel net computes the RGB net exactly.
     exported = export_state_dict(net, variables)
-    rgb_twin.load_state_dict({k: torch.from_numpy(v.copy()) for k, v in exported.items()
-                              if k.startswith("heads.")}, strict=False)
+    rgb_twin.load_state_dict(
+        {k: torch.from_numpy(v.copy()) for k, v in exported.items() if k.startswith("heads.")}, strict=False
+    )
     x = images(4)
-    assert max_difference(jax.jit(net.apply)(variables, x), torch_outputs(rgb_twin, x[..., :3])) \
-        < TOLERANCE
+    assert max_difference(jax.jit(net.apply)(variables, x), torch_outputs(rgb_twin, x[..., :3])) < TOLERANCE
 
 
 def test_mobilenet_stem_is_expanded_too():
     rgb = state_of(torch_twin("mobilenet_v2", 3, width=0.25))
     net = build_frame_to_action("mobilenet_v2", 4, width=0.25)
     plain = {k: v for k, v in rgb.items() if not k.startswith("heads.")}
-    plain |= {"classifier.1.weight": np.zeros((1000, 1280), np.float32),
-              "classifier.1.bias": np.zeros(1000, np.float32)}
+    plain |= {
+        "classifier.1.weight": np.zeros((1000, 1280), np.float32),
+        "classifier.1.bias": np.zeros(1000, np.float32),
+    }
     variables, report = import_state_dict(net, template(net, 4), plain)
     assert report.stem_expanded and report.fresh == ("heads",)
     kernel = variables["params"]["features_0"]["conv"]["kernel"]  # (3, 3, 4, out)
@@ -160,6 +162,7 @@ def test_files_import_like_the_state_dict(tiny, tmp_path, suffix):
         torch.save({"state_dict": twin.state_dict()}, path)  # a wrapped checkpoint
     else:
         from safetensors.torch import save_file
+
         save_file({k: v.contiguous() for k, v in twin.state_dict().items()}, str(path))
     from_file, _ = load_pretrained(net, fresh, path)
     from_dict, _ = import_state_dict(net, fresh, state_of(twin))
@@ -211,10 +214,11 @@ def test_torchvision_resnet_initialises_the_saliency_backbone():
     fresh = template(saliency, 3)
     variables, report = import_state_dict(saliency, fresh, plain)
     assert report.fresh == ("decoder",) and "fc.weight" in report.ignored
-    np.testing.assert_array_equal(variables["params"]["encoder"]["layer2_0"]["conv1"]["kernel"],
-                                  plain["layer2.0.conv1.weight"].transpose(2, 3, 1, 0))
-    np.testing.assert_array_equal(variables["batch_stats"]["encoder"]["bn1"]["var"],
-                                  plain["bn1.running_var"])
+    np.testing.assert_array_equal(
+        variables["params"]["encoder"]["layer2_0"]["conv1"]["kernel"],
+        plain["layer2.0.conv1.weight"].transpose(2, 3, 1, 0),
+    )
+    np.testing.assert_array_equal(variables["batch_stats"]["encoder"]["bn1"]["var"], plain["bn1.running_var"])
 
 
 def test_saliency_pipeline_parity():
@@ -226,7 +230,8 @@ def test_saliency_pipeline_parity():
     saliency, net = build_saliency("resnet18", 0.25), build_frame_to_action("resnet18", 4, width=0.125)
     variables = {
         "saliency": import_state_dict(saliency, template(saliency, 3), state_of(saliency_twin))[0],
-        "network": import_state_dict(net, template(net, 4), state_of(network_twin))[0]}
+        "network": import_state_dict(net, template(net, 4), state_of(network_twin))[0],
+    }
     frames = np.random.default_rng(3).integers(0, 256, (2, SIZE, SIZE, 3)).astype(np.float32)
     outputs, produced = jax.jit(SaliencyAugmentedNet(net, saliency).apply)(variables, frames)
     twin = reference.SaliencyAugmented(network_twin, saliency_twin).eval()

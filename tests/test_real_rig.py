@@ -12,6 +12,7 @@ from scheduler.cli import main
 
 pytestmark = pytest.mark.timeout(90)
 
+
 def test_rig_check_reports_firmware_position_frame_and_calibration(real_site, capsys):
     site, _ = real_site
     assert main(["rig", "check", "--site", str(site)]) == 0

@@ -49,8 +49,11 @@ def eventful_night(sim_site: Path) -> Path:
     stops), and the rerun that completes it."""
     site = load_site(shrink(sim_site))
     request = NightRequest(site, load_roster(site.roster_path, site.limits), NIGHT, 7)
-    hooks = NightHooks(build_rig=faulty_rigs([Fault("dropout", at_call=2)], [], []),
-                       wrap_policy=lambda p: MisbehavingPolicy(p, "nan"), free_bytes=DiskGauge(passes=1))
+    hooks = NightHooks(
+        build_rig=faulty_rigs([Fault("dropout", at_call=2)], [], []),
+        wrap_policy=lambda p: MisbehavingPolicy(p, "nan"),
+        free_bytes=DiskGauge(passes=1),
+    )
     assert run_night(request, hooks=hooks).progress.stopped == "disk"
     assert run_night(request).complete
     return sim_site
@@ -94,6 +97,7 @@ def test_the_report_names_plants_never_reached_when_a_night_stopped(sim_site, ca
 
 # -- PlantCV --------------------------------------------------------------------------------------
 
+
 def test_the_plantcv_template_parses_selfcam_file_names(eventful_night):
     """PlantCV's filename parser (plantcv.parallel.parsers): a single-character
     delimiter splits the name without its extension, the pieces must be as
@@ -106,8 +110,11 @@ def test_the_plantcv_template_parses_selfcam_file_names(eventful_night):
     assert (REPO / config["workflow"]).is_file()
     assert set(config["filename_metadata"]) <= set(config["metadata_terms"])
     captures = eventful_night.parent / "captures"
-    images = [p for p in captures.rglob(f"*.{config['imgformat']}")
-              if not re.search(r"/\.\w", str(p.relative_to(captures.parent)))]
+    images = [
+        p
+        for p in captures.rglob(f"*.{config['imgformat']}")
+        if not re.search(r"/\.\w", str(p.relative_to(captures.parent)))
+    ]
     assert len(images) == 3  # the report wrote no PNG for PlantCV to trip over
     for image in images:
         parts = image.stem.split(config["delimiter"])

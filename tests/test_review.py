@@ -20,8 +20,19 @@ from validation.problems import BadInput
 
 
 def row(image: str, **changes) -> LabelRow:
-    values = dict(image=image, object_id="mug", scene_id="desk", subset="train", is_plant=False,
-                  x_px=120.0, y_px=-60.0, width=640, height=480, zoom=6, source="phone")
+    values = dict(
+        image=image,
+        object_id="mug",
+        scene_id="desk",
+        subset="train",
+        is_plant=False,
+        x_px=120.0,
+        y_px=-60.0,
+        width=640,
+        height=480,
+        zoom=6,
+        source="phone",
+    )
     values.update(changes)
     return LabelRow.from_pixels(**values)
 
@@ -77,7 +88,7 @@ def test_piped_ids_with_a_bad_line_are_refused_whole():
 
 
 def has_colour_near(image: np.ndarray, x: int, y: int, colour: tuple[int, int, int], radius: int = 2) -> bool:
-    patch = image[y - radius:y + radius + 1, x - radius:x + radius + 1].astype(int)
+    patch = image[y - radius : y + radius + 1, x - radius : x + radius + 1].astype(int)
     return bool(np.abs(patch - colour).sum(axis=2).min() < 60)
 
 
@@ -101,8 +112,7 @@ def test_contact_sheets_mark_broken_images_and_replace_stale_pages(labelled, tmp
     out.mkdir()
     (out / "sheet_009.png").write_bytes(b"old")
     (out / "notes.txt").write_text("mine")
-    pages, troubled = review.contact_sheets(rows, labelled, out, review.Layout(columns=2, rows=2),
-                                            progress=False)
+    pages, troubled = review.contact_sheets(rows, labelled, out, review.Layout(columns=2, rows=2), progress=False)
     assert [p.name for p in pages] == ["sheet_001.png", "sheet_002.png"]
     assert sorted(p.name for p in out.iterdir()) == ["notes.txt", "sheet_001.png", "sheet_002.png"]
     assert cv2.imread(str(pages[0])).shape[1] == 2 * (320 + 8)
@@ -130,8 +140,11 @@ def test_review_drops_piped_ids_and_never_touches_the_original(labelled, monkeyp
     assert [r.image for r in read_labels(clean)] == ["images/mug_0.png", "images/mug_2.png", "images/mug_3.png"]
     log = labelled.with_name("labels.removed.csv").read_text().splitlines()
     assert log[0] == ",".join(review.LOG_COLUMNS)
-    assert [line.split(",")[:2] for line in log[1:]] == [["2", "images/mug_1.png"], ["5", "images/gone.png"],
-                                                          ["6", "images/small.png"]]
+    assert [line.split(",")[:2] for line in log[1:]] == [
+        ["2", "images/mug_1.png"],
+        ["5", "images/gone.png"],
+        ["6", "images/small.png"],
+    ]
     assert "files broken" in log[2] and "dropped at the prompt" in log[1]
     assert (labelled.parent / "labels_review" / "sheet_001.png").exists()
 

@@ -40,7 +40,7 @@ def test_a_good_roster_loads(tmp_path):
 
 
 def test_toml_syntax_error_names_the_line(tmp_path):
-    (message,) = problems_of(tmp_path, GOOD + 'zoom = \n')
+    (message,) = problems_of(tmp_path, GOOD + "zoom = \n")
     assert "roster.toml:8:" in message and "TOML syntax error" in message
 
 
@@ -67,7 +67,7 @@ def test_wrong_types(tmp_path):
 
 
 def test_missing_and_unknown_keys(tmp_path):
-    messages = problems_of(tmp_path, GOOD.replace("zoom = 4\n", "colour = \"green\"\n"))
+    messages = problems_of(tmp_path, GOOD.replace("zoom = 4\n", 'colour = "green"\n'))
     assert any(":2: [A1] zoom: missing required key 'zoom'" in m for m in messages)
     assert any(":7: [A1] colour = 'green': unknown key in [plant]; allowed: id, name" in m for m in messages)
 
@@ -107,12 +107,19 @@ def test_edits_keep_comments_and_order(tmp_path):
     assert [p.id for p in roster_file.load_roster(path, LIMITS).plants] == ["A1"]
 
 
-@pytest.mark.parametrize("edit", [
-    lambda path: roster_file.edit_plant(path, LIMITS, "A1", {"pan": 500.0}),
-    lambda path: roster_file.add_plant(path, LIMITS, {"id": "A1", "name": "dup", "pan": 0.0, "tilt": 0.0, "zoom": 0}),
-    lambda path: roster_file.add_plant(path, LIMITS, {"id": "bad id", "name": "x", "pan": 0.0, "tilt": 0.0, "zoom": 0}),
-    lambda path: roster_file.remove_plant(path, LIMITS, "nope"),
-])
+@pytest.mark.parametrize(
+    "edit",
+    [
+        lambda path: roster_file.edit_plant(path, LIMITS, "A1", {"pan": 500.0}),
+        lambda path: roster_file.add_plant(
+            path, LIMITS, {"id": "A1", "name": "dup", "pan": 0.0, "tilt": 0.0, "zoom": 0}
+        ),
+        lambda path: roster_file.add_plant(
+            path, LIMITS, {"id": "bad id", "name": "x", "pan": 0.0, "tilt": 0.0, "zoom": 0}
+        ),
+        lambda path: roster_file.remove_plant(path, LIMITS, "nope"),
+    ],
+)
 def test_a_failed_edit_never_rewrites_the_file(tmp_path, edit):
     path = tmp_path / "roster.toml"
     path.write_text(GOOD)
@@ -126,8 +133,30 @@ def test_a_failed_edit_never_rewrites_the_file(tmp_path, edit):
 def test_roster_cli_add_edit_list_remove(tmp_path, sim_site, capsys):
     roster = str(sim_site.parent / "roster.toml")
     site = ["--site", str(sim_site)]
-    assert main(["roster", "add", "--roster", roster, *site, "--id", "C1", "--name", "Tomato #1",
-                 "--pan", "20", "--tilt", "-30", "--zoom", "5", "--species", "Solanum lycopersicum"]) == 0
+    assert (
+        main(
+            [
+                "roster",
+                "add",
+                "--roster",
+                roster,
+                *site,
+                "--id",
+                "C1",
+                "--name",
+                "Tomato #1",
+                "--pan",
+                "20",
+                "--tilt",
+                "-30",
+                "--zoom",
+                "5",
+                "--species",
+                "Solanum lycopersicum",
+            ]
+        )
+        == 0
+    )
     assert main(["roster", "edit", "C1", "--roster", roster, *site, "--disable", "--notes", "resting"]) == 0
     assert main(["roster", "list", roster, *site]) == 0
     listing = capsys.readouterr().out

@@ -23,7 +23,7 @@ class StillCamera:
     def __init__(self):
         yy, xx = np.mgrid[:180, :320]
         self.image = np.full((180, 320, 3), 128, np.uint8)
-        self.image[(xx - 160) ** 2 + (yy - 90) ** 2 <= 20 ** 2] = (40, 170, 60)
+        self.image[(xx - 160) ** 2 + (yy - 90) ** 2 <= 20**2] = (40, 170, 60)
 
     def grab(self, not_before=None):
         return self.image.copy()
@@ -51,7 +51,7 @@ def test_growth_areas_agree_between_the_crop_and_the_upsampled_view(level):
     view = rig.frame()
     _, from_view = projected_area(view, level)
     _, from_crop = projected_area(rig.last_view_pixels(), level, sensor_width=320)
-    assert from_crop == pytest.approx(np.pi * 20 ** 2, rel=0.03)
+    assert from_crop == pytest.approx(np.pi * 20**2, rel=0.03)
     assert from_view == pytest.approx(from_crop, rel=0.03)
 
 

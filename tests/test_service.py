@@ -87,6 +87,7 @@ def down_since(site_path: Path, next_run_time: dt.datetime) -> None:
 
 # -- the trigger and the store -------------------------------------------------------------------
 
+
 def test_the_trigger_is_the_site_schedule_in_the_site_timezone(sim_site):
     site = load_site(scheduled_site(sim_site, hour=21, minute=30, day_of_week="mon-fri"))
     trigger = night_trigger(site)
@@ -138,6 +139,7 @@ def _run_due_jobs(site_path: Path, timeout: float = 90.0) -> list:
     def listen(event) -> None:
         events.append(event)
         done.set()
+
     scheduler.add_listener(listen, EVENT_JOB_EXECUTED | EVENT_JOB_MISSED | EVENT_JOB_ERROR)
     scheduler.start()
     assert done.wait(timeout)
@@ -178,8 +180,9 @@ def test_last_fire_time_is_the_latest_within_the_grace_window():
     trigger, zone = CronTrigger(hour=22, minute=0, timezone=LONDON), LONDON
     evening = dt.datetime(2026, 12, 8, 23, 30, tzinfo=zone)
     assert last_fire_time(trigger, evening, 6 * 3600) == dt.datetime(2026, 12, 8, 22, 0, tzinfo=zone)
-    assert last_fire_time(trigger, dt.datetime(2026, 12, 9, 3, 59, tzinfo=zone), 6 * 3600) == \
-        dt.datetime(2026, 12, 8, 22, 0, tzinfo=zone)
+    assert last_fire_time(trigger, dt.datetime(2026, 12, 9, 3, 59, tzinfo=zone), 6 * 3600) == dt.datetime(
+        2026, 12, 8, 22, 0, tzinfo=zone
+    )
     assert last_fire_time(trigger, dt.datetime(2026, 12, 9, 4, 1, tzinfo=zone), 6 * 3600) is None
     assert last_fire_time(trigger, dt.datetime(2026, 12, 8, 21, 59, tzinfo=zone), 6 * 3600) is None
 
@@ -208,6 +211,7 @@ def test_a_night_a_person_ran_after_the_missed_time_is_not_caught_up_again(sim_s
 
 # -- locks ----------------------------------------------------------------------------------------
 
+
 def test_a_night_refuses_to_drive_a_rig_someone_else_drives(sim_site, capsys):
     site = load_site(scheduled_site(sim_site, hour=22, minute=0))
     with exclusive(state_dir(site) / RIG_LOCK, "a test holding the rig"):
@@ -219,9 +223,14 @@ def test_a_night_refuses_to_drive_a_rig_someone_else_drives(sim_site, capsys):
 
 # -- the real service ------------------------------------------------------------------------------
 
+
 def _start_service(site: Path, log: Path) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "scheduler.cli", "schedule", "--site", str(site)], cwd=REPO,
-                            stdout=open(log, "a"), stderr=subprocess.STDOUT)
+    return subprocess.Popen(
+        [sys.executable, "-m", "scheduler.cli", "schedule", "--site", str(site)],
+        cwd=REPO,
+        stdout=open(log, "a"),
+        stderr=subprocess.STDOUT,
+    )
 
 
 def _wait_for(condition, timeout: float = 90.0, what: str = "") -> None:
@@ -232,8 +241,13 @@ def _wait_for(condition, timeout: float = 90.0, what: str = "") -> None:
 
 
 def _status(site: Path) -> dict:
-    done = subprocess.run([sys.executable, "-m", "scheduler.cli", "schedule", "--site", str(site), "--status",
-                           "--json"], cwd=REPO, capture_output=True, text=True, timeout=60)
+    done = subprocess.run(
+        [sys.executable, "-m", "scheduler.cli", "schedule", "--site", str(site), "--status", "--json"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert done.returncode == 0, done.stderr
     return json.loads(done.stdout)
 
@@ -261,8 +275,13 @@ def test_the_service_runs_a_missed_night_stops_on_sigterm_and_takes_it_up_on_res
         assert status["scheduler"].startswith("pid ") and status["last_night"]["state"] == "finished"
         assert status["next_run"] == (fire + dt.timedelta(days=1)).isoformat()
         assert status["last_job"]["result"] == "finished" and status["last_job"]["night"] == fire.date().isoformat()
-        rival = subprocess.run([sys.executable, "-m", "scheduler.cli", "schedule", "--site", str(site_path)],
-                               cwd=REPO, capture_output=True, text=True, timeout=60)
+        rival = subprocess.run(
+            [sys.executable, "-m", "scheduler.cli", "schedule", "--site", str(site_path)],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
         assert rival.returncode == 1 and "another scheduler serves this site" in rival.stderr
     finally:
         second.send_signal(signal.SIGTERM)

@@ -24,9 +24,12 @@ def test_the_example_site_loads(example_configs):
 
 
 def test_every_problem_is_named(tmp_path):
-    text = (SITE_TEMPLATE.replace('"Europe/London"', '"Mars/Olympus"').replace('backend = "sim"\npan_min',
-                                                                               'backend = "stepper"\npan_min')
-            .replace("width = 640", "width = 'wide'") + "\n[lens]\nf = 12\n")
+    text = (
+        SITE_TEMPLATE.replace('"Europe/London"', '"Mars/Olympus"')
+        .replace('backend = "sim"\npan_min', 'backend = "stepper"\npan_min')
+        .replace("width = 640", "width = 'wide'")
+        + "\n[lens]\nf = 12\n"
+    )
     found = problems(tmp_path, text)
     assert any(":5: [site] timezone = 'Mars/Olympus': must be an IANA timezone name" in m for m in found)
     assert any("[gimbal] backend = 'stepper': must be one of: sim, grbl, sketch" in m for m in found)
@@ -35,8 +38,9 @@ def test_every_problem_is_named(tmp_path):
 
 
 def test_limits_must_be_ordered_and_real_gimbals_need_a_port(tmp_path):
-    text = SITE_TEMPLATE.replace("pan_min = -60.0", "pan_min = 70.0").replace('backend = "sim"\npan_min',
-                                                                              'backend = "grbl"\npan_min')
+    text = SITE_TEMPLATE.replace("pan_min = -60.0", "pan_min = 70.0").replace(
+        'backend = "sim"\npan_min', 'backend = "grbl"\npan_min'
+    )
     found = problems(tmp_path, text)
     assert any("[gimbal] pan_min = 70.0: pan_min must be below pan_max" in m for m in found)
     assert any("the grbl gimbal needs a serial port" in m for m in found)

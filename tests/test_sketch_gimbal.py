@@ -55,14 +55,17 @@ def build() -> Path:
     """The sketch's ELF and the harness, built once per version of their sources."""
     missing = missing_packages()
     if missing:
-        pytest.skip(f"the sketch tests need the Debian packages {' '.join(missing)}: run "
-                    f"scripts/install-system-deps.sh as root (or apt-get install {' '.join(missing)})")
+        pytest.skip(
+            f"the sketch tests need the Debian packages {' '.join(missing)}: run "
+            f"scripts/install-system-deps.sh as root (or apt-get install {' '.join(missing)})"
+        )
     digest = hashlib.sha256(b"".join((FIRMWARE / name).read_bytes() for name in BUILD_INPUTS)).hexdigest()
     out = FIRMWARE / "build" / f"sim-{digest[:16]}"
     if not ((out / "gimbal.elf").exists() and (out / "simavr_pty").exists()):
         tmp = out.with_name(f".tmp-{digest[:16]}-{os.getpid()}")
-        result = subprocess.run(["make", "-C", str(FIRMWARE), f"BUILD={tmp}", "firmware", "harness"],
-                                capture_output=True, text=True)
+        result = subprocess.run(
+            ["make", "-C", str(FIRMWARE), f"BUILD={tmp}", "firmware", "harness"], capture_output=True, text=True
+        )
         if result.returncode != 0:
             pytest.fail(f"building the sketch and harness failed:\n{result.stdout}\n{result.stderr}")
         try:
@@ -79,7 +82,10 @@ class SimBoard:
         self.port = str(link)
         self._process = subprocess.Popen(
             [str(build_dir / "simavr_pty"), "--link", self.port, *options, str(build_dir / "gimbal.elf")],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
         self._events: queue.Queue[list[str]] = queue.Queue()
         threading.Thread(target=self._pump, daemon=True).start()
         self.next_event("PTY")
@@ -98,8 +104,10 @@ class SimBoard:
                 break
             if fields and fields[0] == kind:
                 return dict(f.split("=", 1) if "=" in f else ("value", f) for f in fields[1:])
-        raise AssertionError(f"no {kind} event from the harness within {timeout} s "
-                             f"(exit code {self._process.poll()}, stderr: {self._stderr()})")
+        raise AssertionError(
+            f"no {kind} event from the harness within {timeout} s "
+            f"(exit code {self._process.poll()}, stderr: {self._stderr()})"
+        )
 
     def motion(self, timeout: float = 10.0) -> dict[str, int]:
         return {k: int(v) for k, v in self.next_event("MOTION", timeout).items()}
@@ -143,6 +151,7 @@ def trapezoid_seconds(steps: int, speed: float, accel: float) -> float:
 
 
 # ---- the real sketch ----------------------------------------------------------
+
 
 def test_connects_after_the_reset_and_reports_the_banner(gimbal):
     info = gimbal.describe()
@@ -330,6 +339,7 @@ def test_a_board_that_does_not_reset_on_open_is_asked_who_it_is(build, tmp_path)
 
 # ---- ports that are not the sketch -------------------------------------------
 
+
 def open_descriptors() -> set[str]:
     return set(os.listdir("/proc/self/fd"))
 
@@ -368,8 +378,11 @@ class BannerCutByTheOpen(FakeDevice):
         os.write(self.master, b"power-on\r\n")
         while not self._stop.wait(0.01):
             if select.select([self.master], [], [], 0)[0] and b"I\n" in os.read(self.master, 1024):
-                os.write(self.master, b"ok selfcam-gimbal 1.0 speed=2000,2000 accel=8000,8000 "
-                                      b"limits=-841,841,-1404,351 position=power-on\r\n")
+                os.write(
+                    self.master,
+                    b"ok selfcam-gimbal 1.0 speed=2000,2000 accel=8000,8000 "
+                    b"limits=-841,841,-1404,351 position=power-on\r\n",
+                )
 
 
 def test_a_banner_cut_by_the_open_is_not_taken_for_another_device():
@@ -382,10 +395,13 @@ def test_a_banner_cut_by_the_open_is_not_taken_for_another_device():
         device.close()
 
 
-@pytest.mark.parametrize("chatter, hint", [
-    (b"Grbl 1.1h ['$' for help]\r\n", 'gimbal.backend = "grbl"'),
-    (b"\x00\xfe\x13 T=23.5C\r\n", "flash firmware/gimbal/gimbal.ino"),
-])
+@pytest.mark.parametrize(
+    "chatter, hint",
+    [
+        (b"Grbl 1.1h ['$' for help]\r\n", 'gimbal.backend = "grbl"'),
+        (b"\x00\xfe\x13 T=23.5C\r\n", "flash firmware/gimbal/gimbal.ino"),
+    ],
+)
 def test_a_device_that_is_not_the_sketch_is_named_as_such(chatter, hint):
     device = FakeDevice(chatter)
     try:

@@ -22,13 +22,16 @@ pytestmark = pytest.mark.timeout(120)
 
 def sketch_rigs(board: SimBoard, reconnect_timeout: float) -> NightHooks:
     """The simulated rig with its gimbal swapped for the sketch driver on ``board``."""
+
     def build_with_sketch(site, roster, day):
         built = build_rig(site, roster, day)
         rig, camera = built.rig, built.rig.camera
         gimbal = SketchGimbal(board.port, site.limits, site.steps, profile=FAST, reconnect_timeout=reconnect_timeout)
-        camera = SimCamera(camera.world, gimbal, rig.zoom, rig.clock, camera.width, camera.height,
-                           day=camera.day, seed=camera.seed)
+        camera = SimCamera(
+            camera.world, gimbal, rig.zoom, rig.clock, camera.width, camera.height, day=camera.day, seed=camera.seed
+        )
         return dataclasses.replace(built, rig=Rig(camera, gimbal, rig.zoom, rig.clock))
+
     return NightHooks(build_rig=build_with_sketch)
 
 

@@ -45,7 +45,7 @@ def test_the_plan_covers_the_images_and_splits_by_object_and_scene():
 def test_plans_are_deterministic_and_a_larger_set_extends_a_smaller_one():
     small, large = plan_scenes(SynthRecipe(images=300)), plan_scenes(SynthRecipe(images=3000))
     assert plan_scenes(SynthRecipe(images=300)) == small
-    assert [replace(p, subsets=()) for p in small] == [replace(p, subsets=()) for p in large[:len(small)]]
+    assert [replace(p, subsets=()) for p in small] == [replace(p, subsets=()) for p in large[: len(small)]]
     other_seed = plan_scenes(SynthRecipe(images=300, seed=1))
     assert not {p.scene_id for p in small} & {p.scene_id for p in other_seed}
     assert {s for p in plan_scenes(SynthRecipe(images=300, test_share=1.0)) for s in p.subsets} == {"test"}
@@ -113,8 +113,10 @@ def test_running_again_resumes_and_other_settings_are_refused(tiny_set, tmp_path
 def test_the_recipe_rebuilds_the_set_exactly_with_two_workers(tiny_set, tmp_path, capsys):
     root, _ = tiny_set
     copy = tmp_path / "copy"
-    assert main(["synth", "--out", str(copy), "--recipe", str(root / "recipe.json"), "--workers", "2",
-                 "--no-progress"]) == 0
+    assert (
+        main(["synth", "--out", str(copy), "--recipe", str(root / "recipe.json"), "--workers", "2", "--no-progress"])
+        == 0
+    )
     assert "12 images of 2 objects in 2 scenes" in capsys.readouterr().out
     assert (copy / "labels.csv").read_text() == (root / "labels.csv").read_text()
     for path in sorted((root / "images").rglob("*.png"))[:4]:

@@ -85,12 +85,14 @@ def test_lr_drops_tenfold_at_half_the_epochs():
 
 def leaves(folder: Path):
     from selfcam_jax.checkpoint import load_variables
+
     return jax.tree.leaves(load_variables(folder))
 
 
 @pytest.mark.slow
 def test_two_stage_run_writes_the_run_folder_and_loads_as_a_policy(tmp_path, labels):
     from selfcam_jax.learned import LearnedPolicy
+
     run = tmp_path / "run"
     description = train(tiny_config(tmp_path, labels, saliency=True, epochs=1), run, RunOptions(quiet=True))
     for name in ("config.toml", "model.json", "metrics.csv", "metrics.json", "curves.png"):
@@ -111,7 +113,9 @@ def shrunk(preset: Path, labels: Path):
     return load_config(preset).with_changes(
         data={"labels": str(labels), "image_size": 32, "batch_size": 4, "workers": 1},
         saliency={"width": 0.0625, "epochs": 1, "batch_size": 4, "pretrained": "", "from_run": ""},
-        network={"width": 0.0625, "pretrained": ""}, train={"epochs": 1, "dtype": "float32"})
+        network={"width": 0.0625, "pretrained": ""},
+        train={"epochs": 1, "dtype": "float32"},
+    )
 
 
 def distinct_presets() -> list[Path]:
@@ -153,6 +157,7 @@ def test_killed_and_restarted_run_ends_where_an_uninterrupted_one_does(tmp_path,
 
 def test_a_run_folder_refuses_another_config(tmp_path, labels):
     from selfcam_jax.train import prepare_run_folder
+
     prepare_run_folder(tmp_path / "run", tiny_config(tmp_path, labels, epochs=2))
     with pytest.raises(BadInput, match="another config"):
         prepare_run_folder(tmp_path / "run", tiny_config(tmp_path, labels, epochs=3))
@@ -200,12 +205,11 @@ def test_two_devices_train_like_one_on_the_same_global_batch(tmp_path, labels):
     assert config.data.batch_size % 2 == 0
     found = {}
     for devices in (1, 2):
-        env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}",
-               "JAX_PLATFORMS": "cpu"}
-        script = DEVICE_RUN.format(tests=str(REPO / "tests"), devices=devices,
-                                   config=str(tmp_path / "tiny.toml"))
-        done = subprocess.run([sys.executable, "-c", script], env=env, cwd=REPO, capture_output=True,
-                              text=True, timeout=300)
+        env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}", "JAX_PLATFORMS": "cpu"}
+        script = DEVICE_RUN.format(tests=str(REPO / "tests"), devices=devices, config=str(tmp_path / "tiny.toml"))
+        done = subprocess.run(
+            [sys.executable, "-c", script], env=env, cwd=REPO, capture_output=True, text=True, timeout=300
+        )
         assert done.returncode == 0, done.stderr[-3000:]
         found[devices] = json.loads(done.stdout.strip().splitlines()[-1])
     assert found[1][0] == 1 and found[2][0] == 2  # the batch really was split over 2 devices
@@ -215,17 +219,18 @@ def test_two_devices_train_like_one_on_the_same_global_batch(tmp_path, labels):
 @pytest.mark.slow
 def test_ship_model_swaps_in_a_run_with_its_recipe_and_reports(tmp_path, labels):
     import importlib.util
+
     spec = importlib.util.spec_from_file_location("ship_model", REPO / "scripts" / "ship_model.py")
     ship_model = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(ship_model)
     import shutil
 
     from selfcam_jax import load_policy
+
     data = tmp_path / "data"
     shutil.copytree(labels.parent, data)
     labels = data / labels.name
-    (data / "recipe.json").write_text(json.dumps({"images": 48, "width": 96, "height": 54, "seed": 0,
-                                                  "scenes": []}))
+    (data / "recipe.json").write_text(json.dumps({"images": 48, "width": 96, "height": 54, "seed": 0, "scenes": []}))
     run = tmp_path / "run"
     train(tiny_config(tmp_path, labels, epochs=1), run, RunOptions(quiet=True))
     into = tmp_path / "shipped"

@@ -16,8 +16,7 @@ from rig.sim.world import View, World, WorldConfig
 
 @pytest.fixture(scope="module")
 def world() -> World:
-    return World.for_roster([("P1", 0.0, -35.0), ("P2", 10.0, -30.0)], seed=3,
-                            config=WorldConfig(clutter=5))
+    return World.for_roster([("P1", 0.0, -35.0), ("P2", 10.0, -30.0)], seed=3, config=WorldConfig(clutter=5))
 
 
 def test_world_point_projects_where_K_R_says(world):
@@ -30,8 +29,9 @@ def test_world_point_projects_where_K_R_says(world):
     assert (u, v) == pytest.approx(tuple(expected[:2] / expected[2]), abs=1e-9)
     # The optical axis meets the image centre.
     axis = geometry.camera_to_world(view.pan, view.tilt)[:, 2]
-    assert tuple(geometry.project(K, view.pan, view.tilt, world.centre, (world.centre + axis)[None])[0]) == \
-        pytest.approx((640.0, 360.0))
+    assert tuple(
+        geometry.project(K, view.pan, view.tilt, world.centre, (world.centre + axis)[None])[0]
+    ) == pytest.approx((640.0, 360.0))
 
 
 def test_zoom_level_scales_the_focal_length(world):
@@ -52,8 +52,9 @@ def test_panning_by_the_offset_angle_recentres_within_one_step(world, tilt, pixe
     dx = (pixel[0] - 960) / 960
     dy = -(pixel[1] - 540) / 540
     calibration = Calibration.ideal(1920, 1080, 4800.0)
-    pan, tilt_new = calibration.offset_to_target(dx, dy, width=1920, height=1080, zoom_level=0,
-                                                 pan=view.pan, tilt=view.tilt)
+    pan, tilt_new = calibration.offset_to_target(
+        dx, dy, width=1920, height=1080, zoom_level=0, pan=view.pan, tilt=view.tilt
+    )
     pan, tilt_new = steps.quantise(pan, tilt_new)
     u, v = geometry.project(K, pan, tilt_new, world.centre, target_world[None])[0]
     # One step is 0.107° of pan and 0.057° of tilt: that many pixels at f = 4800.
@@ -93,8 +94,9 @@ def test_rendering_is_deterministic_from_the_seed():
     a = World.for_roster([("P1", 0.0, -35.0)], seed=11, config=WorldConfig(clutter=5))
     b = World.for_roster([("P1", 0.0, -35.0)], seed=11, config=WorldConfig(clutter=5))
     view = View(0.0, -35.0, 2, 320, 180)
-    np.testing.assert_array_equal(a.render(view, 3, np.random.default_rng(1)),
-                                  b.render(view, 3, np.random.default_rng(1)))
+    np.testing.assert_array_equal(
+        a.render(view, 3, np.random.default_rng(1)), b.render(view, 3, np.random.default_rng(1))
+    )
 
 
 def test_gimbal_quantises_to_steps_and_enforces_limits():

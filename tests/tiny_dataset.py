@@ -15,8 +15,9 @@ from rig.zoom import framing_level
 from selfcam_data.labels import LabelRow, write_labels
 
 
-def draw_frame(rng: np.random.Generator, width: int, height: int, dx: float, dy: float,
-               radius: int, is_plant: bool) -> tuple[np.ndarray, np.ndarray]:
+def draw_frame(
+    rng: np.random.Generator, width: int, height: int, dx: float, dy: float, radius: int, is_plant: bool
+) -> tuple[np.ndarray, np.ndarray]:
     """(BGR frame, 0/255 mask) with the subject's box centred at offset (dx, dy)."""
     frame = rng.integers(40, 200, (height // 4 + 1, width // 4 + 1, 3)).astype(np.uint8)
     frame = cv2.resize(frame, (width, height), interpolation=cv2.INTER_NEAREST)
@@ -33,8 +34,15 @@ def draw_frame(rng: np.random.Generator, width: int, height: int, dx: float, dy:
     return frame, mask
 
 
-def make_dataset(folder: Path, objects: int = 8, views: int = 6, width: int = 96, height: int = 54,
-                 seed: int = 0, test_objects: int = 2) -> Path:
+def make_dataset(
+    folder: Path,
+    objects: int = 8,
+    views: int = 6,
+    width: int = 96,
+    height: int = 54,
+    seed: int = 0,
+    test_objects: int = 2,
+) -> Path:
     """Write the data set and return its labels.csv. Every third view is
     close to the centre (so zoom labels apply); the last ``test_objects``
     objects form the test subset."""
@@ -59,10 +67,23 @@ def make_dataset(folder: Path, objects: int = 8, views: int = 6, width: int = 96
             # The label is the drawn centre, rounded to the pixel as drawn.
             x_px = round(width / 2 + dx * width / 2) - width / 2
             y_px = -(round(height / 2 - dy * height / 2) - height / 2)
-            rows.append(LabelRow.from_pixels(
-                x_px=x_px, y_px=y_px, width=width, height=height, image=relative.as_posix(),
-                object_id=object_id, scene_id=scene, subset=subset, is_plant=is_plant,
-                zoom=optimal, source="sim", true_dx=x_px / (width / 2), true_dy=y_px / (height / 2)))
+            rows.append(
+                LabelRow.from_pixels(
+                    x_px=x_px,
+                    y_px=y_px,
+                    width=width,
+                    height=height,
+                    image=relative.as_posix(),
+                    object_id=object_id,
+                    scene_id=scene,
+                    subset=subset,
+                    is_plant=is_plant,
+                    zoom=optimal,
+                    source="sim",
+                    true_dx=x_px / (width / 2),
+                    true_dy=y_px / (height / 2),
+                )
+            )
     csv_path = folder / "labels.csv"
     write_labels(csv_path, rows)
     return csv_path

@@ -45,8 +45,15 @@ class ProblemList:
     source: str
     problems: list[Problem] = field(default_factory=list)
 
-    def add(self, message: str, *, line: int | None = None, item: str | None = None,
-            key: str | None = None, value: Any = None) -> None:
+    def add(
+        self,
+        message: str,
+        *,
+        line: int | None = None,
+        item: str | None = None,
+        key: str | None = None,
+        value: Any = None,
+    ) -> None:
         self.problems.append(Problem(self.source, message, line, item, key, value))
 
     def raise_if_any(self) -> None:

@@ -92,21 +92,39 @@ class Field:
 
 
 def _type_names(types: tuple[type, ...]) -> str:
-    names = {str: "a string", int: "an integer", float: "a number", bool: "true or false",
-             list: "a list", dict: "a table"}
+    names = {
+        str: "a string",
+        int: "an integer",
+        float: "a number",
+        bool: "true or false",
+        list: "a list",
+        dict: "a table",
+    }
     return " or ".join(names.get(t, t.__name__) for t in types)
 
 
-def check_table(table: dict[str, Any], schema: dict[str, Field], problems: ProblemList, lines: KeyLines | None,
-                table_name: str, index: int = 0, item: str | None = None) -> dict[str, Any]:
+def check_table(
+    table: dict[str, Any],
+    schema: dict[str, Field],
+    problems: ProblemList,
+    lines: KeyLines | None,
+    table_name: str,
+    index: int = 0,
+    item: str | None = None,
+) -> dict[str, Any]:
     """Check one table against its schema; return it with defaults filled in.
     ``lines`` is None for a table that is not from a TOML text (a JSON object)."""
     checked: dict[str, Any] = {}
     for key, value in table.items():
         line = lines.key_line(table_name, index, key) if lines else None
         if key not in schema:
-            problems.add(f"unknown key in [{table_name}]; allowed: {', '.join(schema)}",
-                         line=line, item=item, key=key, value=value)
+            problems.add(
+                f"unknown key in [{table_name}]; allowed: {', '.join(schema)}",
+                line=line,
+                item=item,
+                key=key,
+                value=value,
+            )
             continue
         problem = schema[key].problem(value)
         if problem:
@@ -117,8 +135,12 @@ def check_table(table: dict[str, Any], schema: dict[str, Field], problems: Probl
         if key in table:
             continue
         if field.required:
-            problems.add(f"missing required key {key!r} in [{table_name}]",
-                         line=lines.table_line(table_name, index) if lines else None, item=item, key=key)
+            problems.add(
+                f"missing required key {key!r} in [{table_name}]",
+                line=lines.table_line(table_name, index) if lines else None,
+                item=item,
+                key=key,
+            )
         else:
             checked[key] = field.default
     return checked
@@ -137,24 +159,28 @@ def matches(pattern: re.Pattern[str], what: str) -> Callable[[Any], str | None]:
 def greater_than(low: float) -> Callable[[Any], str | None]:
     def check(value: Any) -> str | None:
         return None if value > low else f"must be greater than {low:g}"
+
     return check
 
 
 def at_least(low: float) -> Callable[[Any], str | None]:
     def check(value: Any) -> str | None:
         return None if value >= low else f"must be at least {low:g}"
+
     return check
 
 
 def in_range(low: float, high: float) -> Callable[[Any], str | None]:
     def check(value: Any) -> str | None:
         return None if low <= value <= high else f"must be in {low:g}..{high:g}"
+
     return check
 
 
 def one_of(*choices: Any) -> Callable[[Any], str | None]:
     def check(value: Any) -> str | None:
         return None if value in choices else f"must be one of: {', '.join(map(str, choices))}"
+
     return check
 
 

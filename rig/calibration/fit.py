@@ -59,8 +59,7 @@ class Pattern:
         elif min(int(p) for p in parts) < 2:
             problems.add("needs at least 2 inner corners each way", key="--pattern", value=text)
         if not (isinstance(square, (int, float)) and math.isfinite(square) and square > 0):
-            problems.add("must be the positive side of one square (e.g. 24.5 for mm)",
-                         key="--square", value=square)
+            problems.add("must be the positive side of one square (e.g. 24.5 for mm)", key="--square", value=square)
         problems.raise_if_any()
         return cls(int(parts[0]), int(parts[1]), float(square))
 
@@ -70,7 +69,7 @@ class Pattern:
 
     def object_points(self) -> np.ndarray:
         """The inner corners on the board plane (z = 0), row by row, N×3 float32."""
-        grid = np.mgrid[0:self.columns, 0:self.rows].T.reshape(-1, 2)
+        grid = np.mgrid[0 : self.columns, 0 : self.rows].T.reshape(-1, 2)
         points = np.zeros((self.columns * self.rows, 3), np.float32)
         points[:, :2] = grid * self.square
         return points
@@ -124,8 +123,11 @@ def image_files(folder: str | Path) -> list[Path]:
         raise bad_input(folder, "is not a folder; give --images the folder that holds the chessboard photos")
     files = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
     if not files:
-        raise bad_input(folder, f"holds no images ({', '.join(IMAGE_SUFFIXES)}); "
-                                "put the chessboard photos there or point --images elsewhere")
+        raise bad_input(
+            folder,
+            f"holds no images ({', '.join(IMAGE_SUFFIXES)}); "
+            "put the chessboard photos there or point --images elsewhere",
+        )
     return files
 
 
@@ -149,14 +151,18 @@ def _check_one_size(frames: Sequence[tuple[str, np.ndarray]], problems: ProblemL
     common = max(set(sizes), key=sizes.count)
     for (name, _), size in zip(frames, sizes):
         if size != common:
-            problems.add(f"is {size[0]}×{size[1]} but most images are {common[0]}×{common[1]}; "
-                         "a calibration holds for one resolution: calibrate each resolution "
-                         "from its own folder", item=name)
+            problems.add(
+                f"is {size[0]}×{size[1]} but most images are {common[0]}×{common[1]}; "
+                "a calibration holds for one resolution: calibrate each resolution "
+                "from its own folder",
+                item=name,
+            )
     problems.raise_if_any()
 
 
-def detect_views(frames: Sequence[tuple[str, np.ndarray]], pattern: Pattern, source: str,
-                 progress: Progress = no_progress) -> tuple[list[View], list[str]]:
+def detect_views(
+    frames: Sequence[tuple[str, np.ndarray]], pattern: Pattern, source: str, progress: Progress = no_progress
+) -> tuple[list[View], list[str]]:
     """The views in which the board is found, and the names where it is not.
     Raises BadInput when it is missing from most of them."""
     views, missing = [], []
@@ -167,8 +173,9 @@ def detect_views(frames: Sequence[tuple[str, np.ndarray]], pattern: Pattern, sou
         else:
             views.append(View(name, corners))
     if len(views) < views_needed(len(frames)):
-        raise bad_input(source, _missing_board_message(frames, pattern, len(views), missing),
-                        key="--pattern", value=str(pattern))
+        raise bad_input(
+            source, _missing_board_message(frames, pattern, len(views), missing), key="--pattern", value=str(pattern)
+        )
     return views, missing
 
 
@@ -177,26 +184,30 @@ def views_needed(images: int) -> int:
     return max(MIN_VIEWS, math.ceil(images / 2))
 
 
-def _missing_board_message(frames: Sequence[tuple[str, np.ndarray]], pattern: Pattern,
-                           found: int, missing: list[str]) -> str:
+def _missing_board_message(
+    frames: Sequence[tuple[str, np.ndarray]], pattern: Pattern, found: int, missing: list[str]
+) -> str:
     shown = ", ".join(missing[:8]) + (f" and {len(missing) - 8} more" if len(missing) > 8 else "")
-    message = (f"a {pattern} chessboard was found in only {found} of {len(frames)} images "
-               f"(need at least {views_needed(len(frames))}); not found in {shown}. ")
+    message = (
+        f"a {pattern} chessboard was found in only {found} of {len(frames)} images "
+        f"(need at least {views_needed(len(frames))}); not found in {shown}. "
+    )
     hint = _pattern_hint(frames, pattern, missing)
-    return message + (hint or "Check that --pattern counts INNER corners (a board of 10×7 squares "
-                               "is 9x6), and that the whole board is in view, sharp and evenly lit.")
+    return message + (
+        hint
+        or "Check that --pattern counts INNER corners (a board of 10×7 squares "
+        "is 9x6), and that the whole board is in view, sharp and evenly lit."
+    )
 
 
-def _pattern_hint(frames: Sequence[tuple[str, np.ndarray]], pattern: Pattern,
-                  missing: list[str]) -> str | None:
+def _pattern_hint(frames: Sequence[tuple[str, np.ndarray]], pattern: Pattern, missing: list[str]) -> str | None:
     """When the squares were counted instead of the inner corners, say so."""
     inner = Pattern(pattern.columns - 1, pattern.rows - 1, pattern.square)
     if min(inner.size) < 2:
         return None
     first_missing = next(frame for name, frame in frames if name == missing[0])
     if find_corners(first_missing, inner) is not None:
-        return (f"A {inner} board is found there: --pattern counts inner corners, "
-                f"so try --pattern {inner}.")
+        return f"A {inner} board is found there: --pattern counts inner corners, so try --pattern {inner}."
     return None
 
 
@@ -216,24 +227,29 @@ class Fit:
     view_max: np.ndarray  # per view: largest corner error in pixels
 
 
-def fit_intrinsics(views: Sequence[View], pattern: Pattern, image_size: tuple[int, int],
-                   flags: int = 0) -> Fit:
+def fit_intrinsics(views: Sequence[View], pattern: Pattern, image_size: tuple[int, int], flags: int = 0) -> Fit:
     """K, distortion and per-view poses by OpenCV's calibrateCamera (Zhang's
     closed form, then Levenberg-Marquardt on the reprojection error, eq. 5.10)."""
     objects = [pattern.object_points()] * len(views)
     images = [view.corners for view in views]
     rms, K, dist, rvecs, tvecs, std_intrinsics, _, per_view = cv2.calibrateCameraExtended(
-        objects, images, image_size, None, None, flags=flags)
-    errors = [_corner_errors(pattern, view, K, dist, rvec, tvec)
-              for view, rvec, tvec in zip(views, rvecs, tvecs)]
-    return Fit(K=K, dist=dist.ravel(), rms=float(rms), K_std=std_intrinsics.ravel()[:4],
-               rotations=[cv2.Rodrigues(rvec)[0] for rvec in rvecs],
-               view_rms=np.asarray(per_view).ravel(),
-               view_max=np.array([e.max() for e in errors]))
+        objects, images, image_size, None, None, flags=flags
+    )
+    errors = [_corner_errors(pattern, view, K, dist, rvec, tvec) for view, rvec, tvec in zip(views, rvecs, tvecs)]
+    return Fit(
+        K=K,
+        dist=dist.ravel(),
+        rms=float(rms),
+        K_std=std_intrinsics.ravel()[:4],
+        rotations=[cv2.Rodrigues(rvec)[0] for rvec in rvecs],
+        view_rms=np.asarray(per_view).ravel(),
+        view_max=np.array([e.max() for e in errors]),
+    )
 
 
-def _corner_errors(pattern: Pattern, view: View, K: np.ndarray, dist: np.ndarray,
-                   rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
+def _corner_errors(
+    pattern: Pattern, view: View, K: np.ndarray, dist: np.ndarray, rvec: np.ndarray, tvec: np.ndarray
+) -> np.ndarray:
     projected, _ = cv2.projectPoints(pattern.object_points(), rvec, tvec, K, dist)
     return np.linalg.norm(projected.reshape(-1, 2) - view.corners.reshape(-1, 2), axis=1)
 
@@ -269,8 +285,7 @@ class DegreesPerPixel:
     samples: tuple[int, int]
 
 
-def average_degrees_per_pixel(angles: np.ndarray, shifts: np.ndarray,
-                              image_size: tuple[int, int]) -> DegreesPerPixel:
+def average_degrees_per_pixel(angles: np.ndarray, shifts: np.ndarray, image_size: tuple[int, int]) -> DegreesPerPixel:
     """Thesis 5.1: each view's rotation from the reference view divided by the
     board's pixel displacement, per axis, averaged over the views. ``angles``
     and ``shifts`` are M×2 (x then y); views that hardly moved along an axis
@@ -306,8 +321,15 @@ def gimbal_rotations(views: Sequence[View], reference: int) -> np.ndarray:
 # ----------------------------------------------------------------- the calibration
 
 
-def build_calibration(views: Sequence[View], pattern: Pattern, image_size: tuple[int, int], *,
-                      rig_id: str, source: str, skipped: Sequence[str] = ()) -> Calibration:
+def build_calibration(
+    views: Sequence[View],
+    pattern: Pattern,
+    image_size: tuple[int, int],
+    *,
+    rig_id: str,
+    source: str,
+    skipped: Sequence[str] = (),
+) -> Calibration:
     """Fit K and distortion and derive the thesis's degrees per pixel."""
     fit = fit_intrinsics(views, pattern, image_size)
     reference = reference_view(views, image_size)
@@ -320,8 +342,10 @@ def build_calibration(views: Sequence[View], pattern: Pattern, image_size: tuple
         "pattern": {"columns": pattern.columns, "rows": pattern.rows, "square": pattern.square},
         "K_std": fit.K_std.tolist(),
         "degrees_per_pixel_samples": list(thesis.samples),
-        "degrees_per_pixel_from_K": [math.degrees(math.atan(1.0 / fit.K[0, 0])),
-                                     math.degrees(math.atan(1.0 / fit.K[1, 1]))],
+        "degrees_per_pixel_from_K": [
+            math.degrees(math.atan(1.0 / fit.K[0, 0])),
+            math.degrees(math.atan(1.0 / fit.K[1, 1])),
+        ],
         "reference_view": views[reference].name,
         "per_view": _per_view_table(views, fit, rotations, shifts),
         "skipped": list(skipped),
@@ -333,30 +357,41 @@ def build_calibration(views: Sequence[View], pattern: Pattern, image_size: tuple
     now = dt.date.today().isoformat()
     # K stands without the thesis figure; where the board never moved far
     # enough along an axis it is left out (null) rather than guessed.
-    return Calibration(K=fit.K, image_size=image_size, dist=fit.dist,
-                       degrees_per_pixel=(thesis.x, thesis.y) if measured else None, rms=fit.rms,
-                       rig_id=rig_id, date=now, extra=extra)
+    return Calibration(
+        K=fit.K,
+        image_size=image_size,
+        dist=fit.dist,
+        degrees_per_pixel=(thesis.x, thesis.y) if measured else None,
+        rms=fit.rms,
+        rig_id=rig_id,
+        date=now,
+        extra=extra,
+    )
 
 
-def _per_view_table(views: Sequence[View], fit: Fit, rotations: np.ndarray,
-                    shifts: np.ndarray) -> list[dict]:
+def _per_view_table(views: Sequence[View], fit: Fit, rotations: np.ndarray, shifts: np.ndarray) -> list[dict]:
     rows = []
     for i, view in enumerate(views):
-        row = {"name": view.name, "rms_px": round(float(fit.view_rms[i]), 4),
-               "max_px": round(float(fit.view_max[i]), 4),
-               "shift_px": [round(float(s), 2) for s in shifts[i]],
-               "rotation_deg": [round(float(a), 4) for a in rotations[i]]}
+        row = {
+            "name": view.name,
+            "rms_px": round(float(fit.view_rms[i]), 4),
+            "max_px": round(float(fit.view_max[i]), 4),
+            "shift_px": [round(float(s), 2) for s in shifts[i]],
+            "rotation_deg": [round(float(a), 4) for a in rotations[i]],
+        }
         if view.pose is not None:
             row["pan"], row["tilt"] = view.pose
         rows.append(row)
     return rows
 
 
-def calibrate_images(folder: str | Path, pattern: Pattern, *, rig_id: str = "unknown",
-                     progress: Progress = no_progress) -> Calibration:
+def calibrate_images(
+    folder: str | Path, pattern: Pattern, *, rig_id: str = "unknown", progress: Progress = no_progress
+) -> Calibration:
     """The calibration from a folder of chessboard photos."""
     frames = read_images(image_files(folder), progress)
     views, missing = detect_views(frames, pattern, str(folder), progress)
     height, width = frames[0][1].shape[:2]
-    return build_calibration(views, pattern, (width, height), rig_id=rig_id,
-                             source=f"images:{Path(folder).resolve()}", skipped=missing)
+    return build_calibration(
+        views, pattern, (width, height), rig_id=rig_id, source=f"images:{Path(folder).resolve()}", skipped=missing
+    )

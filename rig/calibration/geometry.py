@@ -33,8 +33,7 @@ def pixel_ray(K: np.ndarray, u: float, v: float) -> np.ndarray:
     return np.linalg.solve(K, np.array([u, v, 1.0]))
 
 
-def project(K: np.ndarray, pan_deg: float, tilt_deg: float, centre: np.ndarray,
-            points_world: np.ndarray) -> np.ndarray:
+def project(K: np.ndarray, pan_deg: float, tilt_deg: float, centre: np.ndarray, points_world: np.ndarray) -> np.ndarray:
     """Pixel coordinates (N×2) of world points (N×3); NaN for points behind the camera."""
     rotation = camera_to_world(pan_deg, tilt_deg).T
     cam = (np.asarray(points_world, dtype=float) - centre) @ rotation.T
@@ -45,8 +44,15 @@ def project(K: np.ndarray, pan_deg: float, tilt_deg: float, centre: np.ndarray,
     return uv
 
 
-def plane_homography(K: np.ndarray, pan_deg: float, tilt_deg: float, centre: np.ndarray,
-                     origin: np.ndarray, axis_u: np.ndarray, axis_v: np.ndarray) -> np.ndarray:
+def plane_homography(
+    K: np.ndarray,
+    pan_deg: float,
+    tilt_deg: float,
+    centre: np.ndarray,
+    origin: np.ndarray,
+    axis_u: np.ndarray,
+    axis_v: np.ndarray,
+) -> np.ndarray:
     """The 3×3 homography from plane coordinates (a, b) — the world point
     origin + a·axis_u + b·axis_v — to image pixels: H = K·Rᵀ·[u v (o − C)]."""
     rotation = camera_to_world(pan_deg, tilt_deg).T

@@ -62,8 +62,13 @@ class Calibration:
         """A distortion-free pinhole with the principal point at the image centre."""
         K = np.array([[focal_px, 0.0, width / 2.0], [0.0, focal_px, height / 2.0], [0.0, 0.0, 1.0]])
         dpp = math.degrees(math.atan(1.0 / focal_px))
-        return cls(K=K, image_size=(width, height), degrees_per_pixel=(dpp, dpp), rig_id=rig_id,
-                   date=dt.date.today().isoformat())
+        return cls(
+            K=K,
+            image_size=(width, height),
+            degrees_per_pixel=(dpp, dpp),
+            rig_id=rig_id,
+            date=dt.date.today().isoformat(),
+        )
 
     def check_resolution(self, width: int, height: int) -> None:
         """Raise CalibrationMismatch unless frames of ``width``×``height`` keep
@@ -72,12 +77,18 @@ class Calibration:
         sx, sy = width / cal_w, height / cal_h
         if abs(sx - sy) > 0.01 * max(sx, sy):
             source = self.source or f"calibration {self.id}"
-            raise CalibrationMismatch([Problem(
-                str(source),
-                f"was made at {cal_w}×{cal_h} but the camera gives {width}×{height} frames, another "
-                f"aspect ratio (a different sensor window): set the camera back to {cal_w}×{cal_h} or "
-                f"recalibrate at {width}×{height} with `selfcam calibrate --site SITE.toml`",
-                key="image_size", value=[cal_w, cal_h])])
+            raise CalibrationMismatch(
+                [
+                    Problem(
+                        str(source),
+                        f"was made at {cal_w}×{cal_h} but the camera gives {width}×{height} frames, another "
+                        f"aspect ratio (a different sensor window): set the camera back to {cal_w}×{cal_h} or "
+                        f"recalibrate at {width}×{height} with `selfcam calibrate --site SITE.toml`",
+                        key="image_size",
+                        value=[cal_w, cal_h],
+                    )
+                ]
+            )
 
     def camera_matrix(self, width: int, height: int, zoom_level: int = 0) -> np.ndarray:
         """K for frames of ``width``×``height`` at a zoom level. Frames must keep
@@ -94,9 +105,18 @@ class Calibration:
         K[1, 2] = height / 2 + (self.K[1, 2] * sy - height / 2) * scale
         return K
 
-    def offset_to_target(self, dx: float, dy: float, *, width: int, height: int,
-                         zoom_level: int, pan: float, tilt: float,
-                         method: str = "ray") -> tuple[float, float]:
+    def offset_to_target(
+        self,
+        dx: float,
+        dy: float,
+        *,
+        width: int,
+        height: int,
+        zoom_level: int,
+        pan: float,
+        tilt: float,
+        method: str = "ray",
+    ) -> tuple[float, float]:
         """The (pan, tilt) that brings a subject seen at normalised offset
         (dx, dy) (docs/conventions.md, Offsets) to the image centre."""
         x_px, y_px = dx * width / 2.0, dy * height / 2.0
@@ -104,27 +124,35 @@ class Calibration:
         if method == "ray":
             return _ray_target(K, self.dist, width, height, x_px, y_px, pan, tilt)
         if method == "atan":
-            return (pan + math.degrees(math.atan(x_px / K[0, 0])),
-                    tilt + math.degrees(math.atan(y_px / K[1, 1])))
+            return (pan + math.degrees(math.atan(x_px / K[0, 0])), tilt + math.degrees(math.atan(y_px / K[1, 1])))
         if method == "thesis":
             if self.degrees_per_pixel is None:
-                raise CalibrationMismatch([Problem(
-                    self.source or f"calibration {self.id}",
-                    "has no thesis degrees-per-pixel (the board never moved far enough across its views): "
-                    "use conversion = \"ray\" or recalibrate on the rig with `selfcam calibrate --site`",
-                    key="degrees_per_pixel")])
+                raise CalibrationMismatch(
+                    [
+                        Problem(
+                            self.source or f"calibration {self.id}",
+                            "has no thesis degrees-per-pixel (the board never moved far enough across its views): "
+                            'use conversion = "ray" or recalibrate on the rig with `selfcam calibrate --site`',
+                            key="degrees_per_pixel",
+                        )
+                    ]
+                )
             sx = self.image_size[0] / width / zoom.focal_scale(zoom_level)
             sy = self.image_size[1] / height / zoom.focal_scale(zoom_level)
-            return (pan + x_px * sx * self.degrees_per_pixel[0],
-                    tilt + y_px * sy * self.degrees_per_pixel[1])
+            return (pan + x_px * sx * self.degrees_per_pixel[0], tilt + y_px * sy * self.degrees_per_pixel[1])
         raise ValueError(f"unknown conversion method {method!r}; allowed: {', '.join(METHODS)}")
 
     def to_json(self) -> dict:
-        return {"rig_id": self.rig_id, "date": self.date,
-                "image_size": list(self.image_size), "K": self.K.tolist(),
-                "dist": np.asarray(self.dist).ravel().tolist(), "rms": self.rms,
-                "degrees_per_pixel": list(self.degrees_per_pixel) if self.degrees_per_pixel else None,
-                **self.extra}
+        return {
+            "rig_id": self.rig_id,
+            "date": self.date,
+            "image_size": list(self.image_size),
+            "K": self.K.tolist(),
+            "dist": np.asarray(self.dist).ravel().tolist(),
+            "rms": self.rms,
+            "degrees_per_pixel": list(self.degrees_per_pixel) if self.degrees_per_pixel else None,
+            **self.extra,
+        }
 
     def save(self, path: str | Path) -> None:
         atomic_write_text(path, json.dumps(self.to_json(), indent=2) + "\n")
@@ -153,19 +181,26 @@ class Calibration:
             problems.add("must be [width, height] in pixels", key="image_size", value=size)
         dist = _numbers(data.get("dist") or [0.0] * 5)
         if dist is None or dist.ndim != 1 or dist.size not in (4, 5, 8, 12, 14):
-            problems.add("must be a list of 4, 5, 8, 12 or 14 OpenCV distortion coefficients",
-                         key="dist", value=data.get("dist"))
+            problems.add(
+                "must be a list of 4, 5, 8, 12 or 14 OpenCV distortion coefficients", key="dist", value=data.get("dist")
+            )
         dpp = data.get("degrees_per_pixel")
         dpp_array = _numbers(dpp) if dpp is not None else np.ones(2)
         if dpp_array is None or dpp_array.shape != (2,) or not np.all(dpp_array > 0):
-            problems.add("must be [x, y] positive degrees per pixel, or null", key="degrees_per_pixel",
-                         value=dpp)
+            problems.add("must be [x, y] positive degrees per pixel, or null", key="degrees_per_pixel", value=dpp)
         problems.raise_if_any()
         known = {"rig_id", "date", "image_size", "K", "dist", "rms", "degrees_per_pixel"}
-        return cls(K=K, image_size=(size[0], size[1]), dist=dist,
-                   degrees_per_pixel=(float(dpp[0]), float(dpp[1])) if dpp else None, rms=data.get("rms"),
-                   rig_id=str(data.get("rig_id", "unknown")), date=str(data.get("date", "")),
-                   extra={k: v for k, v in data.items() if k not in known}, source=source)
+        return cls(
+            K=K,
+            image_size=(size[0], size[1]),
+            dist=dist,
+            degrees_per_pixel=(float(dpp[0]), float(dpp[1])) if dpp else None,
+            rms=data.get("rms"),
+            rig_id=str(data.get("rig_id", "unknown")),
+            date=str(data.get("date", "")),
+            extra={k: v for k, v in data.items() if k not in known},
+            source=source,
+        )
 
 
 def _numbers(value: object) -> np.ndarray | None:
@@ -187,8 +222,9 @@ def undistorted_ray(K: np.ndarray, dist: np.ndarray, u: float, v: float) -> np.n
     return np.array([x, y, 1.0])
 
 
-def _ray_target(K: np.ndarray, dist: np.ndarray, width: int, height: int, x_px: float, y_px: float,
-                pan: float, tilt: float) -> tuple[float, float]:
+def _ray_target(
+    K: np.ndarray, dist: np.ndarray, width: int, height: int, x_px: float, y_px: float, pan: float, tilt: float
+) -> tuple[float, float]:
     """Point the head so that the image centre's ray lands on the subject's ray."""
     centre_u, centre_v = width / 2.0, height / 2.0
     subject_cam = undistorted_ray(K, dist, centre_u + x_px, centre_v - y_px)

@@ -20,8 +20,7 @@ PROBE_DEG = 1.0  # a first small move on each axis tells how far the board moves
 MARGIN_FRACTION = 0.04  # the board keeps this share of the frame clear of the edges
 
 
-def capture_view(rig: Rig, pattern: Pattern, pan: float, tilt: float,
-                 name: str) -> tuple[View | None, np.ndarray]:
+def capture_view(rig: Rig, pattern: Pattern, pan: float, tilt: float, name: str) -> tuple[View | None, np.ndarray]:
     """Move, grab a frame exposed after the move, and look for the board."""
     pose = rig.move_to(pan, tilt, 0)
     frame = rig.frame()
@@ -42,8 +41,11 @@ def sweep_range(rig: Rig, pattern: Pattern, centre: View, image_size: tuple[int,
     room = np.array(image_size) / 2 - np.abs(centre.centroid - np.array(image_size) / 2)
     free = room - board_half - MARGIN_FRACTION * np.array(image_size)
     if np.any(free < 0.1 * np.array(image_size)):
-        raise bad_input("calibration target", "the chessboard fills too much of the frame for the head to move "
-                                              "it around: put it further from the camera or use a smaller board")
+        raise bad_input(
+            "calibration target",
+            "the chessboard fills too much of the frame for the head to move "
+            "it around: put it further from the camera or use a smaller board",
+        )
     pixels_per_degree = [_probe(rig, pattern, centre, axis) for axis in (0, 1)]
     return free[0] / pixels_per_degree[0], free[1] / pixels_per_degree[1]
 
@@ -58,12 +60,16 @@ def _probe(rig: Rig, pattern: Pattern, centre: View, axis: int) -> float:
             moved = abs(view.centroid[axis] - centre.centroid[axis])
             return moved / abs(view.pose[axis] - centre.pose[axis])
         step /= 2
-    raise bad_input("calibration target", f"the chessboard is lost when the head moves {PROBE_DEG / 8:.3f}° "
-                                          "from where it was found: check the gimbal moves the camera")
+    raise bad_input(
+        "calibration target",
+        f"the chessboard is lost when the head moves {PROBE_DEG / 8:.3f}° "
+        "from where it was found: check the gimbal moves the camera",
+    )
 
 
-def grid_poses(centre: tuple[float, float], pan_half: float, tilt_half: float,
-               count: int = DEFAULT_POSES) -> list[tuple[float, float]]:
+def grid_poses(
+    centre: tuple[float, float], pan_half: float, tilt_half: float, count: int = DEFAULT_POSES
+) -> list[tuple[float, float]]:
     """``centre`` first (the thesis's reference view), then at least ``count``
     poses on a grid over ±pan_half × ±tilt_half, row by row, alternating
     direction so the head never swings back across the whole range."""
@@ -73,15 +79,22 @@ def grid_poses(centre: tuple[float, float], pan_half: float, tilt_half: float,
     tilts = np.linspace(centre[1] + tilt_half, centre[1] - tilt_half, rows)
     poses = [centre]
     for row, tilt in enumerate(tilts):
-        for pan in (pans if row % 2 == 0 else pans[::-1]):
+        for pan in pans if row % 2 == 0 else pans[::-1]:
             poses.append((float(pan), float(tilt)))
     return poses
 
 
-def calibrate_on_rig(rig: Rig, pattern: Pattern, *, centre: tuple[float, float] | None = None,
-                     count: int = DEFAULT_POSES, rig_id: str = "unknown", source: str = "rig",
-                     frames_dir: str | Path | None = None,
-                     progress: Progress = no_progress) -> tuple[Calibration, list[View]]:
+def calibrate_on_rig(
+    rig: Rig,
+    pattern: Pattern,
+    *,
+    centre: tuple[float, float] | None = None,
+    count: int = DEFAULT_POSES,
+    rig_id: str = "unknown",
+    source: str = "rig",
+    frames_dir: str | Path | None = None,
+    progress: Progress = no_progress,
+) -> tuple[Calibration, list[View]]:
     """Sweep the head over poses around a chessboard it was pointed at (at
     ``centre``, else where it stands), find the board in each frame and
     calibrate. Returns the calibration and the views it was made from; the
@@ -90,12 +103,16 @@ def calibrate_on_rig(rig: Rig, pattern: Pattern, *, centre: tuple[float, float] 
     image_size = rig.camera.resolution
     first, frame = capture_view(rig, pattern, *start, "pose00")
     if first is None:
-        raise bad_input(source, f"no {pattern} chessboard is in view at pan {start[0]:.2f}°, tilt {start[1]:.2f}°: "
-                                "point the camera at the board (or give --centre PAN,TILT) and run again")
+        raise bad_input(
+            source,
+            f"no {pattern} chessboard is in view at pan {start[0]:.2f}°, tilt {start[1]:.2f}°: "
+            "point the camera at the board (or give --centre PAN,TILT) and run again",
+        )
     _save_frame(frames_dir, first.name, frame)
     pan_half, tilt_half = sweep_range(rig, pattern, first, image_size)
-    poses = [pose for pose in grid_poses(first.pose, pan_half, tilt_half, count)[1:]
-             if rig.gimbal.limits.contains(*pose)]
+    poses = [
+        pose for pose in grid_poses(first.pose, pan_half, tilt_half, count)[1:] if rig.gimbal.limits.contains(*pose)
+    ]
     views, missing = [first], []
     for index, (pan, tilt) in enumerate(progress(poses), start=1):
         view, frame = capture_view(rig, pattern, pan, tilt, f"pose{index:02d}")
@@ -106,8 +123,11 @@ def calibrate_on_rig(rig: Rig, pattern: Pattern, *, centre: tuple[float, float] 
             views.append(view)
     rig.move_to(*first.pose, 0)
     if len(views) < views_needed(len(poses) + 1):
-        raise bad_input(source, f"the chessboard was found at only {len(views)} of {len(poses) + 1} poses: "
-                                "check the board lies flat, evenly lit, and is not covered")
+        raise bad_input(
+            source,
+            f"the chessboard was found at only {len(views)} of {len(poses) + 1} poses: "
+            "check the board lies flat, evenly lit, and is not covered",
+        )
     calibration = build_calibration(views, pattern, image_size, rig_id=rig_id, source=source, skipped=missing)
     return calibration, views
 

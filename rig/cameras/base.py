@@ -65,8 +65,14 @@ def camera_problem(source: object, message: str, key: str = "source") -> BadInpu
     return BadInput([Problem("camera", message, key=key, value=source)])
 
 
-def read_fresh(read: Callable[[], T], discard: Callable[[T], None], clock: Clock, not_before: float | None,
-               frame_period: float, drain_limit: float = 10.0) -> T:
+def read_fresh(
+    read: Callable[[], T],
+    discard: Callable[[T], None],
+    clock: Clock,
+    not_before: float | None,
+    frame_period: float,
+    drain_limit: float = 10.0,
+) -> T:
     """Read from a buffered live source until a frame exposed at or after ``not_before``.
 
     A read that returns in under half a frame period came out of a buffer: its
@@ -89,8 +95,16 @@ def read_fresh(read: Callable[[], T], discard: Callable[[T], None], clock: Clock
         discard(frame)
 
 
-def with_retries(attempt: Callable[[], T], reconnect: Callable[[], None], *, retries: int, wait: float,
-                 clock: Clock, what: str, advice: str) -> T:
+def with_retries(
+    attempt: Callable[[], T],
+    reconnect: Callable[[], None],
+    *,
+    retries: int,
+    wait: float,
+    clock: Clock,
+    what: str,
+    advice: str,
+) -> T:
     """``attempt()``; on NoFrame reconnect and try again, ``retries`` times at most."""
     failures: list[str] = []
     for attempt_number in range(retries + 1):
@@ -104,5 +118,7 @@ def with_retries(attempt: Callable[[], T], reconnect: Callable[[], None], *, ret
                 reconnect()
             except NoFrame as error:
                 failures.append(str(error))
-    raise CameraError(f"{what} delivered no frame in {retries + 1} attempts, reopening it between them "
-                      f"({'; '.join(dict.fromkeys(failures))}). {advice}")
+    raise CameraError(
+        f"{what} delivered no frame in {retries + 1} attempts, reopening it between them "
+        f"({'; '.join(dict.fromkeys(failures))}). {advice}"
+    )

@@ -67,9 +67,20 @@ class OpenCVCamera(Camera):
     playback rate (default: the file's, else 10 for image sequences).
     """
 
-    def __init__(self, source: int | str, *, width: int | None = None, height: int | None = None,
-                 exposure: float | None = None, fps: float | None = None, clock: Clock | None = None,
-                 retries: int = 3, retry_wait: float = 0.5, loop: bool = True, api: int = cv2.CAP_ANY):
+    def __init__(
+        self,
+        source: int | str,
+        *,
+        width: int | None = None,
+        height: int | None = None,
+        exposure: float | None = None,
+        fps: float | None = None,
+        clock: Clock | None = None,
+        retries: int = 3,
+        retry_wait: float = 0.5,
+        loop: bool = True,
+        api: int = cv2.CAP_ANY,
+    ):
         self.source = int(source) if _is_device_index(source) else str(source)
         self.live = _is_live(self.source)
         self.clock = clock if clock is not None else WallClock()
@@ -93,12 +104,24 @@ class OpenCVCamera(Camera):
 
     def grab(self, not_before: float | None = None) -> np.ndarray:
         attempt = (lambda: self._grab_live(not_before)) if self.live else (lambda: self._grab_recorded(not_before))
-        return with_retries(attempt, self._reopen, retries=self.retries, wait=self.retry_wait, clock=self.clock,
-                            what=f"camera {self.source!r}", advice=self._advice())
+        return with_retries(
+            attempt,
+            self._reopen,
+            retries=self.retries,
+            wait=self.retry_wait,
+            clock=self.clock,
+            what=f"camera {self.source!r}",
+            advice=self._advice(),
+        )
 
     def describe(self) -> dict[str, object]:
-        return {**super().describe(), "source": self.source, "live": self.live, "fps": self.fps,
-                "api": self._capture.getBackendName() if self._capture.isOpened() else None}
+        return {
+            **super().describe(),
+            "source": self.source,
+            "live": self.live,
+            "fps": self.fps,
+            "api": self._capture.getBackendName() if self._capture.isOpened() else None,
+        }
 
     def close(self) -> None:
         self._capture.release()
@@ -111,15 +134,29 @@ class OpenCVCamera(Camera):
             if value is not None and not value > 0:
                 problems.append(Problem("camera", "must be a positive number", key=key, value=value))
         if (self.requested[0] is None) != (self.requested[1] is None):
-            problems.append(Problem("camera", "give both width and height, or neither", key="width",
-                                    value=self.requested[0]))
+            problems.append(
+                Problem("camera", "give both width and height, or neither", key="width", value=self.requested[0])
+            )
         if self.live and isinstance(self.clock, SimClock):
-            problems.append(Problem("camera", "a live camera runs on the wall clock, not a simulated one",
-                                    key="source", value=self.source))
+            problems.append(
+                Problem(
+                    "camera",
+                    "a live camera runs on the wall clock, not a simulated one",
+                    key="source",
+                    value=self.source,
+                )
+            )
         if not self.live and not SEQUENCE_RE.search(self.source) and not Path(self.source).is_file():
-            problems.append(Problem("camera", "no such video file (a device is an index such as 0 or a "
-                                    "/dev/video path; a stream is a URL; an image sequence a pattern such as "
-                                    "frames/img_%04d.png)", key="source", value=self.source))
+            problems.append(
+                Problem(
+                    "camera",
+                    "no such video file (a device is an index such as 0 or a "
+                    "/dev/video path; a stream is a URL; an image sequence a pattern such as "
+                    "frames/img_%04d.png)",
+                    key="source",
+                    value=self.source,
+                )
+            )
         if problems:
             raise BadInput(problems)
 
@@ -140,8 +177,11 @@ class OpenCVCamera(Camera):
         if self.exposure is not None:
             manual = capture.set(cv2.CAP_PROP_AUTO_EXPOSURE, 1)  # V4L2: 1 = manual, 3 = aperture priority
             if not (manual and capture.set(cv2.CAP_PROP_EXPOSURE, self.exposure)):
-                log.warning("camera %r (%s) does not take an exposure setting; it keeps its own",
-                            self.source, capture.getBackendName())
+                log.warning(
+                    "camera %r (%s) does not take an exposure setting; it keeps its own",
+                    self.source,
+                    capture.getBackendName(),
+                )
 
     def _reported_fps(self) -> float:
         reported = self._capture.get(cv2.CAP_PROP_FPS)
@@ -153,15 +193,18 @@ class OpenCVCamera(Camera):
         if not self.live and self.requested[0] is not None:
             return self.requested[0], self.requested[1]
         if not self.live:
-            return (int(self._capture.get(cv2.CAP_PROP_FRAME_WIDTH)),
-                    int(self._capture.get(cv2.CAP_PROP_FRAME_HEIGHT)))
+            return (int(self._capture.get(cv2.CAP_PROP_FRAME_WIDTH)), int(self._capture.get(cv2.CAP_PROP_FRAME_HEIGHT)))
         frame = self.grab()
         height, width = frame.shape[:2]
         if self.requested[0] is not None and (width, height) != self.requested:
             self.close()
-            raise camera_problem(self.source, f"the camera delivers {width}x{height}, not the "
-                                 f"{self.requested[0]}x{self.requested[1]} asked for: use a size it supports "
-                                 "(v4l2-ctl --list-formats-ext) or leave width and height out", key="width")
+            raise camera_problem(
+                self.source,
+                f"the camera delivers {width}x{height}, not the "
+                f"{self.requested[0]}x{self.requested[1]} asked for: use a size it supports "
+                "(v4l2-ctl --list-formats-ext) or leave width and height out",
+                key="width",
+            )
         return width, height
 
     def _reopen(self) -> None:
@@ -224,6 +267,8 @@ class OpenCVCamera(Camera):
             if self._file_position == 0:
                 raise NoFrame("it has no readable frame")
             if not self.loop:
-                raise CameraError(f"the recording {self.source!r} ended after {self._file_position} frames "
-                                  "(open it with loop=True to play it again)")
+                raise CameraError(
+                    f"the recording {self.source!r} ended after {self._file_position} frames "
+                    "(open it with loop=True to play it again)"
+                )
             self._reopen()

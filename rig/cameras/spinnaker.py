@@ -32,7 +32,8 @@ INSTALL_HELP = (
     "OS from https://www.teledynevisionsolutions.com (Spinnaker SDK), install it, then install the "
     "spinnaker_python wheel that comes with it into this environment, e.g. "
     "`.venv/bin/pip install spinnaker_python-4.*-cp311-*.whl` (pick the wheel matching this Python). "
-    "Do not `pip install pyspin`: that PyPI name is an unrelated package. Or use an OpenCV camera instead")
+    "Do not `pip install pyspin`: that PyPI name is an unrelated package. Or use an OpenCV camera instead"
+)
 DEFAULT_FPS = 60.0  # the Flea3's rate; used only to tell buffered frames from fresh ones
 
 
@@ -53,9 +54,20 @@ class SpinnakerCamera(Camera):
     ``timeout_ms`` bounds each wait for an image.
     """
 
-    def __init__(self, serial: str | None = None, *, width: int | None = None, height: int | None = None,
-                 exposure_us: float | None = None, gain_db: float | None = None, fps: float | None = None,
-                 timeout_ms: int = 1000, retries: int = 3, retry_wait: float = 0.5, clock: Clock | None = None):
+    def __init__(
+        self,
+        serial: str | None = None,
+        *,
+        width: int | None = None,
+        height: int | None = None,
+        exposure_us: float | None = None,
+        gain_db: float | None = None,
+        fps: float | None = None,
+        timeout_ms: int = 1000,
+        retries: int = 3,
+        retry_wait: float = 0.5,
+        clock: Clock | None = None,
+    ):
         self.spin = import_pyspin()
         self.serial = serial
         self.width, self.height = width, height
@@ -70,8 +82,9 @@ class SpinnakerCamera(Camera):
             self._start()
         except self.spin.SpinnakerException as error:
             self.close()
-            raise camera_problem(serial or "first camera", f"Spinnaker could not start the camera: {error}",
-                                 key="serial") from error
+            raise camera_problem(
+                serial or "first camera", f"Spinnaker could not start the camera: {error}", key="serial"
+            ) from error
         except BaseException:
             self.close()
             raise
@@ -88,13 +101,24 @@ class SpinnakerCamera(Camera):
         def attempt() -> np.ndarray:
             return read_fresh(self._next_frame, lambda frame: None, self.clock, not_before, 1.0 / self.fps)
 
-        return with_retries(attempt, self._restart, retries=self.retries, wait=self.retry_wait, clock=self.clock,
-                            what=f"FLIR camera {self.serial or '(first found)'}",
-                            advice="Check the USB 3 cable and port, and that SpinView can see the camera.")
+        return with_retries(
+            attempt,
+            self._restart,
+            retries=self.retries,
+            wait=self.retry_wait,
+            clock=self.clock,
+            what=f"FLIR camera {self.serial or '(first found)'}",
+            advice="Check the USB 3 cable and port, and that SpinView can see the camera.",
+        )
 
     def describe(self) -> dict[str, object]:
-        return {**super().describe(), "serial": self._serial_number(), "fps": self.fps,
-                "exposure_us": self.exposure_us, "gain_db": self.gain_db}
+        return {
+            **super().describe(),
+            "serial": self._serial_number(),
+            "fps": self.fps,
+            "exposure_us": self.exposure_us,
+            "gain_db": self.gain_db,
+        }
 
     def close(self) -> None:
         self._stop()
@@ -110,15 +134,18 @@ class SpinnakerCamera(Camera):
     def _start(self) -> None:
         self._cameras = self._system.GetCameras()
         if self._cameras.GetSize() == 0:
-            raise camera_problem("spinnaker", "no FLIR camera found: check the USB 3 cable, and that SpinView "
-                                 "sees the camera", key="serial")
-        self._camera = (self._cameras.GetBySerial(self.serial) if self.serial
-                        else self._cameras.GetByIndex(0))
+            raise camera_problem(
+                "spinnaker",
+                "no FLIR camera found: check the USB 3 cable, and that SpinView sees the camera",
+                key="serial",
+            )
+        self._camera = self._cameras.GetBySerial(self.serial) if self.serial else self._cameras.GetByIndex(0)
         if self._camera is None or not self._camera.IsValid():
-            found = [self._cameras.GetByIndex(i).TLDevice.DeviceSerialNumber.GetValue()
-                     for i in range(self._cameras.GetSize())]
-            raise camera_problem(self.serial, f"no FLIR camera with this serial number; found: {found}",
-                                 key="serial")
+            found = [
+                self._cameras.GetByIndex(i).TLDevice.DeviceSerialNumber.GetValue()
+                for i in range(self._cameras.GetSize())
+            ]
+            raise camera_problem(self.serial, f"no FLIR camera with this serial number; found: {found}", key="serial")
         self._camera.Init()
         self._configure()
         self._camera.BeginAcquisition()

@@ -40,11 +40,11 @@ class GimbalLimits:
         if not self.contains(pan, tilt):
             raise LimitError(
                 f"target pan={pan:.3f}°, tilt={tilt:.3f}° is outside the soft limits "
-                f"pan [{self.pan_min}, {self.pan_max}]°, tilt [{self.tilt_min}, {self.tilt_max}]°")
+                f"pan [{self.pan_min}, {self.pan_max}]°, tilt [{self.tilt_min}, {self.tilt_max}]°"
+            )
 
     def clamp(self, pan: float, tilt: float) -> tuple[float, float]:
-        return (min(max(pan, self.pan_min), self.pan_max),
-                min(max(tilt, self.tilt_min), self.tilt_max))
+        return (min(max(pan, self.pan_min), self.pan_max), min(max(tilt, self.tilt_min), self.tilt_max))
 
 
 @dataclass(frozen=True)

@@ -96,13 +96,24 @@ class GrblGimbal(Gimbal):
     ``steps``.
     """
 
-    def __init__(self, port: str, *, baud: int = GRBL_BAUD, limits: GimbalLimits = GimbalLimits(),
-                 steps: StepSize = StepSize(), feed_rate: float = 1200.0,
-                 settings: Mapping[int, float] | None = None, homing: bool = False,
-                 homed_position: tuple[float, float] | None = None,
-                 banner_timeout: float = 3.0, command_timeout: float = 5.0, move_timeout: float = 60.0,
-                 homing_timeout: float = 120.0, reconnect_timeout: float = 20.0,
-                 status_interval: float = MIN_STATUS_INTERVAL_S):
+    def __init__(
+        self,
+        port: str,
+        *,
+        baud: int = GRBL_BAUD,
+        limits: GimbalLimits = GimbalLimits(),
+        steps: StepSize = StepSize(),
+        feed_rate: float = 1200.0,
+        settings: Mapping[int, float] | None = None,
+        homing: bool = False,
+        homed_position: tuple[float, float] | None = None,
+        banner_timeout: float = 3.0,
+        command_timeout: float = 5.0,
+        move_timeout: float = 60.0,
+        homing_timeout: float = 120.0,
+        reconnect_timeout: float = 20.0,
+        status_interval: float = MIN_STATUS_INTERVAL_S,
+    ):
         super().__init__(limits, steps)
         check_parameters(port, baud, feed_rate, status_interval, homed_position, settings or {}, steps)
         self.port, self.baud, self.feed_rate = port, baud, float(feed_rate)
@@ -149,8 +160,10 @@ class GrblGimbal(Gimbal):
             status = self._query_status()
             if status.state == "Alarm":
                 self._recover(rehome=True)
-                raise GimbalError(f"GRBL went into alarm while moving to {target} (messages: "
-                                  f"{list(self.messages)[-3:]}); it has been reset and unlocked or re-homed")
+                raise GimbalError(
+                    f"GRBL went into alarm while moving to {target} (messages: "
+                    f"{list(self.messages)[-3:]}); it has been reset and unlocked or re-homed"
+                )
             if status.state == "Idle" and self._at_target(status):
                 self._target = None
                 return
@@ -160,7 +173,8 @@ class GrblGimbal(Gimbal):
                 raise GimbalError(
                     f"the gimbal did not reach {target} within {timeout:g} s (GRBL last said {status.state} "
                     f"at {self._work_position(status)}); it has been stopped with a feed hold and a soft "
-                    "reset. Check that the motors are powered and free to turn, or raise move_timeout.")
+                    "reset. Check that the motors are powered and free to turn, or raise move_timeout."
+                )
 
     def _count_idle_elsewhere(self, status: GrblStatus) -> None:
         # Right after "ok" GRBL may still say Idle before its cycle starts; three such
@@ -168,8 +182,10 @@ class GrblGimbal(Gimbal):
         self._idle_not_at_target = self._idle_not_at_target + 1 if status.state == "Idle" else 0
         if self._idle_not_at_target >= 3:
             self._idle_not_at_target = 0
-            raise GimbalError(f"GRBL is idle at {self._work_position(status)} but was sent to {self._target}: "
-                              "the move was dropped (was the board reset?)")
+            raise GimbalError(
+                f"GRBL is idle at {self._work_position(status)} but was sent to {self._target}: "
+                "the move was dropped (was the board reset?)"
+            )
 
     def position(self) -> tuple[float, float]:
         return self._with_reconnect(self._current_position)
@@ -177,9 +193,16 @@ class GrblGimbal(Gimbal):
     def describe(self) -> dict[str, object]:
         status = self._with_reconnect(self._query_status)
         pan, tilt = self._work_position(status)
-        return {"backend": type(self).__name__, "port": self.port, "firmware": f"Grbl {self.version}",
-                "state": status.state, "pan": pan, "tilt": tilt, "homing": self.homing,
-                "settings": {f"${k}": v for k, v in sorted(self.grbl_settings.items()) if k >= 100}}
+        return {
+            "backend": type(self).__name__,
+            "port": self.port,
+            "firmware": f"Grbl {self.version}",
+            "state": status.state,
+            "pan": pan,
+            "tilt": tilt,
+            "homing": self.homing,
+            "settings": {f"${k}": v for k, v in sorted(self.grbl_settings.items()) if k >= 100},
+        }
 
     def close(self) -> None:
         if self._link is not None:
@@ -213,8 +236,9 @@ class GrblGimbal(Gimbal):
         soft-limit and homing settings with the limits and steps this driver was given."""
         self.grbl_settings = self._with_reconnect(self._read_settings)
         self._with_reconnect(self._query_status)
-        return settings_disagreements(self.grbl_settings, self.limits, self.steps, self.homing,
-                                      self._wco or (0.0, 0.0, 0.0))
+        return settings_disagreements(
+            self.grbl_settings, self.limits, self.steps, self.homing, self._wco or (0.0, 0.0, 0.0)
+        )
 
     def run_homing_cycle(self) -> None:
         """GRBL's ``$H``; afterwards the pose is ``homed_position`` if configured."""
@@ -260,11 +284,17 @@ class GrblGimbal(Gimbal):
     def _open_problem(self, error: PortUnavailable) -> BadInput:
         ports = ", ".join(available_ports()) or "none found"
         if error.errno == errno.ENOENT:
-            return _port_problem(self.port, f"no such serial port; ports on this computer: {ports}. "
-                                            "Plug the gimbal in, or set port to the one that appears when you do")
+            return _port_problem(
+                self.port,
+                f"no such serial port; ports on this computer: {ports}. "
+                "Plug the gimbal in, or set port to the one that appears when you do",
+            )
         if error.errno == errno.EACCES:
-            return _port_problem(self.port, "permission denied: add your user to the 'dialout' group "
-                                            "(sudo usermod -aG dialout $USER, then log in again)")
+            return _port_problem(
+                self.port,
+                "permission denied: add your user to the 'dialout' group "
+                "(sudo usermod -aG dialout $USER, then log in again)",
+            )
         return _port_problem(self.port, f"cannot open the port ({error.reason}); ports on this computer: {ports}")
 
     def _await_version(self, first: bool) -> str:
@@ -273,8 +303,10 @@ class GrblGimbal(Gimbal):
         if version is None:
             raise self._no_banner_error(first)
         if not version.startswith("1.1"):
-            raise _port_problem(self.port, f"found Grbl {version}; this driver speaks GRBL 1.1's protocol: "
-                                           "flash GRBL 1.1h (docs/grbl.md)")
+            raise _port_problem(
+                self.port,
+                f"found Grbl {version}; this driver speaks GRBL 1.1's protocol: flash GRBL 1.1h (docs/grbl.md)",
+            )
         return version
 
     def _probe(self) -> str | None:
@@ -339,14 +371,22 @@ class GrblGimbal(Gimbal):
         self.close()
         wait = f"{2 * self.banner_timeout:.1f} s"
         if SKETCH_BANNER_PREFIX in heard:
-            return _port_problem(self.port, f"answered {heard[:120]!r}: this board runs the project's own "
-                                 "gimbal sketch, not GRBL: set gimbal.backend = \"sketch\"")
+            return _port_problem(
+                self.port,
+                f"answered {heard[:120]!r}: this board runs the project's own "
+                'gimbal sketch, not GRBL: set gimbal.backend = "sketch"',
+            )
         if heard:
-            return _port_problem(self.port, f"answered {heard[:120]!r} instead of GRBL's banner "
-                                 f"\"Grbl 1.1h ['$' for help]\": this is not GRBL 1.1 at {self.baud} baud. Check the "
-                                 "port, that the baud rate is 115200, and that the board runs GRBL 1.1")
-        message = (f"no GRBL banner within {wait}, even after a soft reset: check that the board is powered "
-                   "and runs GRBL 1.1, and that this is its port")
+            return _port_problem(
+                self.port,
+                f"answered {heard[:120]!r} instead of GRBL's banner "
+                f"\"Grbl 1.1h ['$' for help]\": this is not GRBL 1.1 at {self.baud} baud. Check the "
+                "port, that the baud rate is 115200, and that the board runs GRBL 1.1",
+            )
+        message = (
+            f"no GRBL banner within {wait}, even after a soft reset: check that the board is powered "
+            "and runs GRBL 1.1, and that this is its port"
+        )
         if first:
             return _port_problem(self.port, message + f" (ports on this computer: {', '.join(available_ports())})")
         return GimbalError(f"{self.port}: {message}")
@@ -360,9 +400,17 @@ class GrblGimbal(Gimbal):
 
     def _check_homing_enabled(self) -> None:
         if self.homing and not self.grbl_settings.get(22) and not self.extra_settings.get(22):
-            raise BadInput([Problem("gimbal", "homing = true, but GRBL's homing is disabled ($22=0): wire the "
-                                    "limit switches and flash $22=1 (docs/grbl.md), or set homing = false",
-                                    key="homing", value=True)])
+            raise BadInput(
+                [
+                    Problem(
+                        "gimbal",
+                        "homing = true, but GRBL's homing is disabled ($22=0): wire the "
+                        "limit switches and flash $22=1 (docs/grbl.md), or set homing = false",
+                        key="homing",
+                        value=True,
+                    )
+                ]
+            )
 
     def _wanted_settings(self) -> dict[int, float]:
         return {**self.extra_settings, 100: 1.0 / self.steps.pan, 101: 1.0 / self.steps.tilt}
@@ -377,8 +425,16 @@ class GrblGimbal(Gimbal):
             try:
                 self._send_one(f"${key}={text}")  # an EEPROM write: one at a time, as GRBL asks
             except GrblError as error:
-                raise BadInput([Problem("gimbal", f"GRBL refused it: {error.name}: {error.meaning}",
-                                        key=f"settings.${key}", value=wanted[key])]) from error
+                raise BadInput(
+                    [
+                        Problem(
+                            "gimbal",
+                            f"GRBL refused it: {error.name}: {error.meaning}",
+                            key=f"settings.${key}",
+                            value=wanted[key],
+                        )
+                    ]
+                ) from error
             self.grbl_settings[key] = float(text)
             log.info("GRBL setting $%d set to %s", key, text)
 
@@ -401,8 +457,12 @@ class GrblGimbal(Gimbal):
         pose back."""
         reported = self._work_position(self._query_status())
         if not (trust_grbl or self._last_known is None or self._at(reported, self._last_known)):
-            log.warning("GRBL on %s reports %s after a reset; restoring the last known pose %s",
-                        self.port, reported, self._last_known)
+            log.warning(
+                "GRBL on %s reports %s after a reset; restoring the last known pose %s",
+                self.port,
+                reported,
+                self._last_known,
+            )
             self.declare_position(*self._last_known)
             reported = self._work_position(self._query_status())
         self._last_known = reported
@@ -434,7 +494,8 @@ class GrblGimbal(Gimbal):
                 if time.monotonic() >= deadline:
                     raise GimbalGone(
                         f"lost the gimbal on {self.port} ({cause}) and it did not come back within "
-                        f"{self.reconnect_timeout:.0f} s: check the USB cable and the board's power") from cause
+                        f"{self.reconnect_timeout:.0f} s: check the USB cable and the board's power"
+                    ) from cause
                 time.sleep(0.1)
 
     def _io(self) -> SerialLink:
@@ -472,9 +533,11 @@ class GrblGimbal(Gimbal):
                 # The bytes still in GRBL's RX buffer are unaccounted for: stop, reset (which
                 # empties the buffer) and re-sync before anything else is sent.
                 self._make_safe()
-                raise GimbalError(f"GRBL on {self.port} did not answer {line!r} within {timeout:g} s; it has "
-                                  "been stopped with a feed hold, reset and re-synced. If this repeats, the board "
-                                  "may be hanging: power-cycle it")
+                raise GimbalError(
+                    f"GRBL on {self.port} did not answer {line!r} within {timeout:g} s; it has "
+                    "been stopped with a feed hold, reset and re-synced. If this repeats, the board "
+                    "may be hanging: power-cycle it"
+                )
         answer = self._responses.popleft()
         if error := ERROR_RE.match(answer):
             self._make_safe()
@@ -544,8 +607,10 @@ class GrblGimbal(Gimbal):
         while self._status is None:
             if time.monotonic() >= deadline:
                 self._needs_reset = True
-                raise GimbalError(f"GRBL on {self.port} answered none of the status queries ('?') sent over "
-                                  f"{self.command_timeout:g} s; the board may be hanging: power-cycle it")
+                raise GimbalError(
+                    f"GRBL on {self.port} answered none of the status queries ('?') sent over "
+                    f"{self.command_timeout:g} s; the board may be hanging: power-cycle it"
+                )
             self._io().write(STATUS_QUERY)  # again, if the last one was lost
             asked_until = min(deadline, time.monotonic() + STATUS_REASK_S)
             while self._status is None and self._pump(asked_until):
@@ -563,8 +628,7 @@ class GrblGimbal(Gimbal):
 
     def _at(self, a: tuple[float, float], b: tuple[float, float]) -> bool:
         # GRBL rounds targets to whole steps and reports three decimals.
-        return (abs(a[0] - b[0]) <= 0.5 * self.steps.pan + 2e-3
-                and abs(a[1] - b[1]) <= 0.5 * self.steps.tilt + 2e-3)
+        return abs(a[0] - b[0]) <= 0.5 * self.steps.pan + 2e-3 and abs(a[1] - b[1]) <= 0.5 * self.steps.tilt + 2e-3
 
     def _at_target(self, status: GrblStatus) -> bool:
         return self._target is None or self._at(self._work_position(status), self._target)
@@ -618,8 +682,10 @@ class GrblGimbal(Gimbal):
         line that the reset aborted answers "ok" before the banner: skipped with
         everything else before it."""
         if self._reset_until_banner(self.command_timeout) is None:
-            raise GimbalError(f"GRBL on {self.port} did not come back after a soft reset (sent every "
-                              f"{RESET_RETRY_S:g} s for {self.command_timeout:g} s): power-cycle the board")
+            raise GimbalError(
+                f"GRBL on {self.port} did not come back after a soft reset (sent every "
+                f"{RESET_RETRY_S:g} s for {self.command_timeout:g} s): power-cycle the board"
+            )
         deadline = time.monotonic() + self.command_timeout
         while time.monotonic() < deadline and (line := self._io().read_line(time.monotonic() + 0.05)) is not None:
             if line.startswith("[MSG:"):

@@ -13,8 +13,7 @@ GRBL_ERRORS: dict[int, tuple[str, str]] = {
     4: ("Value < 0", "Negative value received for an expected positive value."),
     5: ("Setting disabled", "Homing cycle failure. Homing is not enabled via settings."),
     6: ("Value < 3 usec", "Minimum step pulse time must be greater than 3usec."),
-    7: ("EEPROM read fail. Using defaults",
-        "An EEPROM read failed. Auto-restoring affected EEPROM to default values."),
+    7: ("EEPROM read fail. Using defaults", "An EEPROM read failed. Auto-restoring affected EEPROM to default values."),
     8: ("Not idle", "Grbl '$' command cannot be used unless Grbl is IDLE. Ensures smooth operation during a job."),
     9: ("G-code lock", "G-code commands are locked out during alarm or jog state."),
     10: ("Homing not enabled", "Soft limits cannot be enabled without homing also enabled."),
@@ -31,8 +30,10 @@ GRBL_ERRORS: dict[int, tuple[str, str]] = {
     23: ("Invalid gcode ID:23", "G-code command in block requires an integer value."),
     24: ("Invalid gcode ID:24", "More than one g-code command that requires axis words found in block."),
     25: ("Invalid gcode ID:25", "Repeated g-code word found in block."),
-    26: ("Invalid gcode ID:26",
-         "No axis words found in block for g-code command or current modal state which requires them."),
+    26: (
+        "Invalid gcode ID:26",
+        "No axis words found in block for g-code command or current modal state which requires them.",
+    ),
     27: ("Invalid gcode ID:27", "Line number value is invalid."),
     28: ("Invalid gcode ID:28", "G-code command is missing a required value word."),
     29: ("Invalid gcode ID:29", "G59.x work coordinate systems are not supported."),
@@ -49,22 +50,40 @@ GRBL_ERRORS: dict[int, tuple[str, str]] = {
 
 # GRBL 1.1 alarm codes, from gnea/grbl doc/csv/alarm_codes_en_US.csv.
 GRBL_ALARMS: dict[int, tuple[str, str]] = {
-    1: ("Hard limit", "Hard limit has been triggered. Machine position is likely lost due to sudden halt. "
-                      "Re-homing is highly recommended."),
-    2: ("Soft limit", "Soft limit alarm. G-code motion target exceeds machine travel. Machine position "
-                      "retained. Alarm may be safely unlocked."),
-    3: ("Abort during cycle", "Reset while in motion. Machine position is likely lost due to sudden halt. "
-                              "Re-homing is highly recommended."),
-    4: ("Probe fail", "Probe fail. Probe is not in the expected initial state before starting probe cycle "
-                      "when G38.2 and G38.3 is not triggered and G38.4 and G38.5 is triggered."),
-    5: ("Probe fail", "Probe fail. Probe did not contact the workpiece within the programmed travel for "
-                      "G38.2 and G38.4."),
+    1: (
+        "Hard limit",
+        "Hard limit has been triggered. Machine position is likely lost due to sudden halt. "
+        "Re-homing is highly recommended.",
+    ),
+    2: (
+        "Soft limit",
+        "Soft limit alarm. G-code motion target exceeds machine travel. Machine position "
+        "retained. Alarm may be safely unlocked.",
+    ),
+    3: (
+        "Abort during cycle",
+        "Reset while in motion. Machine position is likely lost due to sudden halt. Re-homing is highly recommended.",
+    ),
+    4: (
+        "Probe fail",
+        "Probe fail. Probe is not in the expected initial state before starting probe cycle "
+        "when G38.2 and G38.3 is not triggered and G38.4 and G38.5 is triggered.",
+    ),
+    5: (
+        "Probe fail",
+        "Probe fail. Probe did not contact the workpiece within the programmed travel for G38.2 and G38.4.",
+    ),
     6: ("Homing fail", "Homing fail. The active homing cycle was reset."),
     7: ("Homing fail", "Homing fail. Safety door was opened during homing cycle."),
-    8: ("Homing fail", "Homing fail. Pull off travel failed to clear limit switch. Try increasing pull-off "
-                       "setting or check wiring."),
-    9: ("Homing fail", "Homing fail. Could not find limit switch within search distances. Try increasing max "
-                       "travel, decreasing pull-off distance, or check wiring."),
+    8: (
+        "Homing fail",
+        "Homing fail. Pull off travel failed to clear limit switch. Try increasing pull-off setting or check wiring.",
+    ),
+    9: (
+        "Homing fail",
+        "Homing fail. Could not find limit switch within search distances. Try increasing max "
+        "travel, decreasing pull-off distance, or check wiring.",
+    ),
 }
 
 HOMING_FAILURES = frozenset({6, 7, 8, 9})  # homing again would fail again: stay locked, tell the user
@@ -75,7 +94,7 @@ POSITION_LOST = frozenset({1, 3})  # GRBL's words: "Re-homing is highly recommen
 ALARM_ADVICE: dict[int, str] = {
     1: "a limit switch closed during a move: check that nothing blocks the head and the switch wiring",
     2: "GRBL's own travel limits ($130/$131, machine coordinates) refused a target inside the site's soft "
-       "limits: make the two agree (docs/grbl.md)",
+    "limits: make the two agree (docs/grbl.md)",
     3: "the board was reset while moving; the position may be off by a few steps",
     8: "raise $27 (homing pull-off) or check the limit switch wiring",
     9: "check that the limit switches are wired and that $130/$131 cover the whole travel",
@@ -100,8 +119,11 @@ class GrblAlarm(GimbalError):
         name, meaning = GRBL_ALARMS.get(code, ("unknown alarm", "not in GRBL 1.1's alarm table"))
         self.name, self.meaning = name, meaning
         advice = ALARM_ADVICE.get(code)
-        super().__init__(f"GRBL ALARM:{code} ({name}: {meaning})" + (f" {context}" if context else "")
-                         + (f"; what to do: {advice}" if advice else ""))
+        super().__init__(
+            f"GRBL ALARM:{code} ({name}: {meaning})"
+            + (f" {context}" if context else "")
+            + (f"; what to do: {advice}" if advice else "")
+        )
 
 
 class GrblSoftLimit(GrblAlarm, LimitError):

@@ -41,10 +41,12 @@ def parse_status(line: str) -> GrblStatus:
         raise ValueError(f"status report without MPos or WPos: {line!r}")
     buffers = _axes(fields["Bf"]) if "Bf" in fields else (None, None)
     return GrblStatus(
-        state=state, substate=int(sub) if sub else None,
+        state=state,
+        substate=int(sub) if sub else None,
         mpos=_axes(fields["MPos"]) if "MPos" in fields else None,
         wpos=_axes(fields["WPos"]) if "WPos" in fields else None,
         wco=_axes(fields["WCO"]) if "WCO" in fields else None,
         planner_free=None if buffers[0] is None else int(buffers[0]),
         rx_free=None if buffers[1] is None else int(buffers[1]),
-        fields=fields)
+        fields=fields,
+    )

@@ -28,7 +28,8 @@ class PortUnavailable(GimbalError):
         super().__init__(
             f"cannot open the gimbal port {port!r}: {error}. List the boards with "
             f"`ls /dev/serial/by-id/` (or /dev/ttyACM*, /dev/ttyUSB*), set gimbal.port in the "
-            f"site file, and close any other program using the port (e.g. a serial monitor).")
+            f"site file, and close any other program using the port (e.g. a serial monitor)."
+        )
 
 
 class LinkLost(GimbalError):
@@ -83,8 +84,8 @@ class SerialLink:
             newline = self.max_line_bytes - 1  # too long for the protocol: hand it on as it is
         if newline < 0:
             return None
-        raw = bytes(self._buffer[:newline + 1])
-        del self._buffer[:newline + 1]
+        raw = bytes(self._buffer[: newline + 1])
+        del self._buffer[: newline + 1]
         return raw.decode("latin-1").strip("\r\n\x00 \t")
 
     def unread_text(self) -> str:

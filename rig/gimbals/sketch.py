@@ -61,16 +61,22 @@ class MotionProfile:
     tilt_accel: int = 1600
 
     def __post_init__(self) -> None:
-        for name, (low, high) in (("pan_speed", SPEED_RANGE), ("tilt_speed", SPEED_RANGE),
-                                  ("pan_accel", ACCEL_RANGE), ("tilt_accel", ACCEL_RANGE)):
+        for name, (low, high) in (
+            ("pan_speed", SPEED_RANGE),
+            ("tilt_speed", SPEED_RANGE),
+            ("pan_accel", ACCEL_RANGE),
+            ("tilt_accel", ACCEL_RANGE),
+        ):
             value = getattr(self, name)
             if not (isinstance(value, int) and low <= value <= high):
                 raise ValueError(f"{name} = {value!r}: the sketch accepts whole numbers from {low} to {high}")
 
     def move_seconds(self, pan_steps: int, tilt_steps: int) -> float:
         """Duration of a move from rest to rest: the slower axis of two trapezoids."""
-        return max(_trapezoid_seconds(abs(pan_steps), self.pan_speed, self.pan_accel),
-                   _trapezoid_seconds(abs(tilt_steps), self.tilt_speed, self.tilt_accel))
+        return max(
+            _trapezoid_seconds(abs(pan_steps), self.pan_speed, self.pan_accel),
+            _trapezoid_seconds(abs(tilt_steps), self.tilt_speed, self.tilt_accel),
+        )
 
 
 def _trapezoid_seconds(distance: int, speed: float, accel: float) -> float:
@@ -86,8 +92,7 @@ class SketchLink:
     short line sits in the Uno's 64-byte receive buffer.
     """
 
-    def __init__(self, port: str, baud: int = 115200, *, banner_timeout: float = 3.0,
-                 reply_timeout: float = 1.0):
+    def __init__(self, port: str, baud: int = 115200, *, banner_timeout: float = 3.0, reply_timeout: float = 1.0):
         self.port = port
         self.reply_timeout = reply_timeout
         self._line = SerialLink(port, baud, max_line_bytes=MAX_REPLY_BYTES)
@@ -119,10 +124,11 @@ class SketchLink:
         if reply.startswith("err "):
             raise self._error(line, reply)
         if reply.startswith(BANNER_PREFIX):
-            raise LinkLost(f"{self.port}: the board reset by itself (banner {reply!r} instead of a "
-                           f"reply to {line!r}): check the motor power supply for brown-outs")
-        raise GimbalError(f"{self.port}: unexpected reply {reply!r} to {line!r}; is another program "
-                          f"using the port?")
+            raise LinkLost(
+                f"{self.port}: the board reset by itself (banner {reply!r} instead of a "
+                f"reply to {line!r}): check the motor power supply for brown-outs"
+            )
+        raise GimbalError(f"{self.port}: unexpected reply {reply!r} to {line!r}; is another program using the port?")
 
     def _error(self, line: str, reply: str) -> SketchError:
         parts = reply.split(maxsplit=2)
@@ -138,7 +144,7 @@ class SketchLink:
         while len(received) < MAX_JUNK_LINES and (line := self._line.read_line(deadline)) is not None:
             # Noise on the line at reset may precede the banner on the same line.
             if BANNER_PREFIX in line:
-                return self._checked_banner(line[line.index(BANNER_PREFIX):])
+                return self._checked_banner(line[line.index(BANNER_PREFIX) :])
             if line:
                 received.append(line)
         return self._checked_banner(self._ask_for_identity(timeout, received))
@@ -162,25 +168,30 @@ class SketchLink:
         raise GimbalError(
             f"{self.port}: no banner from the gimbal within {waited:.1f} s and no answer to 'I'. "
             f"The board is not running the selfcam sketch, is still starting, or hangs: press "
-            f"the Uno's reset button and retry, raise banner_timeout, or "
-            + FLASH_HINT.format(port=self.port) + ".")
+            f"the Uno's reset button and retry, raise banner_timeout, or " + FLASH_HINT.format(port=self.port) + "."
+        )
 
     def _checked_banner(self, banner: str) -> str:
         fields = banner.split()
         major = fields[1].split(".")[0] if len(fields) > 1 else ""
         if major != str(SUPPORTED_MAJOR):
-            raise GimbalError(f"{self.port}: firmware {banner!r} is not supported by this driver "
-                              f"(needs {BANNER_PREFIX}{SUPPORTED_MAJOR}.x): "
-                              + FLASH_HINT.format(port=self.port) + " from this checkout")
+            raise GimbalError(
+                f"{self.port}: firmware {banner!r} is not supported by this driver "
+                f"(needs {BANNER_PREFIX}{SUPPORTED_MAJOR}.x): "
+                + FLASH_HINT.format(port=self.port)
+                + " from this checkout"
+            )
         return banner
 
 
 def _not_a_sketch_message(port: str, received: list[str]) -> str:
     sample = " | ".join(dict.fromkeys(received))[:120]  # each distinct line once
-    grbl = " It runs GRBL: set gimbal.backend = \"grbl\"." if "grbl" in sample.lower() else ""
-    return (f"{port}: this is not a selfcam gimbal sketch: it said {sample!r} instead of the banner "
-            f"'{BANNER_PREFIX}{SUPPORTED_MAJOR}.x'.{grbl} Check that the port is the gimbal's "
-            f"Uno, or " + FLASH_HINT.format(port=port) + ".")
+    grbl = ' It runs GRBL: set gimbal.backend = "grbl".' if "grbl" in sample.lower() else ""
+    return (
+        f"{port}: this is not a selfcam gimbal sketch: it said {sample!r} instead of the banner "
+        f"'{BANNER_PREFIX}{SUPPORTED_MAJOR}.x'.{grbl} Check that the port is the gimbal's "
+        f"Uno, or " + FLASH_HINT.format(port=port) + "."
+    )
 
 
 class SketchGimbal(Gimbal):
@@ -191,10 +202,19 @@ class SketchGimbal(Gimbal):
     ``reconnect_timeout``; a failure leaves the motors stopped.
     """
 
-    def __init__(self, port: str, limits: GimbalLimits = GimbalLimits(), steps: StepSize = StepSize(),
-                 baud: int = 115200, *, profile: MotionProfile = MotionProfile(),
-                 banner_timeout: float = 3.0, reply_timeout: float = 1.0,
-                 reconnect_timeout: float = 5.0, poll_interval: float = 0.02):
+    def __init__(
+        self,
+        port: str,
+        limits: GimbalLimits = GimbalLimits(),
+        steps: StepSize = StepSize(),
+        baud: int = 115200,
+        *,
+        profile: MotionProfile = MotionProfile(),
+        banner_timeout: float = 3.0,
+        reply_timeout: float = 1.0,
+        reconnect_timeout: float = 5.0,
+        poll_interval: float = 0.02,
+    ):
         super().__init__(limits, steps)
         self.port, self.baud, self.profile = port, baud, profile
         self.banner_timeout, self.reply_timeout = banner_timeout, reply_timeout
@@ -224,7 +244,8 @@ class SketchGimbal(Gimbal):
                 raise GimbalError(
                     f"{self.port}: the gimbal did not finish its move within {timeout:.1f} s; it was "
                     f"told to stop and came to rest at pan {self._last_steps[0]}, tilt "
-                    f"{self._last_steps[1]} steps. Check the motion settings and the motor power supply.")
+                    f"{self._last_steps[1]} steps. Check the motion settings and the motor power supply."
+                )
             time.sleep(self.poll_interval)
         self._moving = False
 
@@ -236,8 +257,12 @@ class SketchGimbal(Gimbal):
         state = self._status()
         link = self._connected_link()
         info = super().describe()
-        info.update(port=self.port, firmware=link.version, state=state,
-                    position_source="restored" if link.position_restored else "power-on")
+        info.update(
+            port=self.port,
+            firmware=link.version,
+            state=state,
+            position_source="restored" if link.position_restored else "power-on",
+        )
         return info
 
     def close(self) -> None:
@@ -279,12 +304,15 @@ class SketchGimbal(Gimbal):
 
     def _limit_steps(self) -> tuple[tuple[int, int], tuple[int, int]]:
         lim, eps = self.limits, 1e-9
-        return ((math.ceil(lim.pan_min / self.steps.pan - eps), math.floor(lim.pan_max / self.steps.pan + eps)),
-                (math.ceil(lim.tilt_min / self.steps.tilt - eps), math.floor(lim.tilt_max / self.steps.tilt + eps)))
+        return (
+            (math.ceil(lim.pan_min / self.steps.pan - eps), math.floor(lim.pan_max / self.steps.pan + eps)),
+            (math.ceil(lim.tilt_min / self.steps.tilt - eps), math.floor(lim.tilt_max / self.steps.tilt + eps)),
+        )
 
     def _expected_move_seconds(self) -> float:
-        return self.profile.move_seconds(self._target_steps[0] - self._last_steps[0],
-                                         self._target_steps[1] - self._last_steps[1])
+        return self.profile.move_seconds(
+            self._target_steps[0] - self._last_steps[0], self._target_steps[1] - self._last_steps[1]
+        )
 
     # -- replies ---------------------------------------------------------------
 
@@ -333,8 +361,7 @@ class SketchGimbal(Gimbal):
         self._moving = False
 
     def _connect(self) -> SketchLink:
-        link = SketchLink(self.port, self.baud, banner_timeout=self.banner_timeout,
-                          reply_timeout=self.reply_timeout)
+        link = SketchLink(self.port, self.baud, banner_timeout=self.banner_timeout, reply_timeout=self.reply_timeout)
         try:
             self._configure(link)
         except BaseException:
@@ -348,14 +375,19 @@ class SketchGimbal(Gimbal):
             raise GimbalError(
                 f"{self.port}: the gimbal came back without its position (it was reset while "
                 f"{'moving' if self._moving else 'away from zero'}); its motors are stopped. Centre it "
-                f"by hand and call zero(), then run again.")
+                f"by hand and call zero(), then run again."
+            )
         if self._read_status(link.request("S")) == "busy":  # a board that did not reset on open
             self._halt(link)
         (pan_lo, pan_hi), (tilt_lo, tilt_hi) = self._limit_steps()
         p = self.profile
         lamp = ["O 1"] if self.lamp_on else []  # back on after the reset that reconnecting brings
-        for line in (f"L {pan_lo} {pan_hi} {tilt_lo} {tilt_hi}", f"V {p.pan_speed} {p.tilt_speed}",
-                     f"A {p.pan_accel} {p.tilt_accel}", *lamp):
+        for line in (
+            f"L {pan_lo} {pan_hi} {tilt_lo} {tilt_hi}",
+            f"V {p.pan_speed} {p.tilt_speed}",
+            f"A {p.pan_accel} {p.tilt_accel}",
+            *lamp,
+        ):
             try:
                 link.request(line)
             except (SketchError, LimitError) as exc:
@@ -374,7 +406,8 @@ class SketchGimbal(Gimbal):
                 return
             except PortUnavailable as exc:
                 if time.monotonic() > deadline:
-                    raise GimbalGone(f"{lost} — the port did not come back within {self.reconnect_timeout:g} s: "
-                                     f"{exc}") from exc
+                    raise GimbalGone(
+                        f"{lost} — the port did not come back within {self.reconnect_timeout:g} s: {exc}"
+                    ) from exc
             except GimbalError as exc:
                 raise GimbalError(f"{lost} — reconnecting failed: {exc}") from exc

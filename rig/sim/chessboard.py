@@ -47,7 +47,7 @@ def _sprite(board: Chessboard) -> np.ndarray:
     squares = (np.add.outer(np.arange(board.rows + 1), np.arange(board.columns + 1)) % 2).astype(np.uint8)
     pattern = np.kron(squares, np.ones((n, n), np.uint8))
     paper = np.full((pattern.shape[0] + 2 * margin, pattern.shape[1] + 2 * margin), 235, np.uint8)
-    paper[margin:margin + pattern.shape[0], margin:margin + pattern.shape[1]] = np.where(pattern, 235, 20)
+    paper[margin : margin + pattern.shape[0], margin : margin + pattern.shape[1]] = np.where(pattern, 235, 20)
     return np.dstack([paper, paper, paper, np.full_like(paper, 255)])
 
 

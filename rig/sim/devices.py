@@ -30,7 +30,7 @@ class AxisMotion:
     def duration(self, distance: float) -> float:
         """Time of a trapezoidal (or, for short moves, triangular) profile."""
         d = abs(distance)
-        ramp = self.max_speed ** 2 / self.acceleration  # distance spent accelerating + braking
+        ramp = self.max_speed**2 / self.acceleration  # distance spent accelerating + braking
         if d <= ramp:
             return 2.0 * math.sqrt(d / self.acceleration)
         return d / self.max_speed + self.max_speed / self.acceleration
@@ -43,12 +43,12 @@ class AxisMotion:
         peak = min(self.max_speed, math.sqrt(d * self.acceleration))
         ramp_time = peak / self.acceleration
         if t < ramp_time:
-            covered = 0.5 * self.acceleration * t ** 2
+            covered = 0.5 * self.acceleration * t**2
         elif t < total - ramp_time:
-            covered = 0.5 * self.acceleration * ramp_time ** 2 + peak * (t - ramp_time)
+            covered = 0.5 * self.acceleration * ramp_time**2 + peak * (t - ramp_time)
         else:
             left = total - t
-            covered = d - 0.5 * self.acceleration * left ** 2
+            covered = d - 0.5 * self.acceleration * left**2
         return math.copysign(covered, distance)
 
 
@@ -69,10 +69,16 @@ class SimLamp:
 
 
 class SimGimbal(Gimbal):
-    def __init__(self, clock: SimClock, limits: GimbalLimits = GimbalLimits(),
-                 steps: StepSize = StepSize(), pan: AxisMotion = AxisMotion(),
-                 tilt: AxisMotion = AxisMotion(), start: tuple[float, float] = (0.0, 0.0),
-                 lamp: SimLamp | None = None):
+    def __init__(
+        self,
+        clock: SimClock,
+        limits: GimbalLimits = GimbalLimits(),
+        steps: StepSize = StepSize(),
+        pan: AxisMotion = AxisMotion(),
+        tilt: AxisMotion = AxisMotion(),
+        start: tuple[float, float] = (0.0, 0.0),
+        lamp: SimLamp | None = None,
+    ):
         super().__init__(limits, steps)
         self.clock = clock
         self.lamp = lamp if lamp is not None else SimLamp()  # on the board's output, as on the real boards
@@ -129,9 +135,19 @@ class SimZoom:
 
 
 class SimCamera(Camera):
-    def __init__(self, world: World, gimbal: SimGimbal, zoom: SimZoom, clock: SimClock,
-                 width: int = 1920, height: int = 1080, day: int = 0, seed: int = 0, fps: float = 30.0,
-                 lamp: SimLamp | None = None):
+    def __init__(
+        self,
+        world: World,
+        gimbal: SimGimbal,
+        zoom: SimZoom,
+        clock: SimClock,
+        width: int = 1920,
+        height: int = 1080,
+        day: int = 0,
+        seed: int = 0,
+        fps: float = 30.0,
+        lamp: SimLamp | None = None,
+    ):
         self.world, self.gimbal, self.zoom, self.clock = world, gimbal, zoom, clock
         self.lamp = lamp  # None: the bench is lit whatever selfcam switches
         self.width, self.height = width, height

@@ -39,24 +39,33 @@ class Genome:
     start_day: float  # age on day 0
 
     @classmethod
-    def random(cls, rng: np.random.Generator) -> "Genome":
-        species = rng.choice(["rosette", "broadleaf", "grass", "succulent", "photo"],
-                             p=[0.3, 0.25, 0.15, 0.1, 0.2])
+    def random(cls, rng: np.random.Generator) -> Genome:
+        species = rng.choice(["rosette", "broadleaf", "grass", "succulent", "photo"], p=[0.3, 0.25, 0.15, 0.1, 0.2])
         if species == "photo" and not textures.arabidopsis_series():
             species = "rosette"
-        shape = {"rosette": (0.45, 1.2, 14), "broadleaf": (0.6, 1.0, 9), "grass": (0.08, 2.5, 16),
-                 "succulent": (0.35, 1.8, 18), "photo": (0.45, 1.2, 14)}[species]
+        shape = {
+            "rosette": (0.45, 1.2, 14),
+            "broadleaf": (0.6, 1.0, 9),
+            "grass": (0.08, 2.5, 16),
+            "succulent": (0.35, 1.8, 18),
+            "photo": (0.45, 1.2, 14),
+        }[species]
         green = np.array([40, 150, 60], float) * rng.uniform(0.55, 1.25, size=3)
         green[1] = max(green[1], green[0] + 40, green[2] + 30)  # stays green, light or dark
         return cls(
-            seed=int(rng.integers(2**31)), species=str(species),
+            seed=int(rng.integers(2**31)),
+            species=str(species),
             max_leaves=int(shape[2] * rng.uniform(0.7, 1.3)),
             leaves_per_day=float(rng.uniform(0.5, 1.2)),
             mature_radius_m=float(rng.uniform(0.05, 0.13)),
             days_to_half_size=float(rng.uniform(5, 14)),
-            aspect=float(shape[0] * rng.uniform(0.75, 1.3)), taper=float(shape[1] * rng.uniform(0.8, 1.2)),
-            curl=float(rng.uniform(-0.3, 0.3)), hue_bgr=tuple(float(c) for c in np.clip(green, 0, 255)),
-            variegation=float(rng.uniform(0.0, 0.35)), start_day=float(rng.uniform(3, 10)))
+            aspect=float(shape[0] * rng.uniform(0.75, 1.3)),
+            taper=float(shape[1] * rng.uniform(0.8, 1.2)),
+            curl=float(rng.uniform(-0.3, 0.3)),
+            hue_bgr=tuple(float(c) for c in np.clip(green, 0, 255)),
+            variegation=float(rng.uniform(0.0, 0.35)),
+            start_day=float(rng.uniform(3, 10)),
+        )
 
     def size_fraction(self, day: float) -> float:
         """Logistic growth: share of the mature leaf length reached on ``day``."""
@@ -113,21 +122,26 @@ def _draw_leaves(genome: Genome, count: int, size_px: int) -> np.ndarray:
         alpha = np.maximum(alpha, leaf_alpha)
         tip = polygon[len(polygon) // 2]
         midrib = tuple(int(round(v)) for v in (centre, centre))
-        cv2.line(colour, midrib, (int(tip[0]), int(tip[1])), tuple(float(c) for c in shade * 1.25),
-                 max(1, side // 300), cv2.LINE_AA)
+        cv2.line(
+            colour,
+            midrib,
+            (int(tip[0]), int(tip[1])),
+            tuple(float(c) for c in shade * 1.25),
+            max(1, side // 300),
+            cv2.LINE_AA,
+        )
     colour = _mottle(colour, alpha, genome, rng)
     colour = cv2.resize(colour, (size_px, size_px), interpolation=cv2.INTER_AREA)
     alpha = cv2.resize(alpha, (size_px, size_px), interpolation=cv2.INTER_AREA)
     return np.dstack([np.clip(colour, 0, 255), alpha * 255]).astype(np.uint8)
 
 
-def _blade(centre: float, length: float, angle: float, genome: Genome,
-           rng: np.random.Generator) -> np.ndarray:
+def _blade(centre: float, length: float, angle: float, genome: Genome, rng: np.random.Generator) -> np.ndarray:
     """Outline of one tapered, slightly curved leaf blade from the plant centre."""
     t = np.linspace(0.0, 1.0, 24)
     half_width = genome.aspect * length * 0.5 * np.sin(np.pi * t) ** (1.0 / genome.taper)
     half_width *= rng.uniform(0.85, 1.15)
-    bend = genome.curl * length * t ** 2
+    bend = genome.curl * length * t**2
     along = np.stack([np.cos(angle), np.sin(angle)])
     across = np.stack([-np.sin(angle), np.cos(angle)])
     spine = centre + np.outer(t * length, along) + np.outer(bend, across)

@@ -13,12 +13,28 @@ import numpy as np
 
 SHARED_DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
 # Photos that ship inside the scikit-image wheel (no download needed).
-SKIMAGE_PHOTOS = ("astronaut", "coffee", "chelsea", "rocket", "hubble_deep_field",
-                  "immunohistochemistry", "retina", "colorwheel", "camera", "brick",
-                  "grass", "gravel", "coins", "horse", "moon", "text", "page")
+SKIMAGE_PHOTOS = (
+    "astronaut",
+    "coffee",
+    "chelsea",
+    "rocket",
+    "hubble_deep_field",
+    "immunohistochemistry",
+    "retina",
+    "colorwheel",
+    "camera",
+    "brick",
+    "grass",
+    "gravel",
+    "coins",
+    "horse",
+    "moon",
+    "text",
+    "page",
+)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def photo(name: str) -> np.ndarray:
     """A scikit-image photo as a BGR uint8 image."""
     import skimage.data
@@ -45,11 +61,16 @@ def smooth_noise(rng: np.random.Generator, size: tuple[int, int], scale: float) 
     return (field - lo) / max(hi - lo, 1e-6)
 
 
-def tinted_noise(rng: np.random.Generator, size: tuple[int, int], base_bgr: np.ndarray,
-                 contrast: float, scales: tuple[float, ...] = (64, 16, 4)) -> np.ndarray:
+def tinted_noise(
+    rng: np.random.Generator,
+    size: tuple[int, int],
+    base_bgr: np.ndarray,
+    contrast: float,
+    scales: tuple[float, ...] = (64, 16, 4),
+) -> np.ndarray:
     """A surface of one colour with multi-scale mottling (soil, cloth, paint)."""
-    field = sum(smooth_noise(rng, size, s) * (0.5 ** i) for i, s in enumerate(scales))
-    field = field / sum(0.5 ** i for i in range(len(scales))) - 0.5
+    field = sum(smooth_noise(rng, size, s) * (0.5**i) for i, s in enumerate(scales))
+    field = field / sum(0.5**i for i in range(len(scales))) - 0.5
     # float32 throughout: a bench texture is 12 megapixels, and float64 doubles its build time
     image = np.asarray(base_bgr, np.float32)[None, None, :] * (1.0 + np.float32(contrast) * field[..., None])
     return np.clip(image, 0, 255).astype(np.uint8)
@@ -71,7 +92,7 @@ def photo_tile(rng: np.random.Generator, size: tuple[int, int]) -> np.ndarray:
     ih, iw = image.shape[:2]
     ch, cw = int(ih * rng.uniform(0.4, 1.0)), int(iw * rng.uniform(0.4, 1.0))
     y0, x0 = rng.integers(0, ih - ch + 1), rng.integers(0, iw - cw + 1)
-    tile = cv2.resize(image[y0:y0 + ch, x0:x0 + cw], (size[1], size[0]), interpolation=cv2.INTER_AREA)
+    tile = cv2.resize(image[y0 : y0 + ch, x0 : x0 + cw], (size[1], size[0]), interpolation=cv2.INTER_AREA)
     if rng.random() < 0.5:
         tile = tile[:, ::-1]
     return np.ascontiguousarray(tile)
@@ -106,13 +127,13 @@ def photo_mosaic(rng: np.random.Generator, size: tuple[int, int]) -> np.ndarray:
         y = 0
         while y < h:
             tile_h = int(min(h - y, rng.uniform(0.3, 1.0) * h))
-            canvas[y:y + tile_h, x:x + tile_w] = photo_tile(rng, (tile_h, tile_w))
+            canvas[y : y + tile_h, x : x + tile_w] = photo_tile(rng, (tile_h, tile_w))
             y += tile_h
         x += tile_w
     return canvas
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def arabidopsis_series() -> tuple[np.ndarray, ...]:
     """The shared real plant growth series (12 days) as BGRA sprites with the
     black padding made transparent, oldest first; empty when not available."""

@@ -25,9 +25,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     benchmarks = parser.add_subparsers(dest="benchmark", metavar="BENCHMARK", required=True)
     for module_name in BENCHMARK_MODULES:
         module = importlib.import_module(module_name)
-        sub = benchmarks.add_parser(module.NAME, help=module.HELP.splitlines()[0],
-                                    description=module.HELP,
-                                    formatter_class=argparse.RawDescriptionHelpFormatter)
+        sub = benchmarks.add_parser(
+            module.NAME,
+            help=module.HELP.splitlines()[0],
+            description=module.HELP,
+            formatter_class=argparse.RawDescriptionHelpFormatter,
+        )
         module.add_arguments(sub)
         sub.set_defaults(run_benchmark=module.run)
 

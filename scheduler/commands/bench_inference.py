@@ -35,20 +35,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from selfcam_jax.bench_inference import MODELS, BenchSettings
 
     defaults = BenchSettings()
-    parser.add_argument("--json", action="store_true",
-                        help="print a JSON list, one object per model (model, jax_ms, torch_ms, "
-                             "ratio, params, gflops, ...)")
-    parser.add_argument("--models", default=",".join(MODELS),
-                        help=f"comma-separated rows to run (default: all of {', '.join(MODELS)})")
+    parser.add_argument(
+        "--json",
+        action="store_true",
+        help="print a JSON list, one object per model (model, jax_ms, torch_ms, ratio, params, gflops, ...)",
+    )
+    parser.add_argument(
+        "--models", default=",".join(MODELS), help=f"comma-separated rows to run (default: all of {', '.join(MODELS)})"
+    )
     parser.add_argument("--size", type=int, default=defaults.size, help="input height and width")
-    parser.add_argument("--width", type=float, default=defaults.width,
-                        help="width multiplier of every network (1 = the real networks)")
-    parser.add_argument("--frames", type=int, default=defaults.frames,
-                        help="timed frames per framework per round")
-    parser.add_argument("--rounds", type=int, default=defaults.rounds,
-                        help="alternating JAX / PyTorch rounds")
-    parser.add_argument("--plain-xla", action="store_true",
-                        help="compile without the YNNPACK convolution option (XLA's own convolutions)")
+    parser.add_argument(
+        "--width", type=float, default=defaults.width, help="width multiplier of every network (1 = the real networks)"
+    )
+    parser.add_argument("--frames", type=int, default=defaults.frames, help="timed frames per framework per round")
+    parser.add_argument("--rounds", type=int, default=defaults.rounds, help="alternating JAX / PyTorch rounds")
+    parser.add_argument(
+        "--plain-xla",
+        action="store_true",
+        help="compile without the YNNPACK convolution option (XLA's own convolutions)",
+    )
 
 
 def _settings(args: argparse.Namespace) -> tuple[list[str], BenchSettings]:
@@ -69,8 +74,9 @@ def _settings(args: argparse.Namespace) -> tuple[list[str], BenchSettings]:
         if getattr(args, key) < 1:
             problems.add("must be at least 1", key=f"--{key}", value=getattr(args, key))
     problems.raise_if_any()
-    return names, BenchSettings(size=args.size, width=args.width, frames=args.frames,
-                                rounds=args.rounds, ynn=not args.plain_xla)
+    return names, BenchSettings(
+        size=args.size, width=args.width, frames=args.frames, rounds=args.rounds, ynn=not args.plain_xla
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -83,13 +89,16 @@ def run(args: argparse.Namespace) -> int:
     try:
         import torch  # noqa: F401  (the reference side of every row)
     except ImportError:
-        raise bad_input("python environment", "the PyTorch reference needs torch: "
-                        "pip install -e '.[bench]'", key="torch") from None
+        raise bad_input(
+            "python environment", "the PyTorch reference needs torch: pip install -e '.[bench]'", key="torch"
+        ) from None
     from tqdm import tqdm
 
     from selfcam_jax.bench_inference import MODELS, benchmark_model, format_table
 
-    rows = [benchmark_model(MODELS[name], settings)
-            for name in tqdm(names, desc="bench inference", unit="model", file=sys.stderr)]
+    rows = [
+        benchmark_model(MODELS[name], settings)
+        for name in tqdm(names, desc="bench inference", unit="model", file=sys.stderr)
+    ]
     print(json.dumps(rows, indent=2) if args.json else format_table(rows))
     return 0

@@ -45,20 +45,38 @@ DPP_WARN_SHARE = 0.1
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     source = parser.add_mutually_exclusive_group()
     source.add_argument("--images", type=Path, metavar="DIR", help="folder of chessboard photos")
-    source.add_argument("--site", type=Path, metavar="F",
-                        help="site config whose rig sweeps around a board (default when --images is not "
-                             "given: $SELFCAM_SITE, configs/site.toml, else configs/site.example.toml)")
+    source.add_argument(
+        "--site",
+        type=Path,
+        metavar="F",
+        help="site config whose rig sweeps around a board (default when --images is not "
+        "given: $SELFCAM_SITE, configs/site.toml, else configs/site.example.toml)",
+    )
     parser.add_argument("--pattern", default="9x6", help="inner corners COLUMNSxROWS (default: 9x6)")
-    parser.add_argument("--square", type=float, default=24.5,
-                        help="side of one square, in mm on the rig (default: 24.5, the thesis board)")
-    parser.add_argument("--out", type=Path, help="calibration JSON to write (default: the site's "
-                                                 f"`calibration` path, else {DEFAULT_OUT})")
+    parser.add_argument(
+        "--square",
+        type=float,
+        default=24.5,
+        help="side of one square, in mm on the rig (default: 24.5, the thesis board)",
+    )
+    parser.add_argument(
+        "--out",
+        type=Path,
+        help=f"calibration JSON to write (default: the site's `calibration` path, else {DEFAULT_OUT})",
+    )
     parser.add_argument("--rig-id", help="rig id to record (default: the site's, or the photo folder's name)")
-    parser.add_argument("--poses", type=int, default=sweep.DEFAULT_POSES,
-                        help=f"rig: at least this many poses to visit (default: {sweep.DEFAULT_POSES})")
-    parser.add_argument("--centre", metavar="PAN,TILT",
-                        help="rig: pose that centres the board (default: where the head stands; "
-                             f"simulated rig: {SIM_BOARD_POSE[0]:g},{SIM_BOARD_POSE[1]:g})")
+    parser.add_argument(
+        "--poses",
+        type=int,
+        default=sweep.DEFAULT_POSES,
+        help=f"rig: at least this many poses to visit (default: {sweep.DEFAULT_POSES})",
+    )
+    parser.add_argument(
+        "--centre",
+        metavar="PAN,TILT",
+        help="rig: pose that centres the board (default: where the head stands; "
+        f"simulated rig: {SIM_BOARD_POSE[0]:g},{SIM_BOARD_POSE[1]:g})",
+    )
     parser.add_argument("--frames", type=Path, metavar="DIR", help="rig: also save every captured frame here")
     parser.add_argument("--no-check", action="store_true", help="rig: skip the recentring measurement")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -68,8 +86,9 @@ def run(args: argparse.Namespace) -> int:
     pattern = fit.Pattern.parse(args.pattern, args.square)
     progress = _progress(args.quiet)
     if args.images is not None:
-        calibration = fit.calibrate_images(args.images, pattern, rig_id=args.rig_id or args.images.resolve().name,
-                                           progress=progress)
+        calibration = fit.calibrate_images(
+            args.images, pattern, rig_id=args.rig_id or args.images.resolve().name, progress=progress
+        )
         _save(calibration, args.out or DEFAULT_OUT)
     else:
         site = load_site(args.site)
@@ -86,6 +105,7 @@ def _save(calibration: Calibration, out: Path) -> None:
 def _progress(quiet: bool):
     def wrap(items):
         return items if quiet else tqdm(items, unit="view", leave=False)
+
     return wrap
 
 
@@ -101,8 +121,15 @@ def _calibrate_site(site: Site, pattern: fit.Pattern, args: argparse.Namespace, 
             centre = centre or SIM_BOARD_POSE
             _lay_board(built, pattern, centre)
         calibration, views = sweep.calibrate_on_rig(
-            built.rig, pattern, centre=centre, count=args.poses, rig_id=args.rig_id or site.rig_id,
-            source=f"site:{site.path.resolve()}", frames_dir=args.frames, progress=progress)
+            built.rig,
+            pattern,
+            centre=centre,
+            count=args.poses,
+            rig_id=args.rig_id or site.rig_id,
+            source=f"site:{site.path.resolve()}",
+            frames_dir=args.frames,
+            progress=progress,
+        )
         _save(calibration, out)
         if args.no_check:
             return
@@ -147,8 +174,10 @@ def _print_truth(built: BuiltRig, calibration: Calibration) -> dict[str, list[di
     width, height = camera.resolution
     true_K = camera.world.camera_matrix(View(0.0, 0.0, 0, width, height))
     f = true_K[0, 0]
-    print(f"simulator truth: f = {f:.1f} px; recovered fx {calibration.K[0, 0] / f - 1:+.3%}, "
-          f"fy {calibration.K[1, 1] / f - 1:+.3%}")
+    print(
+        f"simulator truth: f = {f:.1f} px; recovered fx {calibration.K[0, 0] / f - 1:+.3%}, "
+        f"fy {calibration.K[1, 1] / f - 1:+.3%}"
+    )
     tables = {}
     for tilt in (0.0, SIM_BOARD_POSE[1]):
         errors = recentring.recentring_errors(calibration, true_K, width, height, 0.0, tilt, built.rig.gimbal.steps)
@@ -182,14 +211,18 @@ def _dpp_lines(calibration: Calibration) -> list[str]:
     thesis, from_K = calibration.degrees_per_pixel, calibration.extra.get("degrees_per_pixel_from_K")
     reference = f"; from K at the centre: x {from_K[0]:.5f}, y {from_K[1]:.5f}" if from_K else ""
     if thesis is None:
-        return [f"  degrees per pixel (thesis method): not measured, the board moved less than "
-                f"{fit.MIN_SHIFT_FRACTION:.0%} of the image along an axis{reference}"]
+        return [
+            f"  degrees per pixel (thesis method): not measured, the board moved less than "
+            f"{fit.MIN_SHIFT_FRACTION:.0%} of the image along an axis{reference}"
+        ]
     lines = [f"  degrees per pixel (thesis method): x {thesis[0]:.5f}, y {thesis[1]:.5f}{reference}"]
     if "degrees_per_pixel_gimbal" in calibration.extra:
         gimbal = calibration.extra["degrees_per_pixel_gimbal"]
         lines.append(f"  degrees per pixel of gimbal travel: pan {gimbal[0]:.5f}, tilt {gimbal[1]:.5f}")
     if from_K and any(abs(t / k - 1) > DPP_WARN_SHARE for t, k in zip(thesis, from_K)):
-        lines.append("  note: the thesis's degrees per pixel assumes views that differ by turning the camera "
-                     "about its centre (the on-rig sweep); these differ from K's by more than "
-                     f"{DPP_WARN_SHARE:.0%}, so keep conversion = \"ray\" in the site config")
+        lines.append(
+            "  note: the thesis's degrees per pixel assumes views that differ by turning the camera "
+            "about its centre (the on-rig sweep); these differ from K's by more than "
+            f'{DPP_WARN_SHARE:.0%}, so keep conversion = "ray" in the site config'
+        )
     return lines

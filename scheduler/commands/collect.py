@@ -45,10 +45,14 @@ examples:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--site", type=Path, help="site config (default: $SELFCAM_SITE, configs/site.toml, "
-                                                  "else configs/site.example.toml)")
-    parser.add_argument("--roster", type=Path, help="roster (default: the site's); an object on it starts at "
-                                                    "its stored position")
+    parser.add_argument(
+        "--site",
+        type=Path,
+        help="site config (default: $SELFCAM_SITE, configs/site.toml, else configs/site.example.toml)",
+    )
+    parser.add_argument(
+        "--roster", type=Path, help="roster (default: the site's); an object on it starts at its stored position"
+    )
     parser.add_argument("--object", required=True, help="object id (letters, digits, '.', '_', '-')")
     parser.add_argument("--out", type=Path, required=True, help="data set folder")
     parser.add_argument("--scene", help="scene id (default: the site's name)")
@@ -56,17 +60,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--plant", action="store_true", help="the object is a plant (the simulated rig knows)")
     parser.add_argument("--offsets", type=int, default=12, help="offset images per angle (default 12)")
     parser.add_argument("--angles", type=int, default=2, help="angles, the object turned between them (default 2)")
-    parser.add_argument("--attempts", type=int, default=5,
-                        help="offsets tried in place of one that cannot be labelled (default 5)")
-    parser.add_argument("--pan-bound", type=float, help="offsets within ± this many degrees of pan "
-                                                        "(default: from the calibration and --reach)")
+    parser.add_argument(
+        "--attempts", type=int, default=5, help="offsets tried in place of one that cannot be labelled (default 5)"
+    )
+    parser.add_argument(
+        "--pan-bound",
+        type=float,
+        help="offsets within ± this many degrees of pan (default: from the calibration and --reach)",
+    )
     parser.add_argument("--tilt-bound", type=float, help="offsets within ± this many degrees of tilt")
-    parser.add_argument("--reach", type=float, default=0.9,
-                        help="default bounds put the centred point at most this far out (1 = the edge; default 0.9)")
+    parser.add_argument(
+        "--reach",
+        type=float,
+        default=0.9,
+        help="default bounds put the centred point at most this far out (1 = the edge; default 0.9)",
+    )
     parser.add_argument("--width", type=int, help="store images at this width (default: as captured)")
     parser.add_argument("--height", type=int, help="store images at this height")
-    parser.add_argument("--operator", choices=("auto", "keys", "truth"), default="auto",
-                        help="who centres: keys (you), truth (simulated rig only); auto: truth when simulated")
+    parser.add_argument(
+        "--operator",
+        choices=("auto", "keys", "truth"),
+        default="auto",
+        help="who centres: keys (you), truth (simulated rig only); auto: truth when simulated",
+    )
     parser.add_argument("--preview", type=Path, help="live preview image (default: DIR/preview.png)")
     parser.add_argument("--step", type=float, default=1.0, help="starting jog step in degrees (default 1)")
     parser.add_argument("--day", type=int, default=0, help="simulated rig: days since planting (default 0)")
@@ -91,8 +107,10 @@ def run(args: argparse.Namespace) -> int:
         append_labels(layout.csv, result.rows)
     for problem in result.problems:
         print(f"note: {problem}", file=sys.stderr)
-    print(f"{layout.csv}: added {len(result.rows)} of {result.wanted} images of {args.object} "
-          f"({result.failed_attempts} offsets could not be labelled and were replaced)")
+    print(
+        f"{layout.csv}: added {len(result.rows)} of {result.wanted} images of {args.object} "
+        f"({result.failed_attempts} offsets could not be labelled and were replaced)"
+    )
     return 0 if result.complete else 1
 
 
@@ -109,17 +127,21 @@ def _collect(args: argparse.Namespace, built: BuiltRig, roster, scene: str, layo
         rig.move_to(stored.pan, stored.tilt, 0)
     is_plant = camera.world.subject(args.object).is_plant if simulated else args.plant
     info = ObjectInfo(args.object, scene, args.subset, is_plant, "sim" if simulated else "rig")
-    settings = CollectSettings(args.offsets, args.angles, args.attempts,
-                               OffsetBounds(args.pan_bound, args.tilt_bound, args.reach))
+    settings = CollectSettings(
+        args.offsets, args.angles, args.attempts, OffsetBounds(args.pan_bound, args.tilt_bound, args.reach)
+    )
     width, height = camera.resolution
-    common = dict(camera_matrix=built.calibration.camera_matrix(width, height),
-                  witness=SimWitness(camera, args.object) if simulated else None)
+    common = dict(
+        camera_matrix=built.calibration.camera_matrix(width, height),
+        witness=SimWitness(camera, args.object) if simulated else None,
+    )
     rng = np.random.default_rng(args.seed)
     if use_truth:
         return collect_object(rig, SimOperator(camera.world, camera.day), info, settings, layout, rng, **common)
     with keys_from(sys.stdin) as keys:
-        operator = TerminalOperator(keys, args.preview or args.out / PREVIEW_PNG,
-                                    say=lambda text: print(text, file=sys.stderr), step=args.step)
+        operator = TerminalOperator(
+            keys, args.preview or args.out / PREVIEW_PNG, say=lambda text: print(text, file=sys.stderr), step=args.step
+        )
         return collect_object(rig, operator, info, settings, layout, rng, **common)
 
 
@@ -138,8 +160,12 @@ def _check_arguments(args: argparse.Namespace, scene: str, layout: Layout) -> No
     for key, value in (("--object", args.object), ("--scene", scene)):
         if not ID_PATTERN.fullmatch(value):
             bad(key, value, "must be letters, digits, '.', '_' or '-', starting with a letter or digit")
-    for key, value, low in (("--offsets", args.offsets, 0), ("--angles", args.angles, 1),
-                            ("--attempts", args.attempts, 1), ("--day", args.day, 0)):
+    for key, value, low in (
+        ("--offsets", args.offsets, 0),
+        ("--angles", args.angles, 1),
+        ("--attempts", args.attempts, 1),
+        ("--day", args.day, 0),
+    ):
         if value < low:
             bad(key, value, f"must be {low} or more")
     for key, value in (("--pan-bound", args.pan_bound), ("--tilt-bound", args.tilt_bound)):
@@ -150,8 +176,11 @@ def _check_arguments(args: argparse.Namespace, scene: str, layout: Layout) -> No
     if layout.csv.exists():
         taken = {row.object_id for row in read_labels(layout.csv) if row.scene_id == scene}
         if args.object in taken:
-            bad("--object", args.object, f"already collected in scene {scene!r} of {layout.csv}; "
-                                         f"use another --object or --scene")
+            bad(
+                "--object",
+                args.object,
+                f"already collected in scene {scene!r} of {layout.csv}; use another --object or --scene",
+            )
     if problems:
         raise BadInput(problems)
 
@@ -159,5 +188,9 @@ def _check_arguments(args: argparse.Namespace, scene: str, layout: Layout) -> No
 def _check_subject(world, object_id: str) -> None:
     subjects = [s.id for s in world.subjects()]
     if object_id not in subjects:
-        raise bad_input("command line", f"no such subject on the simulated bench; it holds {', '.join(subjects)} "
-                                        f"(the roster's plants)", key="--object", value=object_id)
+        raise bad_input(
+            "command line",
+            f"no such subject on the simulated bench; it holds {', '.join(subjects)} (the roster's plants)",
+            key="--object",
+            value=object_id,
+        )

@@ -20,14 +20,17 @@ examples:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--checkpoint", type=Path,
-                        help="trained model folder (default: the model shipped with selfcam)")
+    parser.add_argument(
+        "--checkpoint", type=Path, help="trained model folder (default: the model shipped with selfcam)"
+    )
     parser.add_argument("--labels", type=Path, required=True, help="labels CSV")
-    parser.add_argument("--subset", default="test", choices=("train", "val", "test"),
-                        help="rows of the CSV to evaluate (default: test)")
+    parser.add_argument(
+        "--subset", default="test", choices=("train", "val", "test"), help="rows of the CSV to evaluate (default: test)"
+    )
     parser.add_argument("--out", type=Path, help="report prefix (default: CHECKPOINT/eval-<subset>)")
-    parser.add_argument("--timing-frames", type=int, default=20,
-                        help="frames timed one at a time for the inference time (default: 20)")
+    parser.add_argument(
+        "--timing-frames", type=int, default=20, help="frames timed one at a time for the inference time (default: 20)"
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -42,8 +45,7 @@ def run(args: argparse.Namespace) -> int:
         policy = LearnedPolicy.from_checkpoint(folder)
     except FileNotFoundError as error:
         raise bad_input(folder, str(error), key="--checkpoint") from None
-    result = evaluate_policy(policy, args.labels, args.subset, timing_frames=args.timing_frames,
-                             quiet=args.quiet)
+    result = evaluate_policy(policy, args.labels, args.subset, timing_frames=args.timing_frames, quiet=args.quiet)
     prefix = args.out or folder / f"eval-{args.subset}"
     prefix.parent.mkdir(parents=True, exist_ok=True)
     json_path, md_path = write_report(result, prefix)

@@ -37,17 +37,26 @@ example:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--site", type=Path, help="site config (default: $SELFCAM_SITE, configs/site.toml, "
-                                                  "else configs/site.example.toml)")
+    parser.add_argument(
+        "--site",
+        type=Path,
+        help="site config (default: $SELFCAM_SITE, configs/site.toml, else configs/site.example.toml)",
+    )
     parser.add_argument("--roster", type=Path, help="roster file (default: the one the site names)")
     parser.add_argument("--out", type=Path, help="captures folder (default: the site's output)")
     parser.add_argument("--policy", help="classical, learned, or a checkpoint folder (default: the site's)")
     parser.add_argument("--day", type=int, help="simulated rig: days since planting (default: from --date)")
-    parser.add_argument("--date", type=dt.date.fromisoformat,
-                        help="night's date YYYY-MM-DD (default: today; simulated rig: planting date + --day)")
+    parser.add_argument(
+        "--date",
+        type=dt.date.fromisoformat,
+        help="night's date YYYY-MM-DD (default: today; simulated rig: planting date + --day)",
+    )
     parser.add_argument("--max-steps", type=int, help="moves allowed per plant (default: the site's)")
-    parser.add_argument("--fresh", action="store_true",
-                        help="start a new run of every plant even when an unfinished one could be taken up")
+    parser.add_argument(
+        "--fresh",
+        action="store_true",
+        help="start a new run of every plant even when an unfinished one could be taken up",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -57,14 +66,19 @@ def run(args: argparse.Namespace) -> int:
     if not roster.enabled:
         raise bad_input(roster.path, "no enabled plants: nothing to image")
     night, day = _night_and_day(site, args)
-    request = NightRequest(site, roster, night, day, out=args.out, policy=args.policy, max_steps=args.max_steps,
-                           fresh=args.fresh)
+    request = NightRequest(
+        site, roster, night, day, out=args.out, policy=args.policy, max_steps=args.max_steps, fresh=args.fresh
+    )
     stop = threading.Event()
     previous = signal.signal(signal.SIGTERM, lambda signum, frame: stop.set())
     watcher = ProgressBar(args.quiet)
     try:
-        outcome = run_night(request, should_stop=stop.is_set, watcher=watcher,
-                            on_start=lambda outcome, plants: _announce(site, request, outcome, plants, watcher))
+        outcome = run_night(
+            request,
+            should_stop=stop.is_set,
+            watcher=watcher,
+            on_start=lambda outcome, plants: _announce(site, request, outcome, plants, watcher),
+        )
     except Busy as error:
         print(f"error: the rig is busy: {error}", file=sys.stderr)
         return 1
@@ -91,11 +105,19 @@ def _night_and_day(site, args) -> tuple[dt.date, int]:
 
 
 def _announce(site, request: NightRequest, outcome: NightOutcome, plants: list, watcher: ProgressBar) -> None:
-    taken_up = f"taking up run {outcome.run.id} ({len(outcome.already_done)} plants already imaged" + (
-        f"; {outcome.recovery.describe()}" if outcome.recovery else "") + "), " if outcome.resumed else ""
-    print(f"night {request.night} on {site.name} ({site.path}): {taken_up}{len(plants)} plants to image, "
-          f"policy {request.policy or site.policy.name}" +
-          (f", simulated day {request.day}" if site.is_simulated else ""), flush=True)
+    taken_up = (
+        f"taking up run {outcome.run.id} ({len(outcome.already_done)} plants already imaged"
+        + (f"; {outcome.recovery.describe()}" if outcome.recovery else "")
+        + "), "
+        if outcome.resumed
+        else ""
+    )
+    print(
+        f"night {request.night} on {site.name} ({site.path}): {taken_up}{len(plants)} plants to image, "
+        f"policy {request.policy or site.policy.name}"
+        + (f", simulated day {request.day}" if site.is_simulated else ""),
+        flush=True,
+    )
     watcher.open(len(plants))
 
 
@@ -110,8 +132,9 @@ class ProgressBar(NightWatcher):
 
     def step(self, plant, step, action) -> None:
         if self.bar is not None:
-            self.bar.set_postfix(plant=plant.id, step=step, dx=f"{action.dx:+.3f}", dy=f"{action.dy:+.3f}",
-                                 dz=action.dz)
+            self.bar.set_postfix(
+                plant=plant.id, step=step, dx=f"{action.dx:+.3f}", dy=f"{action.dy:+.3f}", dz=action.dz
+            )
 
     def plant_done(self, result: PlantResult) -> None:
         if self.bar is not None:
@@ -141,8 +164,10 @@ def summary_table(results: list[PlantResult]) -> str:
     header += f" {'true dx':>8} {'true dy':>8} {'framing':>7}" if with_truth else ""
     lines = [header, "-" * len(header)]
     for r in results:
-        row = (f"{r.plant.id:<12} {r.status:<14} {r.steps:>5} {_signed(r.action and r.action.dx):>8} "
-               f"{_signed(r.action and r.action.dy):>8} {str(r.pose.zoom) if r.pose else '-':>4} {r.rig_seconds:>6.1f}")
+        row = (
+            f"{r.plant.id:<12} {r.status:<14} {r.steps:>5} {_signed(r.action and r.action.dx):>8} "
+            f"{_signed(r.action and r.action.dy):>8} {str(r.pose.zoom) if r.pose else '-':>4} {r.rig_seconds:>6.1f}"
+        )
         if r.truth:
             row += f" {_signed(r.truth['dx']):>8} {_signed(r.truth['dy']):>8} {r.truth['optimal_zoom']:>7}"
         lines.append(row)
@@ -151,15 +176,19 @@ def summary_table(results: list[PlantResult]) -> str:
         if r.error:
             lines.append(f"{'':<12} {'why' if r.image else 'error'}: {r.error}")
     converged = [r for r in results if r.converged]
-    lines.append(f"converged {len(converged)}/{len(results)}; median steps "
-                 f"{statistics.median(r.steps for r in results) if results else 0}; "
-                 f"rig time {sum(r.rig_seconds for r in results):.1f} s")
+    lines.append(
+        f"converged {len(converged)}/{len(results)}; median steps "
+        f"{statistics.median(r.steps for r in results) if results else 0}; "
+        f"rig time {sum(r.rig_seconds for r in results):.1f} s"
+    )
     truths = [r.truth for r in results if r.truth]
     if truths:
-        lines.append("against the simulator's truth: median |dx| "
-                     f"{statistics.median(abs(t['dx']) for t in truths):.4f}, median |dy| "
-                     f"{statistics.median(abs(t['dy']) for t in truths):.4f} "
-                     "(framing: the zoom level that frames the plant)")
+        lines.append(
+            "against the simulator's truth: median |dx| "
+            f"{statistics.median(abs(t['dx']) for t in truths):.4f}, median |dy| "
+            f"{statistics.median(abs(t['dy']) for t in truths):.4f} "
+            "(framing: the zoom level that frames the plant)"
+        )
     return "\n".join(lines)
 
 

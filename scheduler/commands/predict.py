@@ -18,8 +18,11 @@ examples:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("image", type=Path, help="an image file (any size)")
-    parser.add_argument("--policy", default="learned",
-                        help="learned (the shipped model), classical, or a checkpoint folder (default: learned)")
+    parser.add_argument(
+        "--policy",
+        default="learned",
+        help="learned (the shipped model), classical, or a checkpoint folder (default: learned)",
+    )
     parser.add_argument("--out", type=Path, help="annotated image (default: IMAGE-predict.png beside it)")
     parser.add_argument("--zoom-level", type=int, default=0, help="the rig's zoom level when taken (default: 0)")
     parser.add_argument("--json", action="store_true", help="print the action as JSON")
@@ -49,13 +52,18 @@ def run(args: argparse.Namespace) -> int:
     out = args.out or args.image.with_name(f"{args.image.stem}-predict.png")
     atomic_write_image(out, draw_prediction(frame, action, saliency))
     if args.json:
-        print(json.dumps({"image": str(args.image), "policy": policy.name, "model_id": policy.model_id,
-                          **action.as_dict()}))
+        print(
+            json.dumps(
+                {"image": str(args.image), "policy": policy.name, "model_id": policy.model_id, **action.as_dict()}
+            )
+        )
     else:
-        print(f"{args.image}: {policy.name} ({policy.model_id}): pan {action.dx:+.3f}, tilt {action.dy:+.3f} "
-              f"(normalised offsets), zoom {action.dz:+d} steps; directions pan {action.pan_dir:+d} "
-              f"tilt {action.tilt_dir:+d} zoom {action.zoom_dir:+d}; "
-              f"{'converged' if action.converged else 'move'}"
-              f"{'' if action.saliency_found else '; no saliency map'}")
+        print(
+            f"{args.image}: {policy.name} ({policy.model_id}): pan {action.dx:+.3f}, tilt {action.dy:+.3f} "
+            f"(normalised offsets), zoom {action.dz:+d} steps; directions pan {action.pan_dir:+d} "
+            f"tilt {action.tilt_dir:+d} zoom {action.zoom_dir:+d}; "
+            f"{'converged' if action.converged else 'move'}"
+            f"{'' if action.saliency_found else '; no saliency map'}"
+        )
         print(f"wrote {out}")
     return 0

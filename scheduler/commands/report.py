@@ -23,8 +23,12 @@ examples:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--night", required=True, type=_date, help="the night, YYYY-MM-DD")
-    parser.add_argument("--site", type=Path, help="site config, for its captures folder and name "
-                                                  "(default: $SELFCAM_SITE, configs/site.toml, else the example)")
+    parser.add_argument(
+        "--site",
+        type=Path,
+        help="site config, for its captures folder and name "
+        "(default: $SELFCAM_SITE, configs/site.toml, else the example)",
+    )
     parser.add_argument("--captures", type=Path, help="captures folder (default: the site's output)")
     parser.add_argument("--out", type=Path, help="the HTML file (default: <captures>/reports/<night>.html)")
 
@@ -44,11 +48,16 @@ def run(args: argparse.Namespace) -> int:
     record = gather(captures, args.night)
     if not record.rows and not record.events:
         nights = nights_on_record(captures)
-        raise bad_input(captures, f"nothing recorded for this night; nights on record: "
-                                  f"{', '.join(nights[-10:]) or 'none'}", key="--night", value=args.night.isoformat())
-    out = write_report(record, args.out or default_report_path(record.captures, args.night),
-                       site.name if site else "")
+        raise bad_input(
+            captures,
+            f"nothing recorded for this night; nights on record: {', '.join(nights[-10:]) or 'none'}",
+            key="--night",
+            value=args.night.isoformat(),
+        )
+    out = write_report(record, args.out or default_report_path(record.captures, args.night), site.name if site else "")
     images = sum(1 for row in record.rows if row.get("image"))
-    print(f"{out}: {images} images, {len(record.rows) - images} failed attempts, "
-          f"{'consistent' if not record.audit else f'{len(record.audit)} consistency problems'}")
+    print(
+        f"{out}: {images} images, {len(record.rows) - images} failed attempts, "
+        f"{'consistent' if not record.audit else f'{len(record.audit)} consistency problems'}"
+    )
     return 0 if not record.audit else 1

@@ -29,8 +29,9 @@ examples:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("labels", type=Path, help="labels CSV to review")
-    parser.add_argument("--drop", nargs="+", default=[], metavar="IDS",
-                        help="ids or ranges to drop, e.g. 3 7 12-15 (no prompt then)")
+    parser.add_argument(
+        "--drop", nargs="+", default=[], metavar="IDS", help="ids or ranges to drop, e.g. 3 7 12-15 (no prompt then)"
+    )
     parser.add_argument("--reason", default="dropped on the command line", help="logged for --drop")
     parser.add_argument("--out", type=Path, help="cleaned CSV (default: <labels>.clean.csv)")
     parser.add_argument("--log", type=Path, help="log of removals (default: <labels>.removed.csv)")
@@ -38,8 +39,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     sheets = parser.add_mutually_exclusive_group()
     sheets.add_argument("--no-sheets", action="store_true", help="do not draw the contact sheets")
     sheets.add_argument("--sheets-only", action="store_true", help="draw the sheets, write nothing else")
-    parser.add_argument("--per-page", type=int, default=20, choices=[4, 6, 9, 12, 16, 20, 25, 30],
-                        help="images per page (default: 20)")
+    parser.add_argument(
+        "--per-page", type=int, default=20, choices=[4, 6, 9, 12, 16, 20, 25, 30], help="images per page (default: 20)"
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -59,8 +61,10 @@ def run(args: argparse.Namespace) -> int:
             return 1
     cleaned = review.clean(rows, drops)
     review.write_cleaned(cleaned, args.labels, outputs["--out"], outputs["--log"], dt.datetime.now().astimezone())
-    print(f"{outputs['--out']}: {len(cleaned.kept)} of {len(rows)} rows kept; "
-          f"{len(cleaned.removed)} removal(s) logged in {outputs['--log']}")
+    print(
+        f"{outputs['--out']}: {len(cleaned.kept)} of {len(rows)} rows kept; "
+        f"{len(cleaned.removed)} removal(s) logged in {outputs['--log']}"
+    )
     return _finish(review.image_problems(troubled, drops))
 
 

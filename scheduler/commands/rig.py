@@ -55,9 +55,17 @@ def run(args: argparse.Namespace) -> int:
 def switch_lights(args: argparse.Namespace) -> int:
     site = load_site(args.site)
     if site.lights.switch == "none":
-        raise BadInput([Problem(str(site.path), "selfcam does not switch this site's lamp; set switch = "
-                                                "\"gimbal\" or \"relay\"", item="lights", key="switch",
-                                value="none")])
+        raise BadInput(
+            [
+                Problem(
+                    str(site.path),
+                    'selfcam does not switch this site\'s lamp; set switch = "gimbal" or "relay"',
+                    item="lights",
+                    key="switch",
+                    value="none",
+                )
+            ]
+        )
     try:
         with exclusive(state_dir(site) / RIG_LOCK, f"selfcam rig lights {args.state}"), lamp_only(site) as lamp:
             lamp.switch(args.state == "on")
@@ -73,8 +81,9 @@ def switch_lights(args: argparse.Namespace) -> int:
 
 def check(args: argparse.Namespace) -> int:
     site = load_site(args.site)
-    print(f"site {site.name} ({site.path}), rig {site.rig_id}: gimbal {site.gimbal.backend}, "
-          f"camera {site.camera.backend}")
+    print(
+        f"site {site.name} ({site.path}), rig {site.rig_id}: gimbal {site.gimbal.backend}, camera {site.camera.backend}"
+    )
     at = SiteLines(site)
     problems: list[Problem] = []
     built = _connect(site, at, problems)
@@ -101,8 +110,14 @@ class SiteLines:
         self.lines = KeyLines(site.path.read_text(encoding="utf-8"))
 
     def problem(self, table: str, key: str, message: str, value: Any = None) -> Problem:
-        return Problem(str(self.site.path), message, line=self.lines.key_line(table, 0, key), item=table, key=key,
-                       value=getattr(getattr(self.site, table), key, None) if value is None else value)
+        return Problem(
+            str(self.site.path),
+            message,
+            line=self.lines.key_line(table, 0, key),
+            item=table,
+            key=key,
+            value=getattr(getattr(self.site, table), key, None) if value is None else value,
+        )
 
     def device_fault(self, error: Exception) -> Problem:
         """A camera fault is about [camera] source; a gimbal fault about [gimbal] port."""
@@ -129,10 +144,19 @@ def _located(at: SiteLines, problem: Problem) -> Problem:
     key = (problem.key or "").split(".")[0] or None
     table = problem.source
     if key == "settings":
-        return Problem(str(at.site.path), problem.message, line=at.lines.table_line("gimbal.settings"),
-                       item="gimbal.settings", key=problem.key.partition("$")[2], value=problem.value)
-    return at.problem(table, key, problem.message, problem.value) if key else Problem(
-        str(at.site.path), problem.message, line=at.lines.table_line(table), item=table)
+        return Problem(
+            str(at.site.path),
+            problem.message,
+            line=at.lines.table_line("gimbal.settings"),
+            item="gimbal.settings",
+            key=problem.key.partition("$")[2],
+            value=problem.value,
+        )
+    return (
+        at.problem(table, key, problem.message, problem.value)
+        if key
+        else Problem(str(at.site.path), problem.message, line=at.lines.table_line(table), item=table)
+    )
 
 
 def _check_gimbal(built: BuiltRig, at: SiteLines, problems: list[Problem]) -> None:
@@ -156,23 +180,36 @@ def _test_frame(built: BuiltRig, save_to: Path | None, at: SiteLines, problems: 
     height, width = frame.shape[:2]
     print(f"test frame: {width}×{height}, mean brightness {frame.mean():.0f}/255")
     if frame.mean() < 5 or frame.mean() > 250:
-        problems.append(at.problem("camera", "exposure", "the test frame is almost all black or all white: check "
-                                   "the lens cap, exposure and light"))
+        problems.append(
+            at.problem(
+                "camera",
+                "exposure",
+                "the test frame is almost all black or all white: check the lens cap, exposure and light",
+            )
+        )
     if save_to:
         from rig.files import atomic_write_image
+
         atomic_write_image(save_to, frame)
         print(f"test frame saved to {save_to}")
 
 
 def _report_calibration(site: Site, built: BuiltRig, at: SiteLines, problems: list[Problem]) -> None:
     if built.calibration is None:
-        problems.append(at.problem("site", "calibration", f"no calibration: run `selfcam calibrate --site "
-                                   f"{site.path}` and set calibration = \"<file>.json\""))
+        problems.append(
+            at.problem(
+                "site",
+                "calibration",
+                f'no calibration: run `selfcam calibrate --site {site.path}` and set calibration = "<file>.json"',
+            )
+        )
         return
     cal = built.calibration
-    print(f"calibration: {cal.id} ({site.calibration_path or 'ideal pinhole of the simulated camera'}), "
-          f"{cal.image_size[0]}×{cal.image_size[1]}, fx={cal.K[0, 0]:.1f}, fy={cal.K[1, 1]:.1f}"
-          + (f", RMS {cal.rms:.3f} px" if cal.rms is not None else ""))
+    print(
+        f"calibration: {cal.id} ({site.calibration_path or 'ideal pinhole of the simulated camera'}), "
+        f"{cal.image_size[0]}×{cal.image_size[1]}, fx={cal.K[0, 0]:.1f}, fy={cal.K[1, 1]:.1f}"
+        + (f", RMS {cal.rms:.3f} px" if cal.rms is not None else "")
+    )
     try:
         cal.check_resolution(*built.rig.camera.resolution)
     except BadInput as error:

@@ -85,6 +85,8 @@ def format_plants(plants) -> str:
     header = f"{'id':<10} {'name':<24} {'pan':>7} {'tilt':>7} {'zoom':>4} {'on':>3}  species / treatment"
     rows = [header, "-" * len(header)]
     for p in plants:
-        rows.append(f"{p.id:<10} {p.name[:24]:<24} {p.pan:>7.2f} {p.tilt:>7.2f} {p.zoom:>4} "
-                    f"{'yes' if p.enabled else 'no':>3}  {p.species}{' / ' + p.treatment if p.treatment else ''}")
+        rows.append(
+            f"{p.id:<10} {p.name[:24]:<24} {p.pan:>7.2f} {p.tilt:>7.2f} {p.zoom:>4} "
+            f"{'yes' if p.enabled else 'no':>3}  {p.species}{' / ' + p.treatment if p.treatment else ''}"
+        )
     return "\n".join(rows)

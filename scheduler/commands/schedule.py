@@ -27,10 +27,16 @@ examples:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--site", type=Path, help="site config (default: $SELFCAM_SITE, configs/site.toml, "
-                                                  "else configs/site.example.toml)")
-    parser.add_argument("--status", action="store_true",
-                        help="print the next run, whether the service is running, and the last night; then exit")
+    parser.add_argument(
+        "--site",
+        type=Path,
+        help="site config (default: $SELFCAM_SITE, configs/site.toml, else configs/site.example.toml)",
+    )
+    parser.add_argument(
+        "--status",
+        action="store_true",
+        help="print the next run, whether the service is running, and the last night; then exit",
+    )
     parser.add_argument("--json", action="store_true", help="with --status: print it as JSON")
 
 

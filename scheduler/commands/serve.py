@@ -26,8 +26,9 @@ examples:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--site", type=Path, help="site config (default: $SELFCAM_SITE, configs/site.toml, "
-                                                   "else the simulated example)")
+    parser.add_argument(
+        "--site", type=Path, help="site config (default: $SELFCAM_SITE, configs/site.toml, else the simulated example)"
+    )
     parser.add_argument("--host", default="127.0.0.1", help="address to listen on (default: 127.0.0.1)")
     parser.add_argument("--port", type=int, default=8080, help="port (default: 8080)")
     parser.add_argument("--token-file", type=Path, help="a file holding the lab's token (chmod 600)")

@@ -39,7 +39,8 @@ examples:
 HELPS = {
     "images": "images to plan (whole scenes, so a few more; default 1000)",
     "seed": "seed of every random draw (default 0); another seed gives other scenes and objects",
-    "width": "stored image width (default 640)", "height": "stored image height (default 360)",
+    "width": "stored image width (default 640)",
+    "height": "stored image height (default 360)",
     "capture_width": "width images are rendered and SIFT-labelled at (default 640)",
     "capture_height": "height images are rendered and labelled at (default 360)",
     "offsets": "offset images per object and angle (default 12)",
@@ -61,10 +62,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--verify", action="store_true", help="only check the set in --out and report problems")
     for f in fields(SynthRecipe):
         if f.name in HELPS:
-            parser.add_argument("--" + f.name.replace("_", "-"), dest=f.name, type=type(f.default), default=None,
-                                help=HELPS[f.name])
-    parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
-                        help="processes, one scene each at a time (default: 2, or 1 on one core)")
+            parser.add_argument(
+                "--" + f.name.replace("_", "-"), dest=f.name, type=type(f.default), default=None, help=HELPS[f.name]
+            )
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=min(2, os.cpu_count() or 1),
+        help="processes, one scene each at a time (default: 2, or 1 on one core)",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -75,9 +81,11 @@ def run(args: argparse.Namespace) -> int:
         raise bad_input("command line", "must be 1 or more", key="--workers", value=args.workers)
     recipe = _recipe(args)
     with tqdm(total=None, unit="image", desc="synth", disable=args.no_progress, file=sys.stderr) as bar:
+
         def progress(done: int, total: int) -> None:
             bar.total = total
             bar.update(done - bar.n)
+
         report = synthesise(recipe, args.out, workers=args.workers, progress=progress)
     print(summary(report, args.out, args.workers))
     for scene in report.failed:
@@ -116,17 +124,23 @@ def _verify(out: Path) -> int:
 def summary(report: SynthReport, out: Path, workers: int) -> str:
     data = json.loads((out / REPORT_JSON).read_text())
     rate = report.images_per_second
-    lines = [f"{out}: {data['images']} images of {data['objects']} objects in {data['scenes']} scenes "
-             f"({data['plants']} of plants); images per subset {data['subsets']}, objects {data['objects_per_subset']}",
-             f"zoom levels {data['zoom_levels']}",
-             f"offsets tried whose label could not be measured (each reported, none kept): {data['failed_attempts']}"]
+    lines = [
+        f"{out}: {data['images']} images of {data['objects']} objects in {data['scenes']} scenes "
+        f"({data['plants']} of plants); images per subset {data['subsets']}, objects {data['objects_per_subset']}",
+        f"zoom levels {data['zoom_levels']}",
+        f"offsets tried whose label could not be measured (each reported, none kept): {data['failed_attempts']}",
+    ]
     error = data["label_error_px"]
     if error["median"] is not None:
-        lines.append(f"SIFT label against truth: median {error['median']:.2f} px, 95th percentile "
-                     f"{error['p95']:.2f} px (at {report.recipe.width}×{report.recipe.height})")
+        lines.append(
+            f"SIFT label against truth: median {error['median']:.2f} px, 95th percentile "
+            f"{error['p95']:.2f} px (at {report.recipe.width}×{report.recipe.height})"
+        )
     if report.made_now:
         free = 10000 * report.cpu_seconds_per_image / workers / 60
-        lines.append(f"this run: {report.made_now} images in {report.seconds:.0f} s with {workers} worker(s), "
-                     f"{rate:.2f} images/s (10 000 images ≈ {10000 / rate / 60:.0f} min at this rate); "
-                     f"{report.cpu_seconds_per_image:.2f} CPU s per image (≈ {free:.0f} min on {workers} free core(s))")
+        lines.append(
+            f"this run: {report.made_now} images in {report.seconds:.0f} s with {workers} worker(s), "
+            f"{rate:.2f} images/s (10 000 images ≈ {10000 / rate / 60:.0f} min at this rate); "
+            f"{report.cpu_seconds_per_image:.2f} CPU s per image (≈ {free:.0f} min on {workers} free core(s))"
+        )
     return "\n".join(lines)

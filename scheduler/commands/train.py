@@ -19,14 +19,20 @@ examples:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", type=Path, default=Path("configs/train/shipped.toml"),
-                        help="training preset (default: configs/train/shipped.toml)")
+    parser.add_argument(
+        "--config",
+        type=Path,
+        default=Path("configs/train/shipped.toml"),
+        help="training preset (default: configs/train/shipped.toml)",
+    )
     parser.add_argument("--labels", type=Path, help="labels CSV (default: the preset's [data] labels)")
     parser.add_argument("--out", type=Path, help="run folder (default: runs/<preset name>)")
     parser.add_argument("--epochs", type=int, help="override [train] epochs")
-    parser.add_argument("--distributed", action="store_true",
-                        help="multi-host: call jax.distributed.initialize() first (every host runs "
-                             "this same command)")
+    parser.add_argument(
+        "--distributed",
+        action="store_true",
+        help="multi-host: call jax.distributed.initialize() first (every host runs this same command)",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -50,7 +56,9 @@ def run(args: argparse.Namespace) -> int:
     if not description:
         return 1
     val = description["val"]
-    print(f"kept epoch {description['best_epoch']}: validation model accuracy "
-          f"{val['val_model_accuracy']:.1%}, X {val['val_x_accuracy']:.1%}, Y {val['val_y_accuracy']:.1%}; "
-          f"model in {run_folder} (metrics.csv, curves.png)")
+    print(
+        f"kept epoch {description['best_epoch']}: validation model accuracy "
+        f"{val['val_model_accuracy']:.1%}, X {val['val_x_accuracy']:.1%}, Y {val['val_y_accuracy']:.1%}; "
+        f"model in {run_folder} (metrics.csv, curves.png)"
+    )
     return 0

@@ -32,9 +32,14 @@ HEAD_KINDS = ("classification", "regression")
 INPUT_SIZE = 224  # thesis 4.1
 
 
-def build_frame_to_action(arch: str, in_channels: int = 4, head_kind: str = "classification",
-                          width: float = 1.0, bins: BinSpec = BinSpec(),
-                          dtype: Dtype = jnp.float32) -> nn.Module:
+def build_frame_to_action(
+    arch: str,
+    in_channels: int = 4,
+    head_kind: str = "classification",
+    width: float = 1.0,
+    bins: BinSpec = BinSpec(),
+    dtype: Dtype = jnp.float32,
+) -> nn.Module:
     """A frame-to-action net: ``arch`` in ARCHITECTURES, 3 (RGB) or 4 (RGB +
     saliency) input channels, classification or regression magnitude heads,
     channels scaled by ``width``, computing in ``dtype`` (parameters float32)."""
@@ -54,12 +59,10 @@ def build_frame_to_action(arch: str, in_channels: int = 4, head_kind: str = "cla
     raise ValueError(f"unknown architecture {arch!r}; choose one of {', '.join(ARCHITECTURES)}")
 
 
-def build_saliency(backbone: str = "resnet50", width: float = 1.0,
-                   dtype: Dtype = jnp.float32) -> PFA:
+def build_saliency(backbone: str = "resnet50", width: float = 1.0, dtype: Dtype = jnp.float32) -> PFA:
     """The PFA saliency net on ``backbone`` ("vgg16" or a ResNet name)."""
     if backbone not in SALIENCY_BACKBONES:
-        raise ValueError(f"unknown saliency backbone {backbone!r}; "
-                         f"choose one of {', '.join(SALIENCY_BACKBONES)}")
+        raise ValueError(f"unknown saliency backbone {backbone!r}; choose one of {', '.join(SALIENCY_BACKBONES)}")
     if width <= 0:
         raise ValueError(f"width must be positive, got {width}")
     return PFA(backbone, width, dtype)
@@ -69,8 +72,7 @@ def build_saliency(backbone: str = "resnet50", width: float = 1.0,
 # this 2-core Xeon needs 25 % less CPU time (docs/networks.md, "Inference
 # speed"). The option is per compilation, so it changes nothing else in the
 # process; other backends ignore it.
-CPU_INFERENCE_COMPILER_OPTIONS = {
-    "xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_CONVOLUTION"}
+CPU_INFERENCE_COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_CONVOLUTION"}
 
 
 def inference_compiler_options() -> dict[str, str]:
@@ -81,19 +83,32 @@ def inference_compiler_options() -> dict[str, str]:
 # The initialiser runs once, so it is compiled without LLVM's optimisations:
 # its random-number code otherwise takes ~8× longer to compile (20 s for a
 # ResNet-18 on 2 cores) than it will ever take to run.
-ONE_OFF_COMPILER_OPTIONS = {"xla_backend_optimization_level": 0,
-                            "xla_llvm_disable_expensive_passes": True}
+ONE_OFF_COMPILER_OPTIONS = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 
 
-def init_variables(model: nn.Module, key: jax.Array, in_channels: int,
-                   image_size: int = INPUT_SIZE) -> dict:
+def init_variables(model: nn.Module, key: jax.Array, in_channels: int, image_size: int = INPUT_SIZE) -> dict:
     """Fresh variables ({"params", "batch_stats"}) for ``model``."""
     dummy = jnp.zeros((1, image_size, image_size, in_channels), jnp.float32)
     init = jax.jit(lambda k: model.init(k, dummy, train=False))
     return init.lower(key).compile(ONE_OFF_COMPILER_OPTIONS)(key)
 
 
-__all__ = ["ARCHITECTURES", "SALIENCY_BACKBONES", "HEAD_KINDS", "INPUT_SIZE", "BinSpec",
-           "MobileNetV2", "MultiHeadResNet", "PFA", "SaliencyAugmentedNet",
-           "actions_from_outputs", "build_frame_to_action", "build_saliency", "decode_outputs",
-           "inference_compiler_options", "init_variables", "saliency_maps", "threshold_saliency"]
+__all__ = [
+    "ARCHITECTURES",
+    "SALIENCY_BACKBONES",
+    "HEAD_KINDS",
+    "INPUT_SIZE",
+    "BinSpec",
+    "MobileNetV2",
+    "MultiHeadResNet",
+    "PFA",
+    "SaliencyAugmentedNet",
+    "actions_from_outputs",
+    "build_frame_to_action",
+    "build_saliency",
+    "decode_outputs",
+    "inference_compiler_options",
+    "init_variables",
+    "saliency_maps",
+    "threshold_saliency",
+]

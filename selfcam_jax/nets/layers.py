@@ -40,8 +40,7 @@ def make_conv(dtype: Dtype) -> ModuleDef:
 def make_norm(train: bool, dtype: Dtype) -> ModuleDef:
     """BatchNorm: batch statistics while training, running averages otherwise.
     PyTorch's momentum 0.1 is Flax's 0.9 (weight of the old average)."""
-    return functools.partial(nn.BatchNorm, use_running_average=not train, momentum=0.9,
-                             epsilon=1e-5, dtype=dtype)
+    return functools.partial(nn.BatchNorm, use_running_average=not train, momentum=0.9, epsilon=1e-5, dtype=dtype)
 
 
 class DepthwiseConv(nn.Module):
@@ -63,8 +62,7 @@ class DepthwiseConv(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         channels, (kh, kw), s = x.shape[-1], self.kernel_size, self.strides
-        if not self.features == self.feature_group_count == channels or self.kernel_dilation != 1 \
-                or self.use_bias:
+        if not self.features == self.feature_group_count == channels or self.kernel_dilation != 1 or self.use_bias:
             raise ValueError("DepthwiseConv is only a depthwise, undilated, bias-free convolution")
         kernel = self.param("kernel", self.kernel_init, (kh, kw, 1, channels), jnp.float32)
         x, kernel = jnp.asarray(x, self.dtype), jnp.asarray(kernel, self.dtype)
@@ -74,9 +72,12 @@ class DepthwiseConv(nn.Module):
         out = jnp.zeros((x.shape[0], out_h, out_w, channels), self.dtype)
         for i in range(kh):
             for j in range(kw):
-                window = jax.lax.slice(padded, (0, i, j, 0),
-                                       (x.shape[0], i + s * (out_h - 1) + 1,
-                                        j + s * (out_w - 1) + 1, channels), (1, s, s, 1))
+                window = jax.lax.slice(
+                    padded,
+                    (0, i, j, 0),
+                    (x.shape[0], i + s * (out_h - 1) + 1, j + s * (out_w - 1) + 1, channels),
+                    (1, s, s, 1),
+                )
                 out = out + window * kernel[i, j, 0]
         return out
 
@@ -100,10 +101,15 @@ class ConvNormAct(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         kernel = (self.kernel, self.kernel) if isinstance(self.kernel, int) else self.kernel
-        x = self.conv(self.features, kernel, strides=self.strides,
-                      padding=torch_padding(kernel, self.dilation),
-                      kernel_dilation=self.dilation, feature_group_count=self.groups,
-                      name="conv")(x)
+        x = self.conv(
+            self.features,
+            kernel,
+            strides=self.strides,
+            padding=torch_padding(kernel, self.dilation),
+            kernel_dilation=self.dilation,
+            feature_group_count=self.groups,
+            name="conv",
+        )(x)
         x = self.norm(name="bn")(x)
         return x if self.act is None else self.act(x)
 
@@ -137,7 +143,7 @@ def upsample_axis(x: jax.Array, factor: int, axis: int) -> jax.Array:
         neighbour = following if delta >= 0 else previous
         phases.append(x + abs(delta) * (neighbour - x))
     stacked = jnp.stack(phases, axis=axis + 1)
-    return stacked.reshape(x.shape[:axis] + (n * factor,) + x.shape[axis + 1:])
+    return stacked.reshape(x.shape[:axis] + (n * factor,) + x.shape[axis + 1 :])
 
 
 def global_average_pool(x: jax.Array) -> jax.Array:

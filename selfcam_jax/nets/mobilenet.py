@@ -13,8 +13,15 @@ from selfcam_jax.nets.layers import ConvNormAct, Dtype, ModuleDef, make_conv, ma
 from selfcam_jax.nets.resnet import check_channels
 
 # (expansion t, output channels c, repeats n, first stride s), the paper's Table 2.
-INVERTED_RESIDUAL_SETTING = ((1, 16, 1, 1), (6, 24, 2, 2), (6, 32, 3, 2), (6, 64, 4, 2),
-                             (6, 96, 3, 1), (6, 160, 3, 2), (6, 320, 1, 1))
+INVERTED_RESIDUAL_SETTING = (
+    (1, 16, 1, 1),
+    (6, 24, 2, 2),
+    (6, 32, 3, 2),
+    (6, 64, 4, 2),
+    (6, 96, 3, 1),
+    (6, 160, 3, 2),
+    (6, 320, 1, 1),
+)
 
 
 def make_divisible(value: float, divisor: int = 8) -> int:
@@ -46,8 +53,9 @@ class InvertedResidual(nn.Module):
         y = x
         if self.expand_ratio != 1:
             y = ConvNormAct(hidden, 1, self.conv, self.norm, relu6, name="expand")(y)
-        y = ConvNormAct(hidden, 3, self.depthwise_conv, self.norm, relu6, strides=self.strides,
-                        groups=hidden, name="depthwise")(y)
+        y = ConvNormAct(
+            hidden, 3, self.depthwise_conv, self.norm, relu6, strides=self.strides, groups=hidden, name="depthwise"
+        )(y)
         y = self.conv(self.out_channels, (1, 1), name="project_conv")(y)
         y = self.norm(name="project_bn")(y)
         return x + y if self.strides == 1 and in_channels == self.out_channels else y
@@ -70,14 +78,19 @@ class MobileNetV2(nn.Module):
         conv, norm = make_conv(self.dtype), make_norm(train, self.dtype)
         depthwise = make_depthwise_conv(self.dtype)
         x = jnp.asarray(x, self.dtype)
-        x = ConvNormAct(make_divisible(32 * self.width), 3, conv, norm, relu6, strides=2,
-                        name="features_0")(x)
+        x = ConvNormAct(make_divisible(32 * self.width), 3, conv, norm, relu6, strides=2, name="features_0")(x)
         index = 1
         for expand_ratio, channels, repeats, first_stride in INVERTED_RESIDUAL_SETTING:
             for repeat in range(repeats):
-                x = InvertedResidual(make_divisible(channels * self.width),
-                                     first_stride if repeat == 0 else 1, expand_ratio, conv,
-                                     depthwise, norm, name=f"features_{index}")(x)
+                x = InvertedResidual(
+                    make_divisible(channels * self.width),
+                    first_stride if repeat == 0 else 1,
+                    expand_ratio,
+                    conv,
+                    depthwise,
+                    norm,
+                    name=f"features_{index}",
+                )(x)
                 index += 1
         last_channels = make_divisible(1280 * max(1.0, self.width))
         x = ConvNormAct(last_channels, 1, conv, norm, relu6, name=f"features_{index}")(x)

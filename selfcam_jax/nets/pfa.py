@@ -51,9 +51,13 @@ class VGG16Backbone(nn.Module):
             if block > 1:
                 x = nn.max_pool(x, (2, 2), strides=(2, 2))
             for index in range(1, convs + 1):
-                x = nn.Conv(scaled_channels(channels, self.width), (3, 3),
-                            padding=torch_padding(3), dtype=self.dtype,
-                            name=f"block{block}_conv{index}")(x)
+                x = nn.Conv(
+                    scaled_channels(channels, self.width),
+                    (3, 3),
+                    padding=torch_padding(3),
+                    dtype=self.dtype,
+                    name=f"block{block}_conv{index}",
+                )(x)
                 x = nn.relu(x)
             taps.append(x)
         return taps
@@ -71,8 +75,11 @@ class CPFE(nn.Module):
     def __call__(self, x: jax.Array) -> jax.Array:
         branches = [self.conv(self.filters, (1, 1), name="conv1x1")(x)]
         for rate in CPFE_RATES:
-            branches.append(self.conv(self.filters, (3, 3), padding=torch_padding(3, rate),
-                                      kernel_dilation=rate, name=f"atrous{rate}")(x))
+            branches.append(
+                self.conv(
+                    self.filters, (3, 3), padding=torch_padding(3, rate), kernel_dilation=rate, name=f"atrous{rate}"
+                )(x)
+            )
         return nn.relu(self.norm(name="bn")(jnp.concatenate(branches, axis=-1)))
 
 
@@ -124,8 +131,9 @@ class PFA(nn.Module):
             stages, block = RESNETS[self.backbone]
             self.encoder = ResNetBackbone(stages, block, self.width, self.dtype)
         else:
-            raise ValueError(f"unknown saliency backbone {self.backbone!r}; "
-                             f"choose vgg16 or one of {', '.join(RESNETS)}")
+            raise ValueError(
+                f"unknown saliency backbone {self.backbone!r}; choose vgg16 or one of {', '.join(RESNETS)}"
+            )
         self.decoder = PFADecoder(self.width, self.dtype)
 
     def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
@@ -141,13 +149,13 @@ class PFADecoder(nn.Module):
     dtype: Dtype = jnp.float32
 
     @nn.compact
-    def __call__(self, c1: jax.Array, c2: jax.Array, c3: jax.Array, c4: jax.Array,
-                 c5: jax.Array, train: bool = False) -> jax.Array:
+    def __call__(
+        self, c1: jax.Array, c2: jax.Array, c3: jax.Array, c4: jax.Array, c5: jax.Array, train: bool = False
+    ) -> jax.Array:
         conv, norm = make_conv(self.dtype), make_norm(train, self.dtype)
         low, cpfe = scaled_channels(64, self.width), scaled_channels(32, self.width)
 
-        high = [CPFE(cpfe, conv, norm, name=f"c{level}_cpfe")(tap)
-                for level, tap in ((3, c3), (4, c4), (5, c5))]
+        high = [CPFE(cpfe, conv, norm, name=f"c{level}_cpfe")(tap) for level, tap in ((3, c3), (4, c4), (5, c5))]
         high = jnp.concatenate([resize_to(h, c3.shape[1], c3.shape[2]) for h in high], axis=-1)
         high = ChannelAttention(self.dtype, name="channel_attention")(high)
         high = ConvNormAct(low, 1, conv, norm, name="c345")(high)

@@ -37,8 +37,7 @@ def rgb_input(frames_bgr: jax.Array) -> jax.Array:
     return (rgb - jnp.asarray(IMAGENET_RGB_MEAN)) / jnp.asarray(IMAGENET_RGB_STD)
 
 
-def threshold_saliency(maps: jax.Array, fraction: float = SALIENCY_THRESHOLD
-                       ) -> tuple[jax.Array, jax.Array]:
+def threshold_saliency(maps: jax.Array, fraction: float = SALIENCY_THRESHOLD) -> tuple[jax.Array, jax.Array]:
     """Zero each map (N, H, W, 1) in [0, 1] whose total intensity is below
     ``fraction`` of H·W (thesis 4.2.1). Returns the maps and, per frame,
     whether it "produced a saliency map"."""
@@ -47,8 +46,9 @@ def threshold_saliency(maps: jax.Array, fraction: float = SALIENCY_THRESHOLD
     return jnp.where(produced[:, None, None, None], maps, 0.0), produced
 
 
-def saliency_maps(saliency: nn.Module, variables: Variables, frames_bgr: jax.Array,
-                  fraction: float = SALIENCY_THRESHOLD) -> tuple[jax.Array, jax.Array]:
+def saliency_maps(
+    saliency: nn.Module, variables: Variables, frames_bgr: jax.Array, fraction: float = SALIENCY_THRESHOLD
+) -> tuple[jax.Array, jax.Array]:
     """Thresholded saliency maps of BGR frames. Always evaluation mode (running
     BN statistics) and no gradient: the saliency net stays frozen while the
     frame-to-action net trains."""
@@ -74,19 +74,16 @@ class SaliencyAugmentedNet:
     def in_channels(self) -> int:
         return 3 if self.saliency is None else 4
 
-    def inputs(self, variables: dict[str, Variables], frames_bgr: jax.Array
-               ) -> tuple[jax.Array, jax.Array]:
+    def inputs(self, variables: dict[str, Variables], frames_bgr: jax.Array) -> tuple[jax.Array, jax.Array]:
         """Network input (N, H, W, 3 or 4) and per-frame "saliency produced"
         (all True without a saliency net)."""
         rgb = rgb_input(frames_bgr)
         if self.saliency is None:
             return rgb, jnp.ones(rgb.shape[0], bool)
-        maps, produced = saliency_maps(self.saliency, variables["saliency"], frames_bgr,
-                                       self.threshold)
+        maps, produced = saliency_maps(self.saliency, variables["saliency"], frames_bgr, self.threshold)
         return jnp.concatenate([rgb, maps], axis=-1), produced
 
-    def apply(self, variables: dict[str, Variables], frames_bgr: jax.Array
-              ) -> tuple[dict[str, jax.Array], jax.Array]:
+    def apply(self, variables: dict[str, Variables], frames_bgr: jax.Array) -> tuple[dict[str, jax.Array], jax.Array]:
         """Six head outputs and "saliency produced", evaluation mode."""
         x, produced = self.inputs(variables, frames_bgr)
         return self.network.apply(variables["network"], x, train=False), produced

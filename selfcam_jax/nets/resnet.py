@@ -86,17 +86,15 @@ class ResNetBackbone(nn.Module):
     def __call__(self, x: jax.Array, train: bool = False) -> list[jax.Array]:
         conv, norm = make_conv(self.dtype), make_norm(train, self.dtype)
         x = jnp.asarray(x, self.dtype)
-        x = conv(scaled_channels(64, self.width), (7, 7), 2, padding=torch_padding(7),
-                 name="conv1")(x)
+        x = conv(scaled_channels(64, self.width), (7, 7), 2, padding=torch_padding(7), name="conv1")(x)
         x = nn.relu(norm(name="bn1")(x))
         taps = [x]
         x = nn.max_pool(x, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
         for stage, blocks in enumerate(self.stage_sizes):
-            filters = scaled_channels(64 * 2 ** stage, self.width)
+            filters = scaled_channels(64 * 2**stage, self.width)
             for index in range(blocks):
                 strides = 2 if stage > 0 and index == 0 else 1
-                x = self.block_cls(filters, conv, norm, strides,
-                                   name=f"layer{stage + 1}_{index}")(x)
+                x = self.block_cls(filters, conv, norm, strides, name=f"layer{stage + 1}_{index}")(x)
             taps.append(x)
         return taps
 
@@ -127,8 +125,7 @@ class MultiHeadResNet(nn.Module):
 
 def check_channels(x: jax.Array, expected: int) -> None:
     if x.shape[-1] != expected:
-        raise ValueError(f"network built for {expected} input channels got an input of shape "
-                         f"{tuple(x.shape)} (NHWC)")
+        raise ValueError(f"network built for {expected} input channels got an input of shape {tuple(x.shape)} (NHWC)")
 
 
 RESNETS: dict[str, tuple[tuple[int, ...], ModuleDef]] = {

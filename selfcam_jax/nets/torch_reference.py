@@ -22,14 +22,18 @@ from selfcam_jax.nets.mobilenet import INVERTED_RESIDUAL_SETTING, make_divisible
 from selfcam_jax.nets.pfa import ATTENTION_KERNEL, CPFE_RATES
 from selfcam_jax.nets.pipeline import CAFFE_BGR_MEAN, IMAGENET_RGB_MEAN, IMAGENET_RGB_STD, SALIENCY_THRESHOLD
 
-RESNET_LAYOUT = {"resnet18": ("basic", (2, 2, 2, 2)), "resnet34": ("basic", (3, 4, 6, 3)),
-                 "resnet50": ("bottleneck", (3, 4, 6, 3)),
-                 "resnet101": ("bottleneck", (3, 4, 23, 3)),
-                 "resnet152": ("bottleneck", (3, 8, 36, 3))}
+RESNET_LAYOUT = {
+    "resnet18": ("basic", (2, 2, 2, 2)),
+    "resnet34": ("basic", (3, 4, 6, 3)),
+    "resnet50": ("bottleneck", (3, 4, 6, 3)),
+    "resnet101": ("bottleneck", (3, 4, 23, 3)),
+    "resnet152": ("bottleneck", (3, 8, 36, 3)),
+}
 
 
-def conv_bn(in_ch: int, out_ch: int, kernel: int = 3, stride: int = 1, groups: int = 1
-            ) -> tuple[nn.Conv2d, nn.BatchNorm2d]:
+def conv_bn(
+    in_ch: int, out_ch: int, kernel: int = 3, stride: int = 1, groups: int = 1
+) -> tuple[nn.Conv2d, nn.BatchNorm2d]:
     conv = nn.Conv2d(in_ch, out_ch, kernel, stride, (kernel - 1) // 2, groups=groups, bias=False)
     return conv, nn.BatchNorm2d(out_ch)
 
@@ -76,8 +80,7 @@ def action_heads(features: int, sizes: dict[str, int]) -> nn.ModuleDict:
     return nn.ModuleDict({name: nn.Linear(features, sizes[name]) for name in HEAD_NAMES})
 
 
-def run_heads(heads: nn.ModuleDict, features: torch.Tensor, regression: bool
-              ) -> dict[str, torch.Tensor]:
+def run_heads(heads: nn.ModuleDict, features: torch.Tensor, regression: bool) -> dict[str, torch.Tensor]:
     outputs = {}
     for name, head in heads.items():
         out = head(features)
@@ -89,8 +92,14 @@ class ResNet(nn.Module):
     """torchvision ResNet; with ``head_sizes`` six heads replace ``fc``, and
     with ``head_sizes=None`` ``forward`` returns the five feature taps."""
 
-    def __init__(self, arch: str, in_channels: int = 3, head_sizes: dict[str, int] | None = None,
-                 regression: bool = False, width: float = 1.0):
+    def __init__(
+        self,
+        arch: str,
+        in_channels: int = 3,
+        head_sizes: dict[str, int] | None = None,
+        regression: bool = False,
+        width: float = 1.0,
+    ):
         super().__init__()
         kind, stages = RESNET_LAYOUT[arch]
         block = BasicBlock if kind == "basic" else Bottleneck
@@ -98,7 +107,7 @@ class ResNet(nn.Module):
         self.conv1 = nn.Conv2d(in_channels, channels, 7, 2, 3, bias=False)
         self.bn1 = nn.BatchNorm2d(channels)
         for stage, blocks in enumerate(stages):
-            filters = scaled_channels(64 * 2 ** stage, width)
+            filters = scaled_channels(64 * 2**stage, width)
             layer = []
             for index in range(blocks):
                 layer.append(block(channels, filters, 2 if stage > 0 and index == 0 else 1))
@@ -138,8 +147,11 @@ class InvertedResidual(nn.Module):
         layers: list[nn.Module] = []
         if expand_ratio != 1:
             layers.append(ConvBNReLU6(in_ch, hidden, 1))
-        layers += [ConvBNReLU6(hidden, hidden, 3, stride, hidden),
-                   nn.Conv2d(hidden, out_ch, 1, bias=False), nn.BatchNorm2d(out_ch)]
+        layers += [
+            ConvBNReLU6(hidden, hidden, 3, stride, hidden),
+            nn.Conv2d(hidden, out_ch, 1, bias=False),
+            nn.BatchNorm2d(out_ch),
+        ]
         self.conv = nn.Sequential(*layers)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -150,16 +162,14 @@ class MobileNetV2(nn.Module):
     """torchvision MobileNetV2 (``features`` 0..18); six heads replace the
     classifier. Evaluation only (no dropout)."""
 
-    def __init__(self, in_channels: int, head_sizes: dict[str, int], regression: bool = False,
-                 width: float = 1.0):
+    def __init__(self, in_channels: int, head_sizes: dict[str, int], regression: bool = False, width: float = 1.0):
         super().__init__()
         channels = make_divisible(32 * width)
         layers: list[nn.Module] = [ConvBNReLU6(in_channels, channels, 3, 2)]
         for expand_ratio, c, repeats, first_stride in INVERTED_RESIDUAL_SETTING:
             out = make_divisible(c * width)
             for repeat in range(repeats):
-                layers.append(InvertedResidual(channels, out, first_stride if repeat == 0 else 1,
-                                               expand_ratio))
+                layers.append(InvertedResidual(channels, out, first_stride if repeat == 0 else 1, expand_ratio))
                 channels = out
         last = make_divisible(1280 * max(1.0, width))
         layers.append(ConvBNReLU6(channels, last, 1))
@@ -191,8 +201,7 @@ class CPFE(nn.Module):
         super().__init__()
         self.conv1x1 = nn.Conv2d(in_ch, filters, 1, bias=False)
         for rate in CPFE_RATES:
-            setattr(self, f"atrous{rate}",
-                    nn.Conv2d(in_ch, filters, 3, padding=rate, dilation=rate, bias=False))
+            setattr(self, f"atrous{rate}", nn.Conv2d(in_ch, filters, 3, padding=rate, dilation=rate, bias=False))
         self.bn = nn.BatchNorm2d(4 * filters)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -262,8 +271,7 @@ class PFA(nn.Module):
         super().__init__()
         self.encoder = ResNet(backbone, 3, None, width=width)
         expansion = 1 if RESNET_LAYOUT[backbone][0] == "basic" else 4
-        taps = [scaled_channels(64, width)] + [scaled_channels(64 * 2 ** s, width) * expansion
-                                               for s in range(4)]
+        taps = [scaled_channels(64, width)] + [scaled_channels(64 * 2**s, width) * expansion for s in range(4)]
         self.decoder = PFADecoder(taps, width)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -302,6 +310,5 @@ def load_exported(model: nn.Module, state: dict) -> nn.Module:
     missing, unexpected = model.load_state_dict(tensors, strict=False)
     missing = [key for key in missing if not key.endswith("num_batches_tracked")]
     if missing or unexpected:
-        raise ValueError(f"state dict does not fit {type(model).__name__}: missing {missing}, "
-                         f"unexpected {unexpected}")
+        raise ValueError(f"state dict does not fit {type(model).__name__}: missing {missing}, unexpected {unexpected}")
     return model.eval()

@@ -35,10 +35,25 @@ def parse_words(line: str) -> list[tuple[str, float, str]]:
 
 
 # Modal groups of the G-codes the emulator runs (gcode.h); two from one group in a block: error:21.
-G_GROUPS = {0: "motion", 1: "motion", 80: "motion", 4: "non_modal", 10: "non_modal", 53: "non_modal",
-            92: "non_modal", 92.1: "non_modal", 17: "plane", 18: "plane", 19: "plane", 20: "units",
-            21: "units", 90: "distance", 91: "distance", 94: "feed_mode",
-            **{54 + i: "coordinates" for i in range(6)}}
+G_GROUPS = {
+    0: "motion",
+    1: "motion",
+    80: "motion",
+    4: "non_modal",
+    10: "non_modal",
+    53: "non_modal",
+    92: "non_modal",
+    92.1: "non_modal",
+    17: "plane",
+    18: "plane",
+    19: "plane",
+    20: "units",
+    21: "units",
+    90: "distance",
+    91: "distance",
+    94: "feed_mode",
+    **{54 + i: "coordinates" for i in range(6)},
+}
 M_GROUPS = {5: "spindle", 8: "coolant", 9: "coolant"}
 VALUE_LETTERS = frozenset("FLNPXYZ")
 NON_NEGATIVE = frozenset("FNP")

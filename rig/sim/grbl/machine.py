@@ -32,10 +32,40 @@ REPORT_OVR_REFRESH = {"busy": 20, "idle": 10}
 
 # GRBL 1.1's defaults.h (DEFAULTS_GENERIC); settings live in the emulated EEPROM.
 DEFAULT_SETTINGS: dict[int, float] = {
-    0: 10, 1: 25, 2: 0, 3: 0, 4: 0, 5: 0, 6: 0, 10: 1, 11: 0.010, 12: 0.002, 13: 0,
-    20: 0, 21: 0, 22: 0, 23: 0, 24: 25.0, 25: 500.0, 26: 250, 27: 1.0, 30: 1000, 31: 0, 32: 0,
-    100: 250.0, 101: 250.0, 102: 250.0, 110: 500.0, 111: 500.0, 112: 500.0,
-    120: 10.0, 121: 10.0, 122: 10.0, 130: 200.0, 131: 200.0, 132: 200.0,
+    0: 10,
+    1: 25,
+    2: 0,
+    3: 0,
+    4: 0,
+    5: 0,
+    6: 0,
+    10: 1,
+    11: 0.010,
+    12: 0.002,
+    13: 0,
+    20: 0,
+    21: 0,
+    22: 0,
+    23: 0,
+    24: 25.0,
+    25: 500.0,
+    26: 250,
+    27: 1.0,
+    30: 1000,
+    31: 0,
+    32: 0,
+    100: 250.0,
+    101: 250.0,
+    102: 250.0,
+    110: 500.0,
+    111: 500.0,
+    112: 500.0,
+    120: 10.0,
+    121: 10.0,
+    122: 10.0,
+    130: 200.0,
+    131: 200.0,
+    132: 200.0,
 }
 INTEGER_SETTINGS = frozenset({0, 1, 2, 3, 4, 5, 6, 10, 13, 20, 21, 22, 23, 26, 30, 31, 32})
 MOTION_NONE = 80  # G80: no motion mode
@@ -49,8 +79,16 @@ class GrblMachine(GrblPlanner):
     lost. ``limit_switches`` are the head positions where the X and Y switches
     close (on the homing side, positive unless ``$23`` inverts an axis); None: no switches."""
 
-    def __init__(self, *, settings: dict[int, float] | None, boot_delay: float, alarm_delay: float,
-                 status_loss_every: int, head: tuple[float, float], limit_switches: tuple[float, float] | None):
+    def __init__(
+        self,
+        *,
+        settings: dict[int, float] | None,
+        boot_delay: float,
+        alarm_delay: float,
+        status_loss_every: int,
+        head: tuple[float, float],
+        limit_switches: tuple[float, float] | None,
+    ):
         self.boot_delay = boot_delay
         self.alarm_delay = alarm_delay  # emulated seconds, like boot_delay
         self.status_loss_every = status_loss_every  # every Nth '?' goes unanswered; 0: none
@@ -464,13 +502,20 @@ class GrblMachine(GrblPlanner):
             return ",".join(f"{v:.3f}" for v in values)
 
         systems = [f"[G{54 + i}:{axes(s)}]" for i, s in enumerate(self.coordinate_systems)]
-        return systems + ["[G28:0.000,0.000,0.000]", "[G30:0.000,0.000,0.000]", f"[G92:{axes(self._g92)}]",
-                          "[TLO:0.000]", "[PRB:0.000,0.000,0.000:0]"]
+        return systems + [
+            "[G28:0.000,0.000,0.000]",
+            "[G30:0.000,0.000,0.000]",
+            f"[G92:{axes(self._g92)}]",
+            "[TLO:0.000]",
+            "[PRB:0.000,0.000,0.000:0]",
+        ]
 
     def _parser_state(self) -> str:
         motion = {0: "G0", 1: "G1", MOTION_NONE: "G80"}[self._motion_mode]
-        return (f"[GC:{motion} G{54 + self._coordinate_index} G17 {'G20' if self._inches else 'G21'} "
-                f"{'G90' if self._absolute else 'G91'} G94 M5 {'M8' if self.coolant else 'M9'} T0 F{self._feed:g} S0]")
+        return (
+            f"[GC:{motion} G{54 + self._coordinate_index} G17 {'G20' if self._inches else 'G21'} "
+            f"{'G90' if self._absolute else 'G91'} G94 M5 {'M8' if self.coolant else 'M9'} T0 F{self._feed:g} S0]"
+        )
 
     def _home(self, now: float, busy: bool) -> bool:
         if not self.settings[22]:

@@ -204,14 +204,18 @@ class GrblPlanner(abc.ABC):
         $24 and pull off again ($27) with the $26 debounce in between."""
         seek, feed, pull_off = self.settings[25] / 60, self.settings[24] / 60, self.settings[27]
         search = [self._switch_distance(a) for a in (0, 1)]
-        reach = [d if d is not None and d <= 1.5 * self.settings[130 + a] else 1.5 * self.settings[130 + a]
-                 for a, d in enumerate(search)]
+        reach = [
+            d if d is not None and d <= 1.5 * self.settings[130 + a] else 1.5 * self.settings[130 + a]
+            for a, d in enumerate(search)
+        ]
         return max(reach) / seek + 2 * pull_off / seek + 2 * pull_off / feed + 4 * self.settings[26] / 1000
 
     def _switches_in_reach(self) -> bool:
         """Homing finds both switches within 1.5 x $13x of travel."""
-        return all(d is not None and d <= 1.5 * self.settings[130 + a]
-                   for a, d in enumerate(self._switch_distance(a) for a in (0, 1)))
+        return all(
+            d is not None and d <= 1.5 * self.settings[130 + a]
+            for a, d in enumerate(self._switch_distance(a) for a in (0, 1))
+        )
 
     def _pull_off_switches(self) -> None:
         """The end of homing: each axis pulled off its switch by $27, its machine

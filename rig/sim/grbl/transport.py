@@ -29,10 +29,19 @@ class GrblEmulator(GrblMachine):
     """GRBL 1.1 on a pty; ``port`` is what a host opens (see the package's
     docstring for what it emulates)."""
 
-    def __init__(self, link: str | os.PathLike | None = None, *, speedup: float = 1.0,
-                 settings: dict[int, float] | None = None, reset_on_open: bool = True,
-                 boot_delay: float = 0.5, alarm_delay: float = 0.5, status_loss_every: int = 0,
-                 head: tuple[float, float] = (0.0, 0.0), limit_switches: tuple[float, float] | None = None):
+    def __init__(
+        self,
+        link: str | os.PathLike | None = None,
+        *,
+        speedup: float = 1.0,
+        settings: dict[int, float] | None = None,
+        reset_on_open: bool = True,
+        boot_delay: float = 0.5,
+        alarm_delay: float = 0.5,
+        status_loss_every: int = 0,
+        head: tuple[float, float] = (0.0, 0.0),
+        limit_switches: tuple[float, float] | None = None,
+    ):
         if speedup <= 0:
             raise ValueError(f"speedup must be > 0, got {speedup}")
         self.link = Path(link) if link is not None else None
@@ -47,8 +56,14 @@ class GrblEmulator(GrblMachine):
         self._requests: deque[Callable[[], None]] = deque()
         self._stopping = False
         self._thread: threading.Thread | None = None
-        super().__init__(settings=settings, boot_delay=boot_delay, alarm_delay=alarm_delay,
-                         status_loss_every=status_loss_every, head=head, limit_switches=limit_switches)
+        super().__init__(
+            settings=settings,
+            boot_delay=boot_delay,
+            alarm_delay=alarm_delay,
+            status_loss_every=status_loss_every,
+            head=head,
+            limit_switches=limit_switches,
+        )
         self._open_pty()
 
     @property
