@@ -56,6 +56,7 @@ def build_world(plan: ScenePlan, recipe: SynthRecipe) -> World:
         clutter=plan.clutter,
         focal_px=2.5 * recipe.capture_width,
         reference_width=recipe.capture_width,
+        kind=recipe.world,
     )
     world = World.random_scene(plan.world_seed, config, subjects=len(plan.zoom_targets), plant_share=recipe.plant_share)
     world.lighting = plan.lighting

@@ -20,7 +20,7 @@ import numpy as np
 from rig.sim.world import Lighting
 from rig.zoom import Z_MAX
 from validation.problems import ProblemList, bad_input
-from validation.toml import Field, check_table, in_range
+from validation.toml import Field, check_table, in_range, one_of
 
 # Bump when a change here or in selfcam_data/synth.py makes a recipe give other images or labels.
 GENERATOR_VERSION = 2
@@ -47,6 +47,7 @@ class SynthRecipe:
     val_share: float = 0.25  # of the other scenes' objects
     max_subjects: int = 3
     max_day: int = 20
+    world: str = "procedural"  # or "photo": real plant photographs (training sources only, never test-only ones)
     generator: int = GENERATOR_VERSION
 
     @property
@@ -96,6 +97,7 @@ class SynthRecipe:
 
 
 # What each setting may be (the whole numbers must be whole; the shares are numbers).
+_CHOICES = {"world": one_of("procedural", "photo")}
 _RANGES = {
     "images": (1, 10**7),
     "width": (16, 8192),
@@ -117,7 +119,7 @@ RECIPE_FIELDS: dict[str, Field] = {
     f.name: Field(
         (int, float) if isinstance(f.default, float) else (type(f.default),),
         default=f.default,
-        check=in_range(*_RANGES[f.name]) if f.name in _RANGES else None,
+        check=in_range(*_RANGES[f.name]) if f.name in _RANGES else _CHOICES.get(f.name),
     )
     for f in fields(SynthRecipe)
 }

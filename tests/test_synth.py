@@ -130,3 +130,21 @@ def test_synth_command_reports_bad_input(tmp_path, capsys):
     assert "--images = 0" in err and "aspect ratio" in err
     assert main(["synth", "--out", str(tmp_path), "--verify"]) == 2
     assert "holds no labels.csv" in capsys.readouterr().err
+
+
+def test_a_photo_world_set_has_real_plants_from_training_sources_only(tmp_path):
+    """`selfcam synth --world photo`: the scenes' plants are real photographs,
+    never from the sources kept for testing, and the labels hold against truth."""
+    from rig.sim.photo_plants import PhotoPlant, plant_assets
+
+    recipe = replace(TINY, world="photo", plant_share=1.0)
+    report = synthesise(recipe, tmp_path / "set", workers=1)
+    rows = read_labels(tmp_path / "set" / "labels.csv")
+    assert report.images == len(rows) > 0 and not report.failed
+    assert all(abs(row.dx - row.true_dx) < 0.02 and abs(row.dy - row.true_dy) < 0.02 for row in rows)
+    test_only = {asset.source for asset in plant_assets() if asset.test_only}
+    for plan in plan_scenes(recipe):
+        for placed in build_world(plan, recipe).subjects():
+            assert isinstance(placed.thing, PhotoPlant)
+            assert not {asset.source for asset in placed.thing.series} & test_only
+    assert json.loads((tmp_path / "set" / "recipe.json").read_text())["world"] == "photo"

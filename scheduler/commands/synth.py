@@ -53,6 +53,7 @@ HELPS = {
     "val_share": "share of the other scenes' objects in val (default 0.25)",
     "max_subjects": "subjects per scene, 1 to this (default 3)",
     "max_day": "growth days drawn from 0..this (default 20)",
+    "world": "procedural (drawn plants) or photo (real plant photographs, training sources only; default procedural)",
 }
 
 
