@@ -1,6 +1,6 @@
 """Closed-loop framing on real plant photographs (the simulator's photo world).
 
-    python bench/photo_loop.py [--world photo|procedural] [--plants test|train] [--policies classical learned]
+    python -m bench.photo_loop [--world photo|procedural] [--plants test|train] [--policies classical learned]
                                [--seeds 101 102 103] [--days 0 7 14] [--size 1280x720] [--views 6]
 
 Runs whole nights of the roster (its plants at the roster's spacing, so
