@@ -87,6 +87,17 @@ def new_state(variables: dict, optimizer: optax.GradientTransformation) -> Train
     )
 
 
+def applied(optimizer: optax.GradientTransformation, state: TrainState, grads, batch_stats) -> TrainState:
+    """One optimiser step: the updated parameters, batch statistics and optimiser state."""
+    updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+    return state.replace(
+        params=optax.apply_updates(state.params, updates),
+        batch_stats=batch_stats,
+        opt_state=opt_state,
+        step=state.step + 1,
+    )
+
+
 def state_variables(state: TrainState) -> dict:
     return {"params": state.params, "batch_stats": state.batch_stats}
 
@@ -137,16 +148,7 @@ def saliency_steps(model: nn.Module, optimizer: optax.GradientTransformation):
     @jax.jit
     def train_step(state: TrainState, batch):
         (loss, stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, state, batch)
-        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
-        return (
-            state.replace(
-                params=optax.apply_updates(state.params, updates),
-                batch_stats=stats,
-                opt_state=opt_state,
-                step=state.step + 1,
-            ),
-            loss,
-        )
+        return applied(optimizer, state, grads, stats), loss
 
     @jax.jit
     def eval_step(state: TrainState, batch):
@@ -185,16 +187,7 @@ def action_steps(
     def train_step(state: TrainState, saliency_vars, batch, key):
         key = jax.random.fold_in(key, state.step)
         (loss, stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, state, saliency_vars, batch, key)
-        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
-        return (
-            state.replace(
-                params=optax.apply_updates(state.params, updates),
-                batch_stats=stats,
-                opt_state=opt_state,
-                step=state.step + 1,
-            ),
-            loss,
-        )
+        return applied(optimizer, state, grads, stats), loss
 
     @jax.jit
     def eval_step(state: TrainState, saliency_vars, batch):

@@ -162,6 +162,20 @@ def summary(**changes) -> NightSummary:
     return NightSummary(**{**fields, **changes})
 
 
+def lab_mail(port: int, cert: Path, **password) -> NotifySettings:
+    """E-mail to the lab through the test's SMTP server, logging in as "lab"."""
+    return NotifySettings(
+        email_to=("lab@example.org",),
+        email_from="selfcam@example.org",
+        smtp_host="127.0.0.1",
+        smtp_port=port,
+        smtp_user="lab",
+        smtp_ca_file=cert,
+        retries=0,
+        **password,
+    )
+
+
 def with_notify(site_path: Path, table: str) -> Path:
     site_path.write_text(small_frames(site_path.read_text()) + "\n[notify]\n" + table)
     return site_path
@@ -170,16 +184,7 @@ def with_notify(site_path: Path, table: str) -> Path:
 def test_email_goes_over_starttls_with_login(smtp_server, tmp_path, monkeypatch):
     port, cert, inbox = smtp_server
     monkeypatch.setenv(PASSWORD_ENV, "s3cret")
-    settings = NotifySettings(
-        email_to=("lab@example.org",),
-        email_from="selfcam@example.org",
-        smtp_host="127.0.0.1",
-        smtp_port=port,
-        smtp_user="lab",
-        smtp_password_env=PASSWORD_ENV,
-        smtp_ca_file=cert,
-        retries=0,
-    )
+    settings = lab_mail(port, cert, smtp_password_env=PASSWORD_ENV)
     assert Notifier(settings, tmp_path).notify(summary())
     message, authenticated, recipients = inbox.messages[0]
     assert authenticated and recipients == ["lab@example.org"]
@@ -194,16 +199,7 @@ def test_a_password_file_others_can_read_is_refused(smtp_server, tmp_path):
     secret = tmp_path / "smtp-password"
     secret.write_text("s3cret\n")
     secret.chmod(0o644)
-    settings = NotifySettings(
-        email_to=("lab@example.org",),
-        email_from="selfcam@example.org",
-        smtp_host="127.0.0.1",
-        smtp_port=port,
-        smtp_user="lab",
-        smtp_password_file=secret,
-        smtp_ca_file=cert,
-        retries=0,
-    )
+    settings = lab_mail(port, cert, smtp_password_file=secret)
     notifier = Notifier(settings, tmp_path)
     assert not notifier.notify(summary())
     assert not inbox.messages

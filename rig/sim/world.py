@@ -377,7 +377,13 @@ def _potted_plant(rng: np.random.Generator, plant_id: str, x: float, y: float) -
     plant = Plant(Genome.random(rng))
     pot = Prop.random(rng, "pot")
     label = Prop.random(rng, "label")
-    offset = rng.uniform(0, 2 * math.pi)
+    return _lying_in_pot(rng, plant_id, plant, pot, label, rng.uniform(0, 2 * math.pi), x, y)
+
+
+def _lying_in_pot(
+    rng: np.random.Generator, plant_id: str, plant: Thing, pot: Prop, label: Prop, offset: float, x: float, y: float
+) -> list[Placed]:
+    """A plant seen from above in a pot lying on the bench, its label beside the pot at ``offset`` radians."""
     reach = pot.size_m[0] * 0.55 + 0.02
     return [
         Placed(f"{plant_id}/pot", pot, x, y, layer=1),
@@ -439,19 +445,7 @@ def _photo_potted_plant(
     label = Prop.random(rng, "label")
     offset = rng.uniform(0, 2 * math.pi)
     if plant.view == "top":
-        reach = pot.size_m[0] * 0.55 + 0.02
-        return [
-            Placed(f"{plant_id}/pot", pot, x, y, layer=1),
-            Placed(
-                f"{plant_id}/label",
-                label,
-                x + reach * math.cos(offset),
-                y + reach * math.sin(offset),
-                float(rng.uniform(0, math.pi)),
-                layer=1,
-            ),
-            Placed(plant_id, plant, x, y, float(rng.uniform(0, 2 * math.pi)), is_subject=True, layer=2),
-        ]
+        return _lying_in_pot(rng, plant_id, plant, pot, label, offset, x, y)
     height = pot.size_m[1]
     things = [
         Placed(f"{plant_id}/pot", pot, x, y, layer=3, upright=True),
