@@ -331,9 +331,14 @@ def soak_site(site_path: Path, width: int = 320, height: int = 180, plants: int 
 
 
 def soak(
-    nights: int = 30, seed: int = 1, out: Path | None = None, site_path: Path = EXAMPLE_SITE, plants: int = 3
+    nights: int = 30,
+    seed: int = 1,
+    out: Path | None = None,
+    site_path: Path = EXAMPLE_SITE,
+    plants: int = 3,
+    size: tuple[int, int] = (320, 180),
 ) -> dict:
-    site, roster = soak_site(site_path, plants=plants)
+    site, roster = soak_site(site_path, *size, plants=plants)
     with tempfile.TemporaryDirectory(prefix="selfcam-soak-") as scratch:
         out = Path(out or scratch)
         site = dataclasses.replace(site, site=dataclasses.replace(site.site, state=str(out / ".selfcam")))
@@ -349,8 +354,12 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--plants", type=int, default=3)
     parser.add_argument("--out", type=Path, help="keep the captures here (default: a temporary folder)")
+    parser.add_argument(
+        "--size", type=int, nargs=2, default=(320, 180), metavar=("WIDTH", "HEIGHT"), help="frame size (320 180)"
+    )
     args = parser.parse_args()
-    print(json.dumps(soak(args.nights, args.seed, args.out, plants=args.plants), indent=2))
+    summary = soak(args.nights, args.seed, args.out, plants=args.plants, size=tuple(args.size))
+    print(json.dumps(summary, indent=2))
 
 
 if __name__ == "__main__":

@@ -16,6 +16,7 @@ COMMAND_MODULES = [
     "scheduler.commands.night",
     "scheduler.commands.schedule",
     "scheduler.commands.report",
+    "scheduler.commands.traits",
     "scheduler.commands.serve",
     "scheduler.commands.roster",
     "scheduler.commands.rig",

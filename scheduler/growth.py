@@ -2,7 +2,8 @@
 each plant's images by night, and its projected area measured by
 vegetation-index segmentation.
 
-Segmentation, after an exposure normalisation (grey-world balance and a gain
+Segmentation, after an exposure normalisation (a white balance on the near-grey
+pixels, or the grey world where there are too few, and a gain
 that puts the 98th percentile of brightness at 230, both measured on the lit
 pixels only, so that the black padding of a cropped photo does not blow the
 plant out; dim nights and tinted lamps then segment alike): pixels
@@ -13,9 +14,9 @@ a little excess green, teal and cyan ones a lot); opened to drop specks. The pla
 component that is largest for its closeness to the image centre (the rig
 centred it), with the components near it (leaves that appear apart). A
 ring around the centre (the rim of a green pot, a tray's edge) is not a plant
-and is left out; a green rim that the leaves have grown over joins the plant,
-so image plants in pots that are not green (or use a PlantCV workflow with a
-region of interest) when the area must be exact. Area is given in pixels of the image and in
+and is left out; a green rim that the leaves have grown onto is cut away at the
+convex hull of the soil it encloses (leaves lying over the rim go with it, so
+image plants in pots that are not green when the area must be exact). Area is given in pixels of the image and in
 pixels at zoom level 0 (``area_px0``): a level-n image shows (1 − n/20) of the
 width and height of the level-0 view. Saved at the camera's own pixels (the
 default: the crop itself), a pixel of it is a level-0 pixel; saved scaled back
@@ -37,12 +38,16 @@ import numpy as np
 
 from rig.zoom import window_fraction
 from scheduler.captures import read_manifest
-from selfcam_jax.classical import ClassicalConfig, excess_green, vegetation_mask
+from selfcam_jax.classical import ClassicalConfig, vegetation_mask
 
 MIN_EXG = 0.10
+GREY_SATURATION = 70  # HSV saturation (of 255) below which a pixel is near grey
+GREY_SHARE = 0.02  # balance on near-grey pixels when at least this share of the frame is
 LIT = 20  # pixels whose brightest channel is below this are padding or shadow, not scene
 CENTRE_SIGMA = 0.35  # in half-widths: the plant is near the centre of a centred image
 JOIN_MARGIN = 0.03  # share of the width: leaves this close to the plant are part of it
+RIM_HOLE_SHARE = 0.1  # holes in the plant's mask smaller than this share of it are gaps between leaves
+NEIGHBOUR_SHARE = 0.1  # a green region this share of the plant's area or more may be a plant
 
 
 @dataclass(frozen=True)
@@ -92,58 +97,144 @@ def _sensor_width(sidecar: Path) -> int | None:
     return int(size[0]) if size else None
 
 
+@dataclass(frozen=True)
+class Segmentation:
+    """The plant a centred image holds, and what else green is in view."""
+
+    plant: np.ndarray  # uint8 0/255 mask of the plant
+    neighbours: int  # plant-sized green regions in view that are not part of it
+    merged_far: bool  # a large region far from the plant's core was joined to it: maybe a neighbour's leaves
+
+
 def plant_mask(image_bgr: np.ndarray, min_exg: float = MIN_EXG) -> np.ndarray:
     """uint8 0/255 mask of the plant in a centred image."""
+    return segment(image_bgr, min_exg).plant
+
+
+def segment(image_bgr: np.ndarray, min_exg: float = MIN_EXG) -> Segmentation:
     image = normalise(image_bgr)
-    exg = excess_green(image)
-    otsu, _ = cv2.threshold(np.clip(exg * 255, 0, 255).astype(np.uint8), 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
-    return _the_plant(vegetation_mask(image, ClassicalConfig(min_exg=max(min_exg, otsu / 255))))
+    return _the_plant(vegetation_mask(image, ClassicalConfig(min_exg=min_exg)))
 
 
 def normalise(image_bgr: np.ndarray) -> np.ndarray:
-    """Grey-world balance (held to ±25 % a channel, so a frame full of leaves
-    stays green) and a gain to put the lit pixels' 98th percentile at 230."""
-    pixels = image_bgr.astype(np.float32)
+    """White balance (held to ±25 % a channel, so a frame full of leaves stays
+    green) and a gain to put the lit pixels' 98th percentile at 230; measured
+    on every fourth pixel each way (plenty for a mean and a percentile) and
+    applied as one look-up table a channel."""
+    sample = image_bgr[::4, ::4]
+    pixels = sample.astype(np.float32)
     lit = pixels.max(axis=2) >= LIT
     if np.count_nonzero(lit) < 0.01 * lit.size:
         return image_bgr
-    means = pixels[lit].mean(axis=0) + 1e-3
-    pixels *= np.clip(means.mean() / means, 0.8, 1.25)
-    bright = np.percentile(pixels[lit].max(axis=1), 98) + 1e-3
-    return np.clip(pixels * (230.0 / bright), 0, 255).astype(np.uint8)
+    means = pixels[_white_reference(sample, lit)].mean(axis=0) + 1e-3
+    balance = np.clip(means.mean() / means, 0.8, 1.25)
+    bright = np.percentile((pixels[lit] * balance).max(axis=1), 98) + 1e-3
+    levels = np.arange(256, dtype=np.float32)
+    tables = [np.clip(levels * gain * (230.0 / bright), 0, 255).astype(np.uint8) for gain in balance]
+    return cv2.merge([cv2.LUT(channel, table) for channel, table in zip(cv2.split(image_bgr), tables)])
 
 
-def _the_plant(mask: np.ndarray) -> np.ndarray:
+def _white_reference(image_bgr: np.ndarray, lit: np.ndarray) -> np.ndarray:
+    """The pixels to balance on: the near-grey ones (soil, pot rims, labels)
+    where there are enough of them, since a coloured bench or tray that fills
+    the frame would tint a grey-world balance; else all lit pixels (under a
+    tinted lamp nothing is near grey, and the grey world is right)."""
+    grey = lit & (cv2.cvtColor(image_bgr, cv2.COLOR_BGR2HSV)[..., 1] < GREY_SATURATION)
+    return grey if np.count_nonzero(grey) >= GREY_SHARE * lit.size else lit
+
+
+def _the_plant(mask: np.ndarray) -> Segmentation:
     count, labels, stats, centroids = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    empty = Segmentation(np.zeros_like(mask), 0, False)
     if count <= 1:
-        return np.zeros_like(mask)
+        return empty
     height, width = mask.shape
     offsets = (centroids[1:] - [width / 2, height / 2]) / [width / 2, height / 2]
-    score = stats[1:, cv2.CC_STAT_AREA] * np.exp(-(offsets**2).sum(axis=1) / (2 * CENTRE_SIGMA**2))
-    rings = np.array([_rings_the_centre(labels == label) for label in range(1, count)])
+    areas = stats[1:, cv2.CC_STAT_AREA]
+    score = areas * np.exp(-(offsets**2).sum(axis=1) / (2 * CENTRE_SIGMA**2))
+    rings = _rings(labels, stats)
     if rings.all():
-        return np.zeros_like(mask)
+        return empty
     score[rings] = -1
-    boxes = stats[1:, :4].astype(float)
-    chosen = np.zeros(count - 1, bool)
-    chosen[int(np.argmax(score))] = True
-    margin = JOIN_MARGIN * width
-    while True:  # add every component whose box comes within the margin of the plant's box
+    core = int(np.argmax(score))
+    chosen = _joined(stats[1:, :4].astype(float), core, ~rings, JOIN_MARGIN * width)
+    plant = _inside_its_rim(np.isin(labels, np.flatnonzero(chosen) + 1).astype(np.uint8) * 255)
+    plant_sized = areas >= NEIGHBOUR_SHARE * areas[chosen].sum()
+    return Segmentation(
+        plant,
+        neighbours=int(np.count_nonzero(plant_sized & ~chosen & ~rings)),
+        merged_far=bool(_far_from(stats[1:, :4].astype(float), core, chosen & plant_sized)),
+    )
+
+
+def _joined(boxes: np.ndarray, core: int, eligible: np.ndarray, margin: float) -> np.ndarray:
+    """The core component and every eligible one whose box comes within the
+    margin of the boxes joined so far (leaves that appear apart)."""
+    chosen = np.zeros(len(boxes), bool)
+    chosen[core] = True
+    while True:
         x0, y0 = boxes[chosen, 0].min() - margin, boxes[chosen, 1].min() - margin
         x1 = (boxes[chosen, 0] + boxes[chosen, 2]).max() + margin
         y1 = (boxes[chosen, 1] + boxes[chosen, 3]).max() + margin
         near = (
             ~chosen
-            & ~rings
+            & eligible
             & (boxes[:, 0] <= x1)
             & (boxes[:, 0] + boxes[:, 2] >= x0)
             & (boxes[:, 1] <= y1)
             & (boxes[:, 1] + boxes[:, 3] >= y0)
         )
         if not near.any():
-            break
+            return chosen
         chosen |= near
-    return np.isin(labels, np.flatnonzero(chosen) + 1).astype(np.uint8) * 255
+
+
+def _far_from(boxes: np.ndarray, core: int, joined: np.ndarray) -> bool:
+    """Whether a large joined component lies wholly outside the core's box: a
+    leaf of the plant overlaps its own rosette's box, a neighbour does not."""
+    x0, y0, w, h = boxes[core]
+    others = joined.copy()
+    others[core] = False
+    outside = (boxes[:, 0] > x0 + w) | (boxes[:, 0] + boxes[:, 2] < x0) | (boxes[:, 1] > y0 + h)
+    outside |= boxes[:, 1] + boxes[:, 3] < y0
+    return bool((others & outside).any())
+
+
+def _inside_its_rim(plant: np.ndarray) -> np.ndarray:
+    """The plant without the green pot rim its leaves have grown onto. The
+    soil the rim encloses shows as holes in the mask (cut into pieces where
+    leaves reach the rim); when what lies outside those holes' convex hull
+    closes round it, that is the rim, and only what lies inside is plant. A
+    rosette's leaf tips beyond the gaps between its leaves close round nothing."""
+    holes = _holes(plant)
+    if np.count_nonzero(holes) < RIM_HOLE_SHARE * np.count_nonzero(plant):
+        return plant
+    inside = np.zeros_like(plant)
+    cv2.fillPoly(inside, [cv2.convexHull(cv2.findNonZero(holes.astype(np.uint8)))], 255)
+    rim = cv2.bitwise_and(plant, cv2.bitwise_not(inside))
+    enclosed = np.count_nonzero(_holes(rim) & (inside > 0))
+    if enclosed < 0.9 * np.count_nonzero(inside):
+        return plant
+    return cv2.bitwise_and(plant, inside)
+
+
+def _holes(mask: np.ndarray) -> np.ndarray:
+    """Boolean: the pixels not in the mask that the border cannot reach without crossing it."""
+    padded = cv2.copyMakeBorder((mask > 0).astype(np.uint8) * 255, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
+    cv2.floodFill(padded, None, (0, 0), 255)
+    return padded[1:-1, 1:-1] == 0
+
+
+def _rings(labels: np.ndarray, stats: np.ndarray) -> np.ndarray:
+    """Which components ring the image centre; only one whose box holds the
+    centre can."""
+    height, width = labels.shape
+    x0, y0, w, h = (stats[1:, i] for i in range(4))
+    holds = (x0 <= width // 2) & (x0 + w > width // 2) & (y0 <= height // 2) & (y0 + h > height // 2)
+    rings = np.zeros(len(stats) - 1, bool)
+    for index in np.flatnonzero(holds):
+        rings[index] = _rings_the_centre(labels == index + 1)
+    return rings
 
 
 def _rings_the_centre(component: np.ndarray) -> bool:
@@ -153,10 +244,7 @@ def _rings_the_centre(component: np.ndarray) -> bool:
     centre = (height // 2, width // 2)
     if component[centre]:
         return False
-    outside = component.astype(np.uint8) * 255
-    padded = cv2.copyMakeBorder(outside, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
-    cv2.floodFill(padded, None, (0, 0), 255)  # everything reachable from the border without crossing the ring
-    holes = padded[1:-1, 1:-1] == 0
+    holes = _holes(component)
     return bool(holes[centre]) and np.count_nonzero(holes) > np.count_nonzero(component)
 
 

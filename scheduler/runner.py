@@ -293,7 +293,14 @@ def _truth(built: BuiltRig) -> Callable[[str], dict]:
 
     def truth(plant_id: str) -> dict:
         t = camera.truth(plant_id)
-        return {"dx": t.dx, "dy": t.dy, "optimal_zoom": t.optimal_zoom, "zoom": zoom.level, "in_view": t.in_view}
+        return {
+            "dx": t.dx,
+            "dy": t.dy,
+            "optimal_zoom": t.optimal_zoom,
+            "zoom": zoom.level,
+            "in_view": t.in_view,
+            "leaf_area_mm2": t.leaf_area_m2 * 1e6,
+        }
 
     return truth
 

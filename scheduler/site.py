@@ -9,7 +9,7 @@ import datetime as dt
 import os
 import zoneinfo
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -163,6 +163,14 @@ SCHEMA: dict[str, dict[str, Field]] = {
         "backoff_s": Field((int, float), default=5.0, check=in_range(0.0, 3600.0)),
         "timeout_s": Field((int, float), default=10.0, check=_positive),
     },
+    "geometry": {
+        "camera_height_m": Field(
+            (int, float),
+            default=0.0,
+            check=in_range(0.0, 100.0),
+            allowed="the camera's centre above the plane the plants' leaves lie in, in metres (0: not measured)",
+        ),
+    },
     "schedule": {
         "hour": Field(
             (int, str), default=22, allowed="an hour 0..23 or a cron expression", check=_cron_problem("hour")
@@ -287,6 +295,13 @@ class NotifySection:
 
 
 @dataclass(frozen=True)
+class GeometrySection:
+    """[geometry]: where the camera is above the plants, to turn plant pixels into mm² (0: not measured)."""
+
+    camera_height_m: float
+
+
+@dataclass(frozen=True)
 class ScheduleSection:
     """[schedule]: when the service starts a night (cron fields), how late it may start, how long it
     waits for the rig."""
@@ -306,6 +321,7 @@ SECTIONS: dict[str, type] = {
     "policy": PolicySection,
     "lights": LightsSection,
     "notify": NotifySection,
+    "geometry": GeometrySection,
     "schedule": ScheduleSection,
 }
 
@@ -336,13 +352,8 @@ class Site:
     policy: PolicySection
     lights: LightsSection
     notify: NotifySection
+    geometry: GeometrySection
     schedule: ScheduleSection
-
-    def __getitem__(self, section: str) -> dict[str, Any]:
-        # Reading a section as a dict goes when the last dict reader (on the data-set branch) does.
-        if section not in SECTIONS:
-            raise KeyError(section)
-        return asdict(getattr(self, section))
 
     @property
     def name(self) -> str:
@@ -380,6 +391,13 @@ class Site:
     @property
     def is_simulated(self) -> bool:
         return self.gimbal.backend == "sim" and self.camera.backend == "sim"
+
+    @property
+    def camera_height_m(self) -> float | None:
+        """[geometry] camera_height_m; on a simulated rig that is not given, the simulated camera's height."""
+        if self.geometry.camera_height_m > 0:
+            return self.geometry.camera_height_m
+        return self.sim.rig_height_m if self.is_simulated else None
 
 
 def default_site_path() -> Path:

@@ -126,19 +126,22 @@ def find_subject(frame_bgr: np.ndarray, config: ClassicalConfig = ClassicalConfi
 
 def excess_green(image_bgr: np.ndarray) -> np.ndarray:
     """The excess-green index 2g − r − b on chromatic coordinates, in [−1, 2]."""
-    pixels = image_bgr.astype(np.float32)
-    total = pixels.sum(axis=2) + 1e-6
-    b, g, r = (pixels[..., i] / total for i in range(3))
-    exg = 2 * g - r - b
+    b, g, r = cv2.split(image_bgr.astype(np.float32))  # whole planes: far faster than reducing along the last axis
+    total = b + g + r
+    exg = (2 * g - r - b) / (total + 1e-6)
     exg[total < 40] = 0  # too dark to judge colour
     return exg
 
 
-def vegetation_mask(image_bgr: np.ndarray, config: ClassicalConfig = ClassicalConfig()) -> np.ndarray:
+def vegetation_mask(
+    image_bgr: np.ndarray, config: ClassicalConfig = ClassicalConfig(), exg: np.ndarray | None = None
+) -> np.ndarray:
     """uint8 0/255 mask of vegetation: green hues (yellow-green to blue-green,
     light or dark) that are saturated enough not to be a grey surface, and with
-    some excess green so that cyan and teal objects stay out."""
-    return _vegetation(cv2.cvtColor(image_bgr, cv2.COLOR_BGR2HSV), excess_green(image_bgr), config)
+    some excess green so that cyan and teal objects stay out. ``exg``: the
+    image's ``excess_green``, where the caller has it already."""
+    exg = excess_green(image_bgr) if exg is None else exg
+    return _vegetation(cv2.cvtColor(image_bgr, cv2.COLOR_BGR2HSV), exg, config)
 
 
 def _vegetation(hsv: np.ndarray, exg: np.ndarray, config: ClassicalConfig) -> np.ndarray:

@@ -49,8 +49,12 @@ def kernel(tmp_path_factory) -> str:
     patch.undo()
 
 
-def run_notebook(captures: Path, kernel: str, workdir: Path, monkeypatch) -> nbformat.NotebookNode:
+def run_notebook(
+    captures: Path, kernel: str, workdir: Path, monkeypatch, site: Path | None = None
+) -> nbformat.NotebookNode:
     monkeypatch.setenv("SELFCAM_CAPTURES", str(captures))
+    if site is not None:
+        monkeypatch.setenv("SELFCAM_SITE", str(site))
     notebook = nbformat.read(NOTEBOOK, as_version=4)
     NotebookClient(notebook, timeout=600, kernel_name=kernel, resources={"metadata": {"path": str(workdir)}}).execute()
     return notebook
@@ -80,11 +84,13 @@ def sim_series(tmp_path_factory) -> Path:
 
 
 def test_the_notebook_shows_and_measures_a_14_night_simulated_series(sim_series, kernel, tmp_path, monkeypatch):
-    notebook = run_notebook(sim_series, kernel, tmp_path, monkeypatch)
-    assert len(outputs(notebook, "image/png")) == 3  # the grid, the grid with outlines, the growth curves
-    assert "42 images of 3 plants over 14 nights" in "".join(
+    notebook = run_notebook(sim_series, kernel, tmp_path, monkeypatch, site=sim_series.parent / "site.toml")
+    assert len(outputs(notebook, "image/png")) == 4  # the grid, the grid with outlines, the growth curves, mm²
+    printed = "".join(
         outputs(notebook, "text/plain") + [o.get("text", "") for c in notebook.cells for o in c.get("outputs", [])]
     )
+    assert "42 images of 3 plants over 14 nights" in printed
+    assert "42 images measured" in printed
     summary = outputs(notebook, "application/json")[0]
     assert sorted(summary) == ["A1", "A2", "B3"]
     for plant, data in summary.items():

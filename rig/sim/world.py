@@ -155,6 +155,7 @@ class SubjectTruth:
     extent: tuple[float, float]  # width and height as fractions of the frame
     optimal_zoom: int  # the absolute zoom level that frames it (the framing rule)
     in_view: bool
+    leaf_area_m2: float  # its true projected area on the plane it lies or stands on (``World.leaf_area_m2``)
 
 
 class World:
@@ -270,6 +271,7 @@ class World:
             extent=(float(extent[0]), float(extent[1])),
             optimal_zoom=zoom.framing_level(extent[0], extent[1], view.zoom, self.config.fill),
             in_view=bool(0 <= u < view.width and 0 <= v < view.height),
+            leaf_area_m2=self.leaf_area_m2(subject_id, day),
         )
 
     def centring_pose(self, subject_id: str, day: int, zoom_level: int = 0) -> tuple[float, float]:
