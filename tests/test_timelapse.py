@@ -18,7 +18,9 @@ from PIL import Image
 
 from rig.calibration import geometry
 from rig.sim.world import View
+from rig.zoom import DigitalZoom
 from scheduler import timelapse
+from scheduler.captures import CaptureStore, row_from_sidecar
 from scheduler.cli import main
 from scheduler.growth import Capture, plant_mask
 from scheduler.rigs import sim_world
@@ -130,6 +132,35 @@ def test_the_frames_share_one_scale_in_level_0_pixels(bench):
         a, b = (frame.warp @ [u, v, 1.0] for u, v in uv)
         lengths.append(np.linalg.norm(a - b))
     assert max(lengths) / min(lengths) < 1.01, lengths
+
+
+def test_a_crop_saved_at_the_cameras_own_pixels_and_its_upsampled_copy_get_the_same_scale(tmp_path):
+    """Three nights of one still scene, a disc on a speckled bench: level 0,
+    level 8 saved as the sensor's own pixels of the window (a smaller image),
+    level 8 scaled back to the sensor's size. The disc is one size in every frame."""
+    rng = np.random.default_rng(3)
+    scene = rng.integers(60, 120, (180, 320, 3), dtype=np.uint8)
+    cv2.circle(scene, (160, 90), 20, (40, 170, 60), -1)
+    zoom = DigitalZoom(8)
+    store = CaptureStore(tmp_path)
+    for day, (level, image) in enumerate([(0, scene), (8, zoom.crop(scene)), (8, zoom.apply(scene))]):
+        taken = dt.datetime(2026, 12, 1 + day, 22, tzinfo=dt.UTC)
+        sidecar = {
+            "plant_id": "C1",
+            "night": taken.date().isoformat(),
+            "time": taken.isoformat(),
+            "status": "converged",
+            "zoom": level,
+            "sensor_size": [320, 180],
+        }
+        paths = store.paths(taken.date(), "C1", taken)
+        store.save(paths, image, sidecar)
+        store.append(row_from_sidecar(sidecar, store.relative(paths.image), store.relative(paths.sidecar)))
+    series = timelapse.plant_series(tmp_path, "C1")
+    assert [c.sensor_width for c in series] == [320] * 3
+    frames = timelapse.aligned_frames(series)
+    areas = [np.count_nonzero(plant_mask(frame.image)) for frame in frames]
+    assert max(areas) / min(areas) < 1.05, areas
 
 
 def test_registration_recovers_a_known_shift_and_turn(bench):
