@@ -85,7 +85,8 @@ def sim_series(tmp_path_factory) -> Path:
 
 def test_the_notebook_shows_and_measures_a_14_night_simulated_series(sim_series, kernel, tmp_path, monkeypatch):
     notebook = run_notebook(sim_series, kernel, tmp_path, monkeypatch, site=sim_series.parent / "site.toml")
-    assert len(outputs(notebook, "image/png")) == 4  # the grid, the grid with outlines, the growth curves, mm²
+    # the grid, the grid with outlines, the growth curves, mm², the time-lapse strip; and the GIF
+    assert len(outputs(notebook, "image/png")) == 5 and len(outputs(notebook, "image/gif")) == 1
     printed = "".join(
         outputs(notebook, "text/plain") + [o.get("text", "") for c in notebook.cells for o in c.get("outputs", [])]
     )
