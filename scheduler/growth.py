@@ -47,6 +47,7 @@ LIT = 20  # pixels whose brightest channel is below this are padding or shadow, 
 CENTRE_SIGMA = 0.35  # in half-widths: the plant is near the centre of a centred image
 JOIN_MARGIN = 0.03  # share of the width: leaves this close to the plant are part of it
 RIM_HOLE_SHARE = 0.1  # holes in the plant's mask smaller than this share of it are gaps between leaves
+JOIN_MIN_SHARE = 0.005  # smaller regions (share of the plant's largest) are specks, not leaves that appear apart
 NEIGHBOUR_SHARE = 0.1  # a green region this share of the plant's area or more may be a plant
 
 
@@ -157,7 +158,9 @@ def _the_plant(mask: np.ndarray) -> Segmentation:
         return empty
     score[rings] = -1
     core = int(np.argmax(score))
-    chosen = _joined(stats[1:, :4].astype(float), core, ~rings, JOIN_MARGIN * width)
+    # Specks (noise, a textured bench's green flecks) never join: chained box to box, they would reach the edges.
+    eligible = ~rings & (areas >= JOIN_MIN_SHARE * areas[core])
+    chosen = _joined(stats[1:, :4].astype(float), core, eligible, JOIN_MARGIN * width)
     plant = _inside_its_rim(np.isin(labels, np.flatnonzero(chosen) + 1).astype(np.uint8) * 255)
     plant_sized = areas >= NEIGHBOUR_SHARE * areas[chosen].sum()
     return Segmentation(
