@@ -1,10 +1,23 @@
 """Variants of the conftest test site that the night, service, report and
 notebook tests share: 320×180 frames (a quarter of the rendering, the same
-bench) and a roster of six pots."""
+bench), a roster of six pots, the bench imaged night after night, and the real
+Arabidopsis series as a captures folder."""
 
 from __future__ import annotations
 
+import datetime as dt
+from collections.abc import Iterable
 from pathlib import Path
+
+import cv2
+
+from scheduler.captures import CaptureStore, row_from_sidecar
+from scheduler.roster import load_roster
+from scheduler.runner import NightRequest, run_night
+from scheduler.site import load_site
+from tests.conftest import ROSTER_TEMPLATE, SITE_TEMPLATE, shared_data
+
+SOWN = dt.date(2026, 12, 1)
 
 SIX_PLANTS = "".join(
     f'\n[[plant]]\nid = "P{i}"\nname = "pot {i}"\npan = {-15 + 8 * i}.0\ntilt = -33.0\nzoom = 4\n' for i in range(6)
@@ -20,3 +33,35 @@ def small_frames(site_text: str) -> str:
 def shrink(site_path: Path) -> Path:
     site_path.write_text(small_frames(site_path.read_text()))
     return site_path
+
+
+def imaged_nights(folder: Path, days: Iterable[int]) -> Path:
+    """The 3-plant test bench at 320×180 imaged by the night code on each of
+    ``days`` (days after sowing, the plants grown that long); returns the
+    captures folder."""
+    (folder / "site.toml").write_text(small_frames(SITE_TEMPLATE))
+    (folder / "roster.toml").write_text(ROSTER_TEMPLATE)
+    site = load_site(folder / "site.toml")
+    roster = load_roster(site.roster_path, site.limits)
+    for day in days:
+        assert run_night(NightRequest(site, roster, SOWN + dt.timedelta(days=day), day)).complete
+    return site.output
+
+
+def real_series(folder: Path) -> Path:
+    """The Danforth photos as selfcam captures: one plant, one image a day."""
+    store = CaptureStore(folder)
+    for photo in sorted(shared_data("arabidopsis-topview").glob("*.jpg")):
+        taken = dt.datetime.strptime(photo.name.split("_")[2], "%Y-%m-%d-%H-%M").replace(tzinfo=dt.UTC)
+        paths = store.paths(taken.date(), "arabidopsis-17", taken)
+        sidecar = {
+            "plant_id": "arabidopsis-17",
+            "night": taken.date().isoformat(),
+            "time": taken.isoformat(),
+            "status": "converged",
+            "zoom": 0,
+            "source": photo.name,
+        }
+        store.save(paths, cv2.imread(str(photo)), sidecar)
+        store.append(row_from_sidecar(sidecar, store.relative(paths.image), store.relative(paths.sidecar)))
+    return store.root

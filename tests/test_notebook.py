@@ -17,11 +17,8 @@ from nbclient import NotebookClient
 
 from scheduler.captures import CaptureStore, row_from_sidecar
 from scheduler.growth import load_series, plant_mask, projected_area, rank_correlation
-from scheduler.roster import load_roster
-from scheduler.runner import NightRequest, run_night
-from scheduler.site import load_site
-from tests.conftest import REPO, ROSTER_TEMPLATE, SITE_TEMPLATE, shared_data
-from tests.night_sites import small_frames
+from tests.conftest import REPO
+from tests.night_sites import imaged_nights, real_series
 
 NOTEBOOK = REPO / "notebooks" / "growth_series.ipynb"
 KERNEL = "selfcam-test"
@@ -69,14 +66,7 @@ def outputs(notebook: nbformat.NotebookNode, mime: str) -> list:
 @pytest.fixture(scope="module")
 def sim_series(tmp_path_factory) -> Path:
     """14 nights of the 3-plant test bench, imaged by the night code (320×180)."""
-    folder = tmp_path_factory.mktemp("series")
-    (folder / "site.toml").write_text(small_frames(SITE_TEMPLATE))
-    (folder / "roster.toml").write_text(ROSTER_TEMPLATE)
-    site = load_site(folder / "site.toml")
-    roster = load_roster(site.roster_path, site.limits)
-    for day in range(14):
-        assert run_night(NightRequest(site, roster, dt.date(2026, 12, 1) + dt.timedelta(days=day), day)).complete
-    return site.output
+    return imaged_nights(tmp_path_factory.mktemp("series"), range(14))
 
 
 def test_the_notebook_shows_and_measures_a_14_night_simulated_series(sim_series, kernel, tmp_path, monkeypatch):
@@ -92,25 +82,6 @@ def test_the_notebook_shows_and_measures_a_14_night_simulated_series(sim_series,
         assert len(areas) == 14
         assert data["rank_correlation"] >= 0.9, (plant, areas)
         assert areas[-1] > 3 * max(areas[0], 1.0), (plant, areas)
-
-
-def real_series(folder: Path) -> Path:
-    """The Danforth photos as selfcam captures: one plant, one image a day."""
-    store = CaptureStore(folder)
-    for photo in sorted(shared_data("arabidopsis-topview").glob("*.jpg")):
-        taken = dt.datetime.strptime(photo.name.split("_")[2], "%Y-%m-%d-%H-%M").replace(tzinfo=dt.UTC)
-        paths = store.paths(taken.date(), "arabidopsis-17", taken)
-        sidecar = {
-            "plant_id": "arabidopsis-17",
-            "night": taken.date().isoformat(),
-            "time": taken.isoformat(),
-            "status": "converged",
-            "zoom": 0,
-            "source": photo.name,
-        }
-        store.save(paths, cv2.imread(str(photo)), sidecar)
-        store.append(row_from_sidecar(sidecar, store.relative(paths.image), store.relative(paths.sidecar)))
-    return store.root
 
 
 def test_on_the_real_arabidopsis_series_the_area_rises_over_the_12_days(kernel, tmp_path, monkeypatch):
