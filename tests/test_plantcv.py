@@ -57,7 +57,7 @@ def run_plantcv(plantcv_bin: Path, captures: Path) -> Path:
     (its input_dir); returns the results JSON."""
     config = json.loads((REPO / "configs" / "plantcv.json").read_text())
     config["workflow"] = str(REPO / "configs" / "plantcv_workflow.py")
-    config["cluster_config"]["n_workers"] = 2  # each image's job is mostly Python importing PlantCV
+    config["cluster_config"]["n_workers"] = 2  # each image's job spends about 7 s importing PlantCV
     workdir = captures.parent
     (workdir / "plantcv.json").write_text(json.dumps(config))
     # the workflow runs as `python ...`: PATH must find the venv's python first
