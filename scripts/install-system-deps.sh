@@ -1,14 +1,15 @@
 #!/bin/sh
 # Install the Debian packages that the tests need: the gimbal sketch built with
 # avr-gcc and run under simavr (tests/test_sketch_gimbal.py), and Chromium with
-# its driver for the dashboard's browser tests (tests/test_dashboard.py).
+# its driver for the dashboard's browser tests (tests/test_dashboard.py), and
+# the GL and GLib libraries that PlantCV's opencv-python loads (tests/test_plantcv.py).
 #
 # Idempotent and quiet: does nothing when every package is already installed.
 # Installs only when run as root on a system with apt-get; otherwise it prints
 # the command to run and exits 0, and those tests skip naming what is missing.
 set -eu
 
-PACKAGES="gcc make pkg-config gcc-avr avr-libc arduino-core-avr simavr libsimavr-dev libelf-dev chromium chromium-driver"
+PACKAGES="gcc make pkg-config gcc-avr avr-libc arduino-core-avr simavr libsimavr-dev libelf-dev chromium chromium-driver libgl1 libglib2.0-0"
 
 missing=""
 for package in $PACKAGES; do

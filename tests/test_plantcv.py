@@ -9,6 +9,7 @@ PlantCV lives in a venv of its own (docs/plantcv.md): the tests find
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import shutil
@@ -20,6 +21,7 @@ import numpy as np
 import pytest
 
 from scheduler.captures import read_manifest
+from scheduler.cli import main
 from scheduler.growth import projected_area, rank_correlation
 from scheduler.plantcv_results import join_plantcv, read_plantcv_areas
 from tests.conftest import REPO
@@ -88,7 +90,8 @@ def relative_differences(pairs: dict[str, tuple[int, int]]) -> np.ndarray:
 @pytest.mark.slow
 def test_plantcv_measures_a_simulated_series_as_selfcam_does(plantcv_bin, tmp_path):
     captures = imaged_nights(tmp_path, range(0, 12, 3))
-    pairs = agreement(captures, read_plantcv_areas(run_plantcv(plantcv_bin, captures), captures))
+    results_json = run_plantcv(plantcv_bin, captures)
+    pairs = agreement(captures, read_plantcv_areas(results_json, captures))
     assert len(pairs) == 12
     differences = relative_differences(pairs)
     assert np.median(differences) <= SIM_MEDIAN, pairs
@@ -96,6 +99,12 @@ def test_plantcv_measures_a_simulated_series_as_selfcam_does(plantcv_bin, tmp_pa
     for image, (theirs, ours) in pairs.items():
         if ours == 0:  # the rig did not centre a plant: neither finds one
             assert theirs < 50, (image, theirs)
+    site, table = captures.parent / "site.toml", tmp_path / "traits.csv"
+    assert main(["traits", "--site", str(site), "--plantcv", str(results_json), "--out", str(table)]) == 0
+    with table.open() as handle:
+        joined = {row["image"]: row for row in csv.DictReader(handle)}
+    assert all(int(joined[image]["plantcv_area_px"]) == theirs for image, (theirs, _) in pairs.items())
+    assert any(row["plantcv_area_mm2"] for row in joined.values())
 
 
 @pytest.mark.slow
