@@ -32,8 +32,8 @@ RUN_WORKFLOW = "plantcv-run-workflow"
 MISSING = "PlantCV is an optional extra in a venv of its own: make install-plantcv (or set SELFCAM_PLANTCV_BIN)"
 
 # |PlantCV − selfcam| / selfcam, measured on 2026-12-17 (docs/plantcv.md) and held here with a margin.
-SIM_MEDIAN, SIM_MOST = 0.10, 0.20  # 4 nights of the bench: median 0.07, 10 of 11 within 0.2
-REAL_MEDIAN, REAL_WORST = 0.30, 0.50  # the Danforth series: median 0.22, worst 0.42, PlantCV always larger
+SIM_MEDIAN, SIM_MOST = 0.10, 0.20  # 4 nights of the bench, trusted images: median 0.02, 7 of 8 within 0.2
+REAL_MEDIAN, REAL_WORST = 0.30, 0.50  # the Danforth series: median 0.08, worst 0.41
 
 
 @pytest.fixture(scope="module")
@@ -93,18 +93,21 @@ def test_plantcv_measures_a_simulated_series_as_selfcam_does(plantcv_bin, tmp_pa
     results_json = run_plantcv(plantcv_bin, captures)
     pairs = agreement(captures, read_plantcv_areas(results_json, captures))
     assert len(pairs) == 12
-    differences = relative_differences(pairs)
-    assert np.median(differences) <= SIM_MEDIAN, pairs
-    assert np.mean(differences <= SIM_MOST) >= 0.8, pairs  # dark first nights: selfcam misses leaves there
-    for image, (theirs, ours) in pairs.items():
-        if ours == 0:  # the rig did not centre a plant: neither finds one
-            assert theirs < 50, (image, theirs)
     site, table = captures.parent / "site.toml", tmp_path / "traits.csv"
     assert main(["traits", "--site", str(site), "--plantcv", str(results_json), "--out", str(table)]) == 0
     with table.open() as handle:
         joined = {row["image"]: row for row in csv.DictReader(handle)}
     assert all(int(joined[image]["plantcv_area_px"]) == theirs for image, (theirs, _) in pairs.items())
     assert any(row["plantcv_area_mm2"] for row in joined.values())
+    # where selfcam trusts its own number (a plant cut by the frame or merged with a neighbour is flagged)
+    trusted = {image: pair for image, pair in pairs.items() if not joined[image]["quality"]}
+    differences = relative_differences(trusted)
+    assert len(differences) >= 6, joined
+    assert np.median(differences) <= SIM_MEDIAN, trusted
+    assert np.mean(differences <= SIM_MOST) >= 0.8, trusted  # a green pot rim by the leaves: PlantCV counts it
+    for image, (theirs, ours) in pairs.items():
+        if ours == 0:  # the rig did not centre a plant: neither finds one
+            assert theirs < 50, (image, theirs)
 
 
 @pytest.mark.slow
