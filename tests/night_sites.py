@@ -35,11 +35,11 @@ def shrink(site_path: Path) -> Path:
     return site_path
 
 
-def imaged_nights(folder: Path, days: Iterable[int]) -> Path:
-    """The 3-plant test bench at 320×180 imaged by the night code on each of
-    ``days`` (days after sowing, the plants grown that long); returns the
-    captures folder."""
-    (folder / "site.toml").write_text(small_frames(SITE_TEMPLATE))
+def imaged_nights(folder: Path, days: Iterable[int], site_text: str | None = None) -> Path:
+    """The 3-plant test bench (at 320×180 unless ``site_text`` says otherwise)
+    imaged by the night code on each of ``days`` (days after sowing, the plants
+    grown that long); returns the captures folder, beside its site.toml."""
+    (folder / "site.toml").write_text(site_text or small_frames(SITE_TEMPLATE))
     (folder / "roster.toml").write_text(ROSTER_TEMPLATE)
     site = load_site(folder / "site.toml")
     roster = load_roster(site.roster_path, site.limits)

@@ -4,7 +4,6 @@ neighbour left out; bad input flagged or refused."""
 
 from __future__ import annotations
 
-import datetime as dt
 import json
 import math
 import statistics
@@ -18,11 +17,10 @@ import pytest
 from rig.calibration.model import Calibration
 from scheduler.cli import main
 from scheduler.growth import segment
-from scheduler.roster import load_roster
-from scheduler.runner import NightRequest, run_night
 from scheduler.site import load_site
 from scheduler.traits import COLUMNS, BenchGeometry
-from tests.conftest import REAL_SITE, ROSTER_TEMPLATE, SITE_TEMPLATE
+from tests.conftest import REAL_SITE, SITE_TEMPLATE
+from tests.night_sites import imaged_nights
 
 NIGHTS = (0, 6, 12)
 
@@ -30,14 +28,7 @@ NIGHTS = (0, 6, 12)
 @pytest.fixture(scope="module")
 def series(tmp_path_factory) -> Path:
     """Three nights, days 0, 6 and 12, of the 3-plant test bench at 640×360; the site's path."""
-    folder = tmp_path_factory.mktemp("traits")
-    (folder / "site.toml").write_text(SITE_TEMPLATE)
-    (folder / "roster.toml").write_text(ROSTER_TEMPLATE)
-    site = load_site(folder / "site.toml")
-    roster = load_roster(site.roster_path, site.limits)
-    for day in NIGHTS:
-        assert run_night(NightRequest(site, roster, dt.date(2026, 12, 1) + dt.timedelta(days=day), day)).complete
-    return folder / "site.toml"
+    return imaged_nights(tmp_path_factory.mktemp("traits"), NIGHTS, SITE_TEMPLATE).parent / "site.toml"
 
 
 def traits_of(site: Path, out: Path, *extra: str) -> pandas.DataFrame:
