@@ -126,7 +126,8 @@ def find_subject(frame_bgr: np.ndarray, config: ClassicalConfig = ClassicalConfi
 
 def excess_green(image_bgr: np.ndarray) -> np.ndarray:
     """The excess-green index 2g − r − b on chromatic coordinates, in [−1, 2]."""
-    b, g, r = cv2.split(image_bgr.astype(np.float32))  # whole planes: far faster than reducing along the last axis
+    # whole planes, split before the conversion: far faster than reducing along the last axis
+    b, g, r = (plane.astype(np.float32) for plane in cv2.split(image_bgr))
     total = b + g + r
     exg = (2 * g - r - b) / (total + 1e-6)
     exg[total < 40] = 0  # too dark to judge colour
