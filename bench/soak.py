@@ -284,9 +284,9 @@ class Soak:
         events = journal.events()
         struck = sum(len(plan.fired) for plan in plans)
         retries = sum(e["event"] == "retry" for e in events)
-        failed = sum(
-            r["status"] == "failed" and ("injected" in r["error"] or "expected a uint8" in r["error"]) for r in rows
-        )
+        struck_rows = [r for r in rows if r["status"] == "failed" and not r["error"].startswith("not tried")]
+        # a plant the stopped night never tried names the fault that stopped it, but no fault struck it
+        failed = sum("injected" in r["error"] or "expected a uint8" in r["error"] for r in struck_rows)
         self.counts["device errors injected"] += struck
         self.counts["device errors recorded as retries"] += retries
         self.counts["device errors recorded as failed plants"] += failed
