@@ -20,6 +20,7 @@ import orbax.checkpoint as ocp
 
 from rig.files import atomic_write_text
 from selfcam_jax.binning import BinSpec
+from selfcam_jax.fold import fold_model
 from selfcam_jax.nets import SaliencyAugmentedNet, build_frame_to_action, build_saliency
 from validation.problems import bad_input
 
@@ -74,6 +75,13 @@ def model_from_description(description: dict[str, Any]) -> SaliencyAugmentedNet:
         bins,
     )
     return SaliencyAugmentedNet(network, saliency)
+
+
+def load_for_inference(folder: Path, description: dict[str, Any]) -> tuple[SaliencyAugmentedNet, dict]:
+    """A trained model folder's nets and variables for running a policy:
+    BatchNorm folded into the convolutions (``selfcam_jax.fold``), the same
+    outputs for fewer passes over the activations."""
+    return fold_model(model_from_description(description), load_variables(folder / VARIABLES))
 
 
 class Checkpoints:

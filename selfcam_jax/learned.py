@@ -28,9 +28,9 @@ import numpy as np
 from rig.zoom import window_fraction
 from selfcam_jax.action import Action, DeadBands
 from selfcam_jax.binning import BinSpec
-from selfcam_jax.checkpoint import VARIABLES, load_variables, model_from_description, read_description
+from selfcam_jax.checkpoint import load_for_inference, read_description
 from selfcam_jax.decode import SETTLE_BANDS, decide, with_mirrors
-from selfcam_jax.nets import SaliencyAugmentedNet
+from selfcam_jax.nets import SaliencyAugmentedNet, inference_compiler_options
 
 
 @dataclass(frozen=True)
@@ -85,14 +85,13 @@ class LearnedPolicy:
         self.head_kind = str(description["head_kind"])
         self.source_width = description.get("source_width")  # width of the training images
         self.bins = BinSpec(**description.get("bins", {}))
-        self._forward = jax.jit(self._outputs)
+        self._forward = jax.jit(self._outputs, compiler_options=inference_compiler_options())
 
     @classmethod
     def from_checkpoint(cls, folder: str | Path, settle: DeadBands = SETTLE_BANDS) -> LearnedPolicy:
         folder = Path(folder)
         description = read_description(folder)
-        model = model_from_description(description)
-        return cls(description, model, load_variables(folder / VARIABLES), folder, settle)
+        return cls(description, *load_for_inference(folder, description), folder, settle)
 
     def _outputs(self, variables: dict, frames: jax.Array):
         x, produced = self.model.inputs(variables, frames)

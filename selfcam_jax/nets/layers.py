@@ -1,6 +1,9 @@
 """Building blocks shared by the networks: convolutions padded the PyTorch way
 (so imported torchvision weights give the same numbers), BatchNorm with the
-PyTorch running-average convention, and channel scaling for width multipliers."""
+PyTorch running-average convention, channel scaling for width multipliers,
+and the folded variant (``folded=True``) for inference, in which every
+convolution carries its BatchNorm's affine map as kernel scale and bias
+(``selfcam_jax.fold``)."""
 
 from __future__ import annotations
 
@@ -32,22 +35,44 @@ def torch_padding(kernel: int | tuple[int, int], dilation: int = 1) -> tuple[tup
     return tuple(((k - 1) // 2 * dilation,) * 2 for k in kernel)
 
 
-def make_conv(dtype: Dtype) -> ModuleDef:
-    """A bias-free convolution (a BatchNorm follows it) in the compute dtype."""
-    return functools.partial(nn.Conv, use_bias=False, dtype=dtype, kernel_init=conv_init)
+def make_conv(dtype: Dtype, folded: bool = False) -> ModuleDef:
+    """A convolution in the compute dtype: bias-free where a BatchNorm follows
+    it, with a bias where that BatchNorm has been folded into it."""
+    return functools.partial(nn.Conv, use_bias=folded, dtype=dtype, kernel_init=conv_init)
 
 
-def make_norm(train: bool, dtype: Dtype) -> ModuleDef:
+# PyTorch's BatchNorm2d default, which the imported weights were trained with.
+BATCH_NORM_EPSILON = 1e-5
+
+
+def make_norm(train: bool, dtype: Dtype, folded: bool = False) -> ModuleDef:
     """BatchNorm: batch statistics while training, running averages otherwise.
-    PyTorch's momentum 0.1 is Flax's 0.9 (weight of the old average)."""
-    return functools.partial(nn.BatchNorm, use_running_average=not train, momentum=0.9, epsilon=1e-5, dtype=dtype)
+    PyTorch's momentum 0.1 is Flax's 0.9 (weight of the old average). In a
+    folded net the conv before it has taken it over (``FoldedNorm``)."""
+    if folded:
+        if train:
+            raise ValueError("a net with BatchNorm folded into its convolutions is for inference only (train=False)")
+        return FoldedNorm
+    return functools.partial(
+        nn.BatchNorm, use_running_average=not train, momentum=0.9, epsilon=BATCH_NORM_EPSILON, dtype=dtype
+    )
+
+
+class FoldedNorm(nn.Module):
+    """Where a BatchNorm stood before folding: nothing left to do, and no
+    variables (its scale and shift are now the conv's kernel and bias)."""
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        return x
 
 
 class DepthwiseConv(nn.Module):
     """A drop-in for ``nn.Conv`` with ``feature_group_count`` = channels (one
-    filter per channel, no bias): k² shifted multiply-adds that XLA fuses into
-    one loop. XLA:CPU runs grouped convolutions 10–20× slower than that. The
-    parameter is the same ``kernel`` of shape (kh, kw, 1, C)."""
+    filter per channel): k² shifted multiply-adds that XLA fuses into one
+    loop. XLA:CPU runs grouped convolutions 10–20× slower than that. The
+    parameter is the same ``kernel`` of shape (kh, kw, 1, C), and a ``bias``
+    (C,) in the folded net."""
 
     features: int
     kernel_size: tuple[int, int]
@@ -62,8 +87,8 @@ class DepthwiseConv(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         channels, (kh, kw), s = x.shape[-1], self.kernel_size, self.strides
-        if not self.features == self.feature_group_count == channels or self.kernel_dilation != 1 or self.use_bias:
-            raise ValueError("DepthwiseConv is only a depthwise, undilated, bias-free convolution")
+        if not self.features == self.feature_group_count == channels or self.kernel_dilation != 1:
+            raise ValueError("DepthwiseConv is only a depthwise, undilated convolution")
         kernel = self.param("kernel", self.kernel_init, (kh, kw, 1, channels), jnp.float32)
         x, kernel = jnp.asarray(x, self.dtype), jnp.asarray(kernel, self.dtype)
         padded = jnp.pad(x, ((0, 0), *self.padding, (0, 0)))
@@ -79,11 +104,13 @@ class DepthwiseConv(nn.Module):
                     (1, s, s, 1),
                 )
                 out = out + window * kernel[i, j, 0]
+        if self.use_bias:
+            out = out + jnp.asarray(self.param("bias", nn.initializers.zeros, (channels,), jnp.float32), self.dtype)
         return out
 
 
-def make_depthwise_conv(dtype: Dtype) -> ModuleDef:
-    return functools.partial(DepthwiseConv, dtype=dtype)
+def make_depthwise_conv(dtype: Dtype, folded: bool = False) -> ModuleDef:
+    return functools.partial(DepthwiseConv, use_bias=folded, dtype=dtype)
 
 
 class ConvNormAct(nn.Module):

@@ -71,12 +71,13 @@ class MobileNetV2(nn.Module):
     width: float = 1.0
     dropout_rate: float = 0.2
     dtype: Dtype = jnp.float32
+    folded: bool = False  # BatchNorm folded into the convs (inference only)
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False) -> dict[str, jax.Array]:
         check_channels(x, self.in_channels)
-        conv, norm = make_conv(self.dtype), make_norm(train, self.dtype)
-        depthwise = make_depthwise_conv(self.dtype)
+        conv, norm = make_conv(self.dtype, self.folded), make_norm(train, self.dtype, self.folded)
+        depthwise = make_depthwise_conv(self.dtype, self.folded)
         x = jnp.asarray(x, self.dtype)
         x = ConvNormAct(make_divisible(32 * self.width), 3, conv, norm, relu6, strides=2, name="features_0")(x)
         index = 1
