@@ -8,10 +8,13 @@ PyTorch side needs the optional ``bench`` extra (torch).
 
 Each row times the whole step a policy runs on a BGR frame: preprocessing,
 (saliency net, sigmoid, 1 % threshold, concatenation), frame-to-action net and
-its six heads. JAX and PyTorch are timed in alternating blocks with a pause
-between (so neither framework's spinning worker threads steal the other's
-cores), and the medians over all timed frames are compared. Before timing, the
-two outputs are compared, so the row is known to time the same computation.
+its six heads. The JAX side is timed twice: as a policy runs it, BatchNorm
+folded into the convolutions (``selfcam_jax.fold``), and unfolded, as
+trained. The three are timed in alternating blocks with a pause between (so
+neither framework's spinning worker threads steal the other's cores), and the
+medians over all timed frames are compared. Before timing, each JAX route's
+outputs are compared with PyTorch's, so the row is known to time the same
+computation.
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from selfcam_jax import machine
+from selfcam_jax.fold import fold_model
 from selfcam_jax.nets import (
     SaliencyAugmentedNet,
     build_frame_to_action,
@@ -66,13 +70,18 @@ class BenchSettings:
     ynn: bool = True  # XLA:CPU convolutions through YNNPACK (nets.inference_compiler_options)
 
 
+Step = Callable[[], dict[str, np.ndarray]]
+
+
 @dataclass(frozen=True)
 class Contenders:
-    """One row's two implementations, each a no-argument call that runs one
-    frame to completion and returns the head outputs as NumPy arrays."""
+    """One row's implementations, each a no-argument call that runs one frame
+    to completion and returns the head outputs as NumPy arrays: JAX with
+    BatchNorm folded (what a policy runs), JAX unfolded, PyTorch."""
 
-    jax_step: Callable[[], dict[str, np.ndarray]]
-    torch_step: Callable[[], dict[str, np.ndarray]]
+    jax_step: Step
+    jax_unfolded_step: Step
+    torch_step: Step
     params: int
     flops: float
     compiler_options: dict[str, str | bool]
@@ -116,23 +125,29 @@ def _torch_twin(model: BenchModel, settings: BenchSettings, augmented: SaliencyA
     return twin.to(memory_format=torch.channels_last)  # type: ignore[call-overload]  # torch's stubs omit it
 
 
+def _jax_step(model: SaliencyAugmentedNet, variables: dict[str, Any], frame: jax.Array, options: dict) -> Step:
+    apply = jax.jit(model.apply).lower(variables, frame).compile(options or None)
+
+    def step() -> dict[str, np.ndarray]:
+        outputs, _ = apply(variables, frame)
+        return {name: np.asarray(value) for name, value in jax.block_until_ready(outputs).items()}
+
+    return step
+
+
 def build_contenders(model: BenchModel, settings: BenchSettings) -> Contenders:
-    """Both sides of a row, each ready to run one frame."""
+    """Every side of a row, each ready to run one frame."""
     import torch
 
     augmented, variables = _flax_models(model, settings)
     twin = _torch_twin(model, settings, augmented, variables)
+    folded, folded_variables = fold_model(augmented, variables)
     frame = _random_frame(settings.size)
     jax_frame = jnp.asarray(frame)
     options: dict[str, str | bool] = {**inference_compiler_options()} if settings.ynn else {}
-    lowered = jax.jit(augmented.apply).lower(variables, jax_frame)
+    lowered = jax.jit(folded.apply).lower(folded_variables, jax_frame)
     flops = float((lowered.cost_analysis() or {}).get("flops", float("nan")))
-    jax_apply = lowered.compile(options or None)
     torch_frame = torch.from_numpy(frame.transpose(0, 3, 1, 2).copy()).contiguous(memory_format=torch.channels_last)
-
-    def jax_step() -> dict[str, np.ndarray]:
-        outputs, _ = jax_apply(variables, jax_frame)
-        return {name: np.asarray(value) for name, value in jax.block_until_ready(outputs).items()}
 
     def torch_step() -> dict[str, np.ndarray]:
         with torch.inference_mode():
@@ -142,7 +157,14 @@ def build_contenders(model: BenchModel, settings: BenchSettings) -> Contenders:
     params = sum(
         int(np.prod(leaf.shape)) for leaf in jax.tree.leaves({name: v["params"] for name, v in variables.items()})
     )
-    return Contenders(jax_step, torch_step, params, flops, options)
+    return Contenders(
+        _jax_step(folded, folded_variables, jax_frame, options),
+        _jax_step(augmented, variables, jax_frame, options),
+        torch_step,
+        params,
+        flops,
+        options,
+    )
 
 
 @dataclass
@@ -166,12 +188,11 @@ def _time_block(step: Callable[[], Any], frames: int, into: Timings) -> None:
         into.cpu.append(time.process_time() - cpu)
 
 
-def time_contenders(contenders: Contenders, settings: BenchSettings) -> tuple[Timings, Timings]:
-    """(JAX, PyTorch) timings over alternating blocks, after a warm-up."""
-    steps = (contenders.jax_step, contenders.torch_step)
+def time_steps(steps: list[Step], settings: BenchSettings) -> list[Timings]:
+    """Timings of each step over alternating blocks, after a warm-up."""
     for step in steps:
         _time_block(step, settings.warmup, Timings([], []))
-    timings = (Timings([], []), Timings([], []))
+    timings = [Timings([], []) for _ in steps]
     for _ in range(settings.rounds):
         for step, into in zip(steps, timings):
             time.sleep(settings.pause_s)
@@ -179,10 +200,10 @@ def time_contenders(contenders: Contenders, settings: BenchSettings) -> tuple[Ti
     return timings
 
 
-def output_difference(contenders: Contenders) -> tuple[float, float]:
+def output_difference(jax_step: Step, torch_step: Step) -> tuple[float, float]:
     """Max abs difference of the two sides' head outputs, and that relative to
     the largest output (random deep nets give logits in the thousands)."""
-    jax_out, torch_out = contenders.jax_step(), contenders.torch_step()
+    jax_out, torch_out = jax_step(), torch_step()
     difference = max(float(np.abs(jax_out[name] - torch_out[name]).max()) for name in jax_out)
     scale = max(float(np.abs(value).max()) for value in torch_out.values())
     return difference, difference / max(scale, 1e-12)
@@ -190,21 +211,27 @@ def output_difference(contenders: Contenders) -> tuple[float, float]:
 
 def benchmark_model(model: BenchModel, settings: BenchSettings) -> dict[str, Any]:
     contenders = build_contenders(model, settings)
-    difference, relative = output_difference(contenders)
-    jax_timings, torch_timings = time_contenders(contenders, settings)
-    (jax_ms, jax_cpu_ms), (torch_ms, torch_cpu_ms) = (jax_timings.medians_ms(), torch_timings.medians_ms())
+    difference, relative = output_difference(contenders.jax_step, contenders.torch_step)
+    unfolded_difference, unfolded_relative = output_difference(contenders.jax_unfolded_step, contenders.torch_step)
+    timings = time_steps([contenders.jax_step, contenders.jax_unfolded_step, contenders.torch_step], settings)
+    (jax_ms, jax_cpu_ms), (unfolded_ms, unfolded_cpu_ms), (torch_ms, torch_cpu_ms) = (t.medians_ms() for t in timings)
     return {
         "model": model.name,
         "jax_ms": round(jax_ms, 2),
         "torch_ms": round(torch_ms, 2),
         "ratio": round(jax_ms / torch_ms, 3),
+        "jax_unfolded_ms": round(unfolded_ms, 2),
+        "unfolded_ratio": round(unfolded_ms / torch_ms, 3),
         "params": contenders.params,
         "gflops": round(contenders.flops / 1e9, 3),
         "jax_cpu_ms": round(jax_cpu_ms, 2),
+        "jax_unfolded_cpu_ms": round(unfolded_cpu_ms, 2),
         "torch_cpu_ms": round(torch_cpu_ms, 2),
         "cpu_ratio": round(jax_cpu_ms / torch_cpu_ms, 3),
         "max_abs_diff": difference,
         "max_rel_diff": relative,
+        "unfolded_max_abs_diff": unfolded_difference,
+        "unfolded_max_rel_diff": unfolded_relative,
         "size": settings.size,
         "width": settings.width,
         "frames_timed": settings.frames * settings.rounds,
@@ -216,17 +243,21 @@ def benchmark_model(model: BenchModel, settings: BenchSettings) -> dict[str, Any
 
 def format_table(rows: list[dict[str, Any]]) -> str:
     header = (
-        f"{'model':<20} {'JAX ms':>8} {'PyTorch ms':>10} {'ratio':>6} {'CPU ratio':>9} {'params':>11} {'GFLOPs':>7}"
+        f"{'model':<20} {'JAX ms':>8} {'PyTorch ms':>10} {'ratio':>6} {'CPU ratio':>9} "
+        f"{'unfolded ms':>11} {'ratio':>6} {'params':>11} {'GFLOPs':>7}"
     )
     lines = [header, "-" * len(header)]
     for row in rows:
         lines.append(
             f"{row['model']:<20} {row['jax_ms']:>8.1f} {row['torch_ms']:>10.1f} "
-            f"{row['ratio']:>6.2f} {row['cpu_ratio']:>9.2f} {row['params']:>11,} "
-            f"{row['gflops']:>7.2f}"
+            f"{row['ratio']:>6.2f} {row['cpu_ratio']:>9.2f} {row['jax_unfolded_ms']:>11.1f} "
+            f"{row['unfolded_ratio']:>6.2f} {row['params']:>11,} {row['gflops']:>7.2f}"
         )
     loads = ", ".join(f"{row['load_avg_1min']:.1f}" for row in rows)
-    lines.append(f"(medians per frame; ratio = JAX / PyTorch; load average during the rows: {loads})")
+    lines.append(
+        "(medians per frame; JAX: BatchNorm folded into the convs, as a policy runs; unfolded: as trained;"
+        f" ratio = JAX / PyTorch; load average during the rows: {loads})"
+    )
     if rows:
         lines.append(f"machine: {machine.summary(rows[0]['machine'])}")
     return "\n".join(lines)

@@ -28,16 +28,17 @@ def test_json_rows_on_a_tiny_saliency_model(monkeypatch, capsys):
     rows = json.loads(capsys.readouterr().out)
     assert isinstance(rows, list) and len(rows) == 1
     row = rows[0]
-    assert {"model", "jax_ms", "torch_ms", "ratio", "params", "gflops"} <= set(row)
+    assert {"model", "jax_ms", "torch_ms", "ratio", "params", "gflops", "jax_unfolded_ms", "unfolded_ratio"} <= set(row)
     assert row["model"] == "tiny" and row["size"] == 32
-    assert row["jax_ms"] > 0 and row["torch_ms"] > 0
+    assert row["jax_ms"] > 0 and row["torch_ms"] > 0 and row["jax_unfolded_ms"] > 0
     # Ratios are rounded to 3 decimals, the times to 2.
     assert row["ratio"] == pytest.approx(row["jax_ms"] / row["torch_ms"], rel=0.02, abs=1e-3)
     assert row["cpu_ratio"] == pytest.approx(row["jax_cpu_ms"] / row["torch_cpu_ms"], rel=0.02, abs=1e-3)
+    assert row["unfolded_ratio"] == pytest.approx(row["jax_unfolded_ms"] / row["torch_ms"], rel=0.02, abs=1e-3)
     assert row["params"] > 0 and row["gflops"] > 0
     assert "xla_cpu_experimental_ynn_fusion_type" in row["xla_options"]
-    # Both sides ran the same weights: the outputs agree.
-    assert row["max_rel_diff"] < 1e-4
+    # All sides ran the same weights, folded or not: the outputs agree.
+    assert row["max_rel_diff"] < 1e-4 and row["unfolded_max_rel_diff"] < 1e-4
     # The machine the numbers belong to.
     machine = row["machine"]
     assert machine["cpu"] and machine["cores"] >= 1 and isinstance(machine["isa"], list)
@@ -54,6 +55,8 @@ def test_the_table_names_its_machine():
         "torch_ms": 2.0,
         "ratio": 0.5,
         "cpu_ratio": 0.5,
+        "jax_unfolded_ms": 1.5,
+        "unfolded_ratio": 0.75,
         "params": 1,
         "gflops": 0.1,
         "load_avg_1min": 0.5,
@@ -62,6 +65,7 @@ def test_the_table_names_its_machine():
     table = bench_inference.format_table([row])
     assert table.splitlines()[-1] == f"machine: {machine.summary(info)}"
     assert info["cpu"] in table and f"JAX {info['jax']}" in table and "PyTorch" in table
+    assert table.splitlines()[2].split()[:7] == ["m", "1.0", "2.0", "0.50", "0.50", "1.5", "0.75"]
 
 
 @pytest.mark.parametrize(

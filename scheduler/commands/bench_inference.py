@@ -22,8 +22,9 @@ HELP = """JAX vs PyTorch per-frame CPU latency of the networks (batch 1, warm).
 The JAX networks against the same architecture with the same (random) weights
 in PyTorch, timed in one run.
 Rows: saliency (PFA-ResNet-50) + ResNet-101, ResNet-101, ResNet-50, MobileNetV2
-at 224×224. ratio = JAX ms / PyTorch ms (below 1: JAX is faster). Needs torch
-(pip install -e '.[bench]').
+at 224×224. JAX runs as a policy does, BatchNorm folded into the convolutions;
+the unfolded net (as trained) is timed beside it. ratio = JAX ms / PyTorch ms
+(below 1: JAX is faster). Needs torch (pip install -e '.[bench]').
 
 examples:
   selfcam bench inference
@@ -38,7 +39,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--json",
         action="store_true",
-        help="print a JSON list, one object per model (model, jax_ms, torch_ms, ratio, params, gflops, ...)",
+        help="print a JSON list, one object per model (model, jax_ms, torch_ms, ratio, jax_unfolded_ms, params, ...)",
     )
     parser.add_argument(
         "--models", default=",".join(MODELS), help=f"comma-separated rows to run (default: all of {', '.join(MODELS)})"
@@ -52,7 +53,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--plain-xla",
         action="store_true",
-        help="compile without the YNNPACK convolution option (XLA's own convolutions)",
+        help="compile with XLA's default options (without sending every convolution to YNNPACK)",
     )
 
 
