@@ -14,10 +14,9 @@ from selfcam_jax.checkpoint import VARIABLES, load_variables, model_from_descrip
 from selfcam_jax.fold import fold_model, fold_variables
 from selfcam_jax.learned import LearnedPolicy
 from selfcam_jax.nets import SaliencyAugmentedNet, build_frame_to_action, build_saliency
-from selfcam_jax.nets import torch_reference as reference
 from selfcam_jax.policy import SHIPPED_MODEL_DIR
 from selfcam_jax.pretrained import import_state_dict
-from tests.test_pretrained import TOLERANCE, max_difference, randomise_batchnorm, state_of, template, torch_twin
+from tests.test_pretrained import TOLERANCE, max_difference, saliency_step_twins, state_of, template, torch_twin
 
 SIZE = 32
 TINY = 1 / 16
@@ -101,18 +100,11 @@ def test_a_batchnorm_without_its_conv_is_named():
 
 def test_the_folded_saliency_step_matches_pytorch():
     """Folded PFA-ResNet-18 + ResNet-18 against the unfolded PyTorch twin of the same weights."""
-    torch.manual_seed(0)
-    saliency_twin = randomise_batchnorm(reference.PFA("resnet18", 0.25), seed=1)
-    network_twin = torch_twin("resnet18", 4, width=0.125)
-    saliency, net = build_saliency("resnet18", 0.25), build_frame_to_action("resnet18", 4, width=0.125)
-    variables = {
-        "saliency": import_state_dict(saliency, template(saliency, 3), state_of(saliency_twin))[0],
-        "network": import_state_dict(net, template(net, 4), state_of(network_twin))[0],
-    }
-    folded, folded_variables = fold_model(SaliencyAugmentedNet(net, saliency), variables)
+    model, variables, twin = saliency_step_twins()
+    folded, folded_variables = fold_model(model, variables)
     batch = frames(size=64)
     outputs, produced = jax.jit(folded.apply)(folded_variables, batch)
-    twin = reference.SaliencyAugmented(network_twin, saliency_twin).eval()
+    twin = twin.eval()
     with torch.no_grad():
         expected, expected_produced = twin(torch.from_numpy(batch.transpose(0, 3, 1, 2).copy()))
     assert produced.tolist() == expected_produced.tolist()

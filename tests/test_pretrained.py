@@ -221,9 +221,9 @@ def test_torchvision_resnet_initialises_the_saliency_backbone():
     np.testing.assert_array_equal(variables["batch_stats"]["encoder"]["bn1"]["var"], plain["bn1.running_var"])
 
 
-def test_saliency_pipeline_parity():
-    """The PFA net and the whole saliency-augmented step (Caffe centring,
-    sigmoid, 1 % threshold, 4th channel) against the PyTorch twin."""
+def saliency_step_twins() -> tuple[SaliencyAugmentedNet, dict, torch.nn.Module]:
+    """PFA-ResNet-18 + ResNet-18 (narrow) in Flax, its variables, and the
+    PyTorch twin of the same weights."""
     torch.manual_seed(0)
     saliency_twin = randomise_batchnorm(reference.PFA("resnet18", 0.25), seed=1)
     network_twin = torch_twin("resnet18", 4, width=0.125)
@@ -232,9 +232,16 @@ def test_saliency_pipeline_parity():
         "saliency": import_state_dict(saliency, template(saliency, 3), state_of(saliency_twin))[0],
         "network": import_state_dict(net, template(net, 4), state_of(network_twin))[0],
     }
+    return SaliencyAugmentedNet(net, saliency), variables, reference.SaliencyAugmented(network_twin, saliency_twin)
+
+
+def test_saliency_pipeline_parity():
+    """The PFA net and the whole saliency-augmented step (Caffe centring,
+    sigmoid, 1 % threshold, 4th channel) against the PyTorch twin."""
+    model, variables, twin = saliency_step_twins()
     frames = np.random.default_rng(3).integers(0, 256, (2, SIZE, SIZE, 3)).astype(np.float32)
-    outputs, produced = jax.jit(SaliencyAugmentedNet(net, saliency).apply)(variables, frames)
-    twin = reference.SaliencyAugmented(network_twin, saliency_twin).eval()
+    outputs, produced = jax.jit(model.apply)(variables, frames)
+    twin = twin.eval()
     with torch.no_grad():
         expected, expected_produced = twin(torch.from_numpy(frames.transpose(0, 3, 1, 2).copy()))
     assert produced.tolist() == expected_produced.tolist()

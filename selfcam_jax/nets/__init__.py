@@ -68,9 +68,10 @@ def build_saliency(backbone: str = "resnet50", width: float = 1.0, dtype: Dtype 
     return PFA(backbone, width, dtype)
 
 
-# XLA:CPU runs convolutions through YNNPACK when asked: ResNet-50 inference on
-# this 2-core Xeon needs 25 % less CPU time (docs/networks.md, "Inference
-# speed"). The option is per compilation, so it changes nothing else in the
+# XLA:CPU runs every convolution through YNNPACK when asked (its defaults leave
+# some to XLA): ResNet-50 inference needs 25 % less CPU time on a 2-core Xeon
+# and 15–20 % less on a 2-core AMD EPYC (docs/networks.md, "Inference speed on
+# CPU"). The option is per compilation, so it changes nothing else in the
 # process; other backends ignore it.
 CPU_INFERENCE_COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_CONVOLUTION"}
 
