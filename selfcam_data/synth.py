@@ -31,12 +31,22 @@ from rig.calibration import geometry
 from rig.clock import SimClock
 from rig.files import atomic_write_text
 from rig.gimbals.base import GimbalLimits, StepSize
+from rig.offsets import OffsetEstimate
 from rig.rig import Rig
 from rig.sim import textures
 from rig.sim.devices import SimCamera, SimGimbal, SimZoom
 from rig.sim.world import View, World, WorldConfig
 from selfcam_data.check import check_dataset
-from selfcam_data.collect import Centring, CollectSettings, ObjectInfo, ObjectUnusable, OffsetBounds, collect_object
+from selfcam_data.collect import (
+    Centring,
+    CollectSettings,
+    Labeller,
+    ObjectInfo,
+    ObjectUnusable,
+    OffsetBounds,
+    SiftLabeller,
+    collect_object,
+)
 from selfcam_data.labels import LabelRow, read_labels, rebase, write_labels
 from selfcam_data.layout import LABELS_CSV, RECIPE_JSON, REPORT_JSON, Layout, part_paths
 from selfcam_data.synth_recipe import ScenePlan, SynthRecipe, plan_scenes
@@ -56,9 +66,16 @@ def build_world(plan: ScenePlan, recipe: SynthRecipe) -> World:
         clutter=plan.clutter,
         focal_px=2.5 * recipe.capture_width,
         reference_width=recipe.capture_width,
-        kind=recipe.world,
+        kind=plan.world,
+        plant_sources="train",  # the photo world's test-only sources are never trained on
     )
-    world = World.random_scene(plan.world_seed, config, subjects=len(plan.zoom_targets), plant_share=recipe.plant_share)
+    world = World.random_scene(
+        plan.world_seed,
+        config,
+        subjects=len(plan.zoom_targets),
+        plant_share=recipe.plant_share,
+        plants_only=plan.plants_only,
+    )
     world.lighting = plan.lighting
     return world
 
@@ -139,6 +156,38 @@ class SimWitness:
         return self.camera.world.saliency_mask(self.camera.view(), self.camera.day, [self.subject_id])
 
 
+def nearer_plant(world: World, view: View, day: int, subject_id: str) -> str:
+    """Another plant whose centre is inside ``view`` and nearer the image
+    centre than the subject's, or "" (a policy framing this view would go
+    for that plant, so the frame must not be labelled about this one)."""
+    own = world.truth(view, day, subject_id)
+    distance = math.hypot(own.dx, own.dy)
+    for other in world.subjects():
+        if other.id == subject_id or not other.is_plant:
+            continue
+        truth = world.truth(view, day, other.id)
+        if truth.in_view and math.hypot(truth.dx, truth.dy) < distance:
+            return other.id
+    return ""
+
+
+class NearestPlantLabeller:
+    """SIFT labels only for frames whose plant is the one nearest the centre."""
+
+    def __init__(self, camera: SimCamera, subject_id: str, labeller: Labeller | None = None):
+        self.camera, self.subject_id = camera, subject_id
+        self.labeller = labeller or SiftLabeller()
+
+    def __call__(self, centred: np.ndarray, offset: np.ndarray) -> OffsetEstimate:
+        # The truth is checked first: it costs far less than matching.
+        rival = nearer_plant(self.camera.world, self.camera.view(), self.camera.day, self.subject_id)
+        if not rival:
+            return self.labeller(centred, offset)
+        height, width = offset.shape[:2]
+        reason = f"plant {rival} is nearer the image centre than {self.subject_id}"
+        return OffsetEstimate(math.nan, math.nan, math.nan, math.nan, 0, 0, False, reason, width, height)
+
+
 def jpeg_artefacts(quality: int) -> Callable[[np.ndarray], np.ndarray] | None:
     """Round-trip through JPEG at ``quality`` (0 = leave the image alone)."""
     if not quality:
@@ -196,6 +245,7 @@ def make_scene(
             settings,
             layout,
             np.random.default_rng([plan.world_seed, k]),
+            labeller=NearestPlantLabeller(camera, subject.id) if plan.plants_only else None,
             camera_matrix=world.camera_matrix(View(0.0, 0.0, 0, *size)),
             witness=SimWitness(camera, subject.id),
             on_image=on_image,

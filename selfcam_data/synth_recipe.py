@@ -3,7 +3,8 @@ recipe plans: every draw comes from the recipe's seed, so a recipe rebuilds
 its set exactly (selfcam_data/synth.py makes them).
 
 Randomised so that a model trained here has a chance on real photographs:
-plants and everyday objects, cluttered and plain scenes, camera height, lens
+plants and everyday objects (or, ``subjects = "plants"``, plants only among
+neighbours, as on a lab bench), cluttered and plain scenes, camera height, lens
 (chosen per object so the optimal zoom levels cover 0..16), growth day,
 lighting, white balance, vignetting, blur, sensor noise and JPEG artefacts.
 
@@ -48,6 +49,8 @@ class SynthRecipe:
     max_subjects: int = 3
     max_day: int = 20
     world: str = "procedural"  # or "photo": real plant photographs (training sources only, never test-only ones)
+    # or "mixed": each scene drawn photo or procedural, half and half
+    subjects: str = "any"  # or "plants": a lab bench, see ScenePlan.plants_only
     generator: int = GENERATOR_VERSION
 
     @property
@@ -97,7 +100,7 @@ class SynthRecipe:
 
 
 # What each setting may be (the whole numbers must be whole; the shares are numbers).
-_CHOICES = {"world": one_of("procedural", "photo")}
+_CHOICES = {"world": one_of("procedural", "photo", "mixed"), "subjects": one_of("any", "plants")}
 _RANGES = {
     "images": (1, 10**7),
     "width": (16, 8192),
@@ -139,6 +142,11 @@ class ScenePlan:
     jpeg_quality: int  # 0 = stored without JPEG artefacts
     zoom_targets: tuple[int, ...]  # per subject: the zoom level its lens is chosen for
     subsets: tuple[str, ...] = ()
+    world: str = "procedural"  # the world kind this scene is drawn in
+    # Every subject a plant among neighbours at a roster's spacing (everyday
+    # objects only as distractors), and no offset image labelled about a plant
+    # while another plant is nearer the image centre.
+    plants_only: bool = False
 
     @property
     def scene_id(self) -> str:
@@ -159,7 +167,7 @@ def plan_scenes(recipe: SynthRecipe) -> list[ScenePlan]:
 def _draw_scene(recipe: SynthRecipe, index: int) -> ScenePlan:
     rng = np.random.default_rng([recipe.seed, index, 7])
     cluttered = bool(rng.random() >= recipe.plain_share)
-    return ScenePlan(
+    plan = ScenePlan(
         index=index,
         world_seed=recipe.seed * 1_000_000 + index,
         cluttered=cluttered,
@@ -172,6 +180,15 @@ def _draw_scene(recipe: SynthRecipe, index: int) -> ScenePlan:
             int(z) for z in rng.integers(0, Z_MAX + 1, size=int(rng.integers(1, recipe.max_subjects + 1)))
         ),
     )
+    return replace(plan, world=_scene_world(recipe, index), plants_only=recipe.subjects == "plants")
+
+
+def _scene_world(recipe: SynthRecipe, index: int) -> str:
+    """The recipe's world, or for "mixed" a draw of its own (so the other draws
+    are those of a single-world recipe with the same seed)."""
+    if recipe.world != "mixed":
+        return recipe.world
+    return "photo" if np.random.default_rng([recipe.seed, index, 8]).random() < 0.5 else "procedural"
 
 
 def _lighting(rng: np.random.Generator, cluttered: bool) -> Lighting:

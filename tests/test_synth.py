@@ -148,3 +148,68 @@ def test_a_photo_world_set_has_real_plants_from_training_sources_only(tmp_path):
             assert isinstance(placed.thing, PhotoPlant)
             assert not {asset.source for asset in placed.thing.series} & test_only
     assert json.loads((tmp_path / "set" / "recipe.json").read_text())["world"] == "photo"
+
+
+# A lab bench: plants only, in a mixed set: a photo scene of one plant, a procedural one of three.
+LAB = replace(TINY, images=24, world="mixed", subjects="plants", max_subjects=3, seed=11)
+
+
+def test_old_recipes_load_unchanged_and_a_mixed_world_keeps_the_other_draws():
+    old = {k: v for k, v in TINY.to_json().items() if k != "subjects"}  # written before the setting existed
+    assert SynthRecipe.from_json(old, "recipe.json") == TINY
+    mixed = plan_scenes(replace(TINY, images=2000, world="mixed"))
+    single = plan_scenes(replace(TINY, images=2000))
+    assert [replace(p, world="procedural") for p in mixed] == single
+    assert 0.3 < sum(p.world == "photo" for p in mixed) / len(mixed) < 0.7
+    with pytest.raises(BadInput, match="subjects = 'objects'"):
+        replace(TINY, subjects="objects").check()
+
+
+def test_a_lab_bench_has_only_plants_as_subjects_with_neighbours_at_roster_spacing():
+    for plan in plan_scenes(replace(LAB, images=60)):
+        world = build_world(plan, LAB)
+        subjects = world.subjects()
+        assert subjects and all(s.is_plant for s in subjects)
+        assert all("/" in t.id or t.id.startswith(("s", "prop-", "distractor-")) for t in world.things)
+        assert all(not t.is_subject for t in world.things if t.id.startswith("distractor-"))
+        for s in subjects:  # each plant has a neighbour a roster's spacing away
+            nearest = min((np.hypot(s.x - o.x, s.y - o.y) for o in subjects if o is not s), default=None)
+            assert nearest is None or 0.15 < nearest < 0.5, nearest
+
+
+def test_a_frame_is_labelled_only_about_the_plant_nearest_its_centre():
+    from selfcam_data.synth import nearer_plant
+
+    plan = plan_scenes(LAB)[1]  # three plants
+    world = build_world(plan, LAB)
+    first, second = (s.id for s in world.subjects()[:2])
+    pan, tilt = world.centring_pose(second, plan.day)
+    view = View(pan, tilt, 0, 640, 360)
+    assert nearer_plant(world, view, plan.day, second) == ""
+    assert nearer_plant(world, view, plan.day, first) != ""
+
+
+def test_the_lab_labeller_refuses_frames_nearer_another_plant_before_matching():
+    from types import SimpleNamespace
+
+    from selfcam_data.synth import NearestPlantLabeller
+
+    plan = plan_scenes(LAB)[1]  # three plants
+    world = build_world(plan, LAB)
+    first, second = (s.id for s in world.subjects()[:2])
+    pan, tilt = world.centring_pose(second, plan.day)
+    camera = SimpleNamespace(world=world, day=plan.day, view=lambda: View(pan, tilt, 0, 640, 360))
+    matched = []
+    sift = lambda centred, offset: matched.append(1) or "label"  # noqa: E731 - a stand-in labeller
+    frame = np.zeros((360, 640, 3), np.uint8)
+    refused = NearestPlantLabeller(camera, first, sift)(frame, frame)
+    assert not refused.ok and second in refused.reason and np.isnan(refused.dx) and not matched
+    assert NearestPlantLabeller(camera, second, sift)(frame, frame) == "label" and matched
+
+
+def test_a_lab_set_is_all_plants_from_both_worlds(tmp_path):
+    report = synthesise(LAB, tmp_path / "set", workers=1)
+    rows = read_labels(tmp_path / "set" / "labels.csv")
+    assert report.images == len(rows) > 0 and not report.failed and all(r.is_plant for r in rows)
+    assert all(abs(row.dx - row.true_dx) < 0.02 and abs(row.dy - row.true_dy) < 0.02 for row in rows)
+    assert json.loads((tmp_path / "set" / "recipe.json").read_text())["subjects"] == "plants"

@@ -196,10 +196,20 @@ class World:
 
     @classmethod
     def random_scene(
-        cls, seed: int, config: WorldConfig = WorldConfig(), subjects: int = 3, plant_share: float = 0.5
+        cls,
+        seed: int,
+        config: WorldConfig = WorldConfig(),
+        subjects: int = 3,
+        plant_share: float = 0.5,
+        plants_only: bool = False,
     ) -> World:
         """A scene for training data: plants and everyday objects as subjects,
-        scattered where the rig can see them."""
+        scattered where the rig can see them. ``plants_only``: a lab bench
+        instead, every subject a plant, each pot a roster's spacing from one
+        already placed (neighbours in view), everyday objects among them as
+        distractors, never subjects."""
+        if plants_only:
+            return cls._plant_bench(seed, config, subjects)
         rng = np.random.default_rng([seed, 3])
         placed: list[Placed] = []
         for index in range(subjects):
@@ -207,17 +217,20 @@ class World:
             if rng.random() < plant_share:
                 placed += _scene_plant(rng, config, f"s{seed}-{index}", x, y)
             else:
-                placed.append(
-                    Placed(
-                        f"s{seed}-{index}",
-                        EverydayObject.random(rng),
-                        x,
-                        y,
-                        float(rng.uniform(0, 2 * math.pi)),
-                        is_subject=True,
-                        layer=2,
-                    )
-                )
+                placed.append(_everyday_object(rng, f"s{seed}-{index}", x, y, is_subject=True))
+        placed += _clutter(rng, config, placed)
+        return cls(config, seed, placed, Lighting.random_photo(rng) if config.kind == "photo" else Lighting.random(rng))
+
+    @classmethod
+    def _plant_bench(cls, seed: int, config: WorldConfig, subjects: int) -> World:
+        rng = np.random.default_rng([seed, 4])
+        placed: list[Placed] = []
+        for index in range(subjects):
+            x, y = _neighbour_spot(rng, config, placed)
+            placed += _scene_plant(rng, config, f"s{seed}-{index}", x, y)
+        for index in range(int(rng.integers(0, 3))):
+            x, y = _neighbour_spot(rng, config, placed)
+            placed.append(_everyday_object(rng, f"distractor-{index}", x, y, is_subject=False))
         placed += _clutter(rng, config, placed)
         return cls(config, seed, placed, Lighting.random_photo(rng) if config.kind == "photo" else Lighting.random(rng))
 
@@ -490,6 +503,32 @@ def _free_spot(
         if all(math.hypot(x - sx, y - sy) >= spacing for sx, sy in subjects):
             return x, y
     return x, y
+
+
+def _everyday_object(rng: np.random.Generator, thing_id: str, x: float, y: float, is_subject: bool) -> Placed:
+    return Placed(
+        thing_id, EverydayObject.random(rng), x, y, float(rng.uniform(0, 2 * math.pi)), is_subject=is_subject, layer=2
+    )
+
+
+# A roster's pots stand this far apart, centre to centre (the demo roster: 10° of pan at about a metre).
+ROSTER_SPACING_M = (0.16, 0.32)
+
+
+def _neighbour_spot(rng: np.random.Generator, config: WorldConfig, placed: list[Placed]) -> tuple[float, float]:
+    """A free spot a roster's spacing from a thing already placed, along the
+    bench's rows or columns as a tray's pots stand; anywhere, for the first."""
+    anchors = [(p.x, p.y) for p in placed if "/" not in p.id]  # plants and distractors, not their pots or labels
+    if not anchors:
+        return _free_spot(rng, config, placed, spacing=0.25)
+    for _ in range(50):
+        ax, ay = anchors[int(rng.integers(len(anchors)))]
+        distance = rng.uniform(*ROSTER_SPACING_M)
+        bearing = rng.integers(4) * math.pi / 2 + rng.normal(0, 0.15)
+        x, y = ax + distance * math.cos(bearing), ay + distance * math.sin(bearing)
+        if all(math.hypot(x - sx, y - sy) >= ROSTER_SPACING_M[0] for sx, sy in anchors):
+            return x, y
+    return _free_spot(rng, config, placed, spacing=ROSTER_SPACING_M[0])
 
 
 def _clutter(rng: np.random.Generator, config: WorldConfig, placed: list[Placed]) -> list[Placed]:

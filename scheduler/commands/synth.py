@@ -33,6 +33,7 @@ command again to resume an interrupted set.
 examples:
   selfcam synth --out data/synth --images 10000 --width 640 --height 360 --seed 0 --workers 2
   selfcam synth --out data/heldout --images 800 --seed 1 --test-share 1
+  selfcam synth --out data/lab --images 9000 --world mixed --subjects plants --max-subjects 4
   selfcam synth --out data/copy --recipe data/synth/recipe.json
   selfcam synth --out data/synth --verify"""
 
@@ -53,7 +54,11 @@ HELPS = {
     "val_share": "share of the other scenes' objects in val (default 0.25)",
     "max_subjects": "subjects per scene, 1 to this (default 3)",
     "max_day": "growth days drawn from 0..this (default 20)",
-    "world": "procedural (drawn plants) or photo (real plant photographs, training sources only; default procedural)",
+    "world": "procedural (drawn plants), photo (real plant photographs, training sources only) or mixed "
+    "(each scene one or the other, half and half; default procedural)",
+    "subjects": "any (plants and everyday objects) or plants (a lab bench: plants only, neighbours at a "
+    "roster's spacing, everyday objects as distractors, every label about the plant nearest the centre; "
+    "default any)",
 }
 
 
