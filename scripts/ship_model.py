@@ -1,7 +1,7 @@
 """Make a trained run the model shipped with selfcam (``selfcam_jax/shipped/``,
 what ``selfcam_jax.load_policy()`` loads with no arguments).
 
-    python scripts/ship_model.py runs/shipped --data data/synth-v2 \
+    python scripts/ship_model.py runs/shipped --data data/synth-v2 [--preset configs/train/shipped.toml] \
         --eval data/synth-v2/labels.csv:test --eval data/synth-heldout/labels.csv:test
 
 Copies the run's model, config, metrics and curves, the data set's
@@ -19,6 +19,7 @@ import json
 import shutil
 from pathlib import Path
 
+from selfcam_data.synth_recipe import SynthRecipe
 from selfcam_jax.evaluate import evaluate_policy, write_report
 from selfcam_jax.learned import LearnedPolicy
 from selfcam_jax.policy import SHIPPED_MODEL_DIR
@@ -26,25 +27,31 @@ from selfcam_jax.policy import SHIPPED_MODEL_DIR
 RUN_FILES = ("model.json", "config.toml", "metrics.csv", "metrics.json", "curves.png")
 
 
-def recipe(data: Path, run: Path) -> dict:
-    """The data set's own recipe.json plus the two commands that rebuild the model."""
+def recipe(data: Path, run: Path, preset: Path) -> dict:
+    """The data set's own recipe.json plus the two commands that rebuild the
+    model: every recipe setting that is not the default is on the synth line."""
     made = json.loads((data / "recipe.json").read_text())
-    flags = f"--images {made['images']} --width {made['width']} --height {made['height']} --seed {made['seed']}"
+    defaults = SynthRecipe().to_json()
+    flags = " ".join(
+        f"--{key.replace('_', '-')} {value}"
+        for key, value in made.items()
+        if key != "generator" and value != defaults.get(key)
+    )
     return {
         **made,
         "commands": [
             f"selfcam synth --out {data} {flags}",
-            f"selfcam train --config configs/train/{run.name}.toml --out runs/{run.name}",
+            f"selfcam train --config {preset} --labels {data / 'labels.csv'} --out {run}",
         ],
     }
 
 
-def assemble(run: Path, data: Path, evals: list[str], folder: Path) -> None:
+def assemble(run: Path, data: Path, preset: Path, evals: list[str], folder: Path) -> None:
     folder.mkdir(parents=True)
     shutil.copytree(run / "model", folder / "model")
     for name in RUN_FILES:
         shutil.copy2(run / name, folder / name)
-    (folder / "recipe.json").write_text(json.dumps(recipe(data, run), indent=1) + "\n")
+    (folder / "recipe.json").write_text(json.dumps(recipe(data, run, preset), indent=1) + "\n")
     policy = LearnedPolicy.from_checkpoint(folder)
     for spec in evals:
         labels, _, subset = spec.partition(":")
@@ -56,6 +63,12 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("run", type=Path, help="a finished `selfcam train` run folder")
     parser.add_argument("--data", type=Path, required=True, help="the data set it was trained on")
+    parser.add_argument(
+        "--preset",
+        type=Path,
+        default=Path("configs/train/shipped.toml"),
+        help="the training preset the run was made with (recorded in recipe.json)",
+    )
     parser.add_argument(
         "--eval",
         action="append",
@@ -72,7 +85,7 @@ def main(argv: list[str] | None = None) -> None:
     target = args.into
     staging = target.with_name(target.name + ".new")
     shutil.rmtree(staging, ignore_errors=True)
-    assemble(args.run, args.data, args.eval, staging)
+    assemble(args.run, args.data, args.preset, args.eval, staging)
     retired = target.with_name(target.name + ".old")
     shutil.rmtree(retired, ignore_errors=True)
     if target.exists():

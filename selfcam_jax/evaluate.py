@@ -14,7 +14,8 @@ direction right (or both); **X / Y accuracy** = pan / tilt direction right;
 **X_mag, Y_mag, Zoom RMSE** in bins between the signed predicted bin
 (direction × bin) and the signed true bin (a "none" direction is bin 0);
 **inference time** = median seconds per frame of the policy (resize, saliency,
-network) called on one frame at a time, as the rig calls it.
+network, mirror, decode) called on one frame at a time with its zoom level,
+as the night loop calls it.
 """
 
 from __future__ import annotations
@@ -227,14 +228,16 @@ def markdown(result: Mapping) -> str:
     return "\n".join(lines)
 
 
-def time_policy(policy, frames: list[np.ndarray], repeats: int = 1) -> float:
-    """Median seconds per single-frame call (after one warm-up call)."""
-    policy(frames[0])
+def time_policy(policy, frames: list[np.ndarray], levels: list[int | None] | None = None, repeats: int = 1) -> float:
+    """Median seconds per single-frame call (after one warm-up call), each
+    frame given its zoom level as the night loop gives the rig's."""
+    levels = levels or [None] * len(frames)
+    policy(frames[0], levels[0])
     times = []
     for _ in range(repeats):
-        for frame in frames:
+        for frame, level in zip(frames, levels, strict=True):
             started = time.perf_counter()
-            policy(frame)
+            policy(frame, level)
             times.append(time.perf_counter() - started)
     return float(np.median(times))
 
@@ -275,7 +278,15 @@ def evaluate_policy(
     doc). Each frame is cut to its evaluation zoom crop (no random
     augmentation; the level seeded per image, as for validation) and handed
     to the policy with that level as the rig's, in batches."""
-    from selfcam_jax.data import AugmentConfig, Batches, PipelineConfig, load_examples, read_image, subset
+    from selfcam_jax.data import (
+        AugmentConfig,
+        Batches,
+        PipelineConfig,
+        centre_crop,
+        load_examples,
+        read_image,
+        subset,
+    )
     from validation.problems import bad_input
 
     examples = subset(load_examples(labels), subset_name)
@@ -287,7 +298,8 @@ def evaluate_policy(
     actions, outputs, produced = _decide_all(policy, examples, draws, batch_size, f"eval {subset_name}", quiet)
     truth = [np.array([getattr(d, k) for d in draws]) for k in ("dx", "dy", "dz")]
     network = Predictions.from_outputs(outputs, *truth, produced, policy.head_kind, policy.bins)
-    frames = [read_image(e.image) for e in examples[: max(1, timing_frames)]]
+    timed = range(min(len(examples), max(1, timing_frames)))
+    frames = [centre_crop(read_image(examples[i].image), draws[i].level) for i in timed]
     model = {
         **{k: policy.description.get(k) for k in ("name", "model_id", "arch", "width", "head_kind", "image_size")},
         "saliency": bool(policy.description.get("saliency")),
@@ -298,7 +310,7 @@ def evaluate_policy(
     return report(
         Predictions.from_actions(actions, *truth, produced, policy.bins),
         subset_kinds(examples, Path(labels).parent),
-        time_policy(policy, frames),
+        time_policy(policy, frames, [draws[i].level for i in timed]),
         model,
         network,
     )

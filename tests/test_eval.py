@@ -89,3 +89,32 @@ def test_reports_are_written_in_both_forms(predictions, tmp_path):
     text = md_path.read_text()
     assert "| resnet18 | yes | no | 4 | 75.0% | 50.0% | 50.0% |" in text
     assert "**pan_dir**" in text and markdown(result) in text
+
+
+def test_the_policy_is_timed_with_each_frame_s_zoom_level_as_the_night_calls_it():
+    from selfcam_jax.evaluate import time_policy
+
+    calls = []
+    frames = [np.zeros((9, 16, 3), np.uint8)] * 3
+    assert time_policy(lambda frame, level: calls.append(level), frames, [4, 0, 16]) >= 0
+    assert calls == [4, 4, 0, 16]  # one warm-up call, then each frame with its level
+
+
+def test_the_shipped_recipe_records_every_setting_that_is_not_the_default(tmp_path):
+    import importlib.util
+    from pathlib import Path
+
+    from selfcam_data.synth_recipe import SynthRecipe
+
+    spec = importlib.util.spec_from_file_location("ship_model", Path(__file__).parents[1] / "scripts/ship_model.py")
+    ship_model = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ship_model)
+    data = tmp_path / "lab"
+    data.mkdir()
+    made = SynthRecipe(images=700, seed=3, width=320, height=180, world="mixed", subjects="plants").to_json()
+    (data / "recipe.json").write_text(json.dumps(made))
+    synth, train = ship_model.recipe(data, tmp_path / "run", Path("configs/train/shipped.toml"))["commands"]
+    assert synth == (
+        f"selfcam synth --out {data} --images 700 --seed 3 --width 320 --height 180 --world mixed --subjects plants"
+    )
+    assert train == f"selfcam train --config configs/train/shipped.toml --labels {data}/labels.csv --out {tmp_path}/run"
