@@ -158,15 +158,16 @@ def _the_plant(mask: np.ndarray) -> Segmentation:
         return empty
     score[rings] = -1
     core = int(np.argmax(score))
+    boxes = stats[1:, :4].astype(float)
     # Specks (noise, a textured bench's green flecks) never join: chained box to box, they would reach the edges.
     eligible = ~rings & (areas >= JOIN_MIN_SHARE * areas[core])
-    chosen = _joined(stats[1:, :4].astype(float), core, eligible, JOIN_MARGIN * width)
+    chosen = _joined(boxes, core, eligible, JOIN_MARGIN * width)
     plant = _inside_its_rim(np.isin(labels, np.flatnonzero(chosen) + 1).astype(np.uint8) * 255)
     plant_sized = areas >= NEIGHBOUR_SHARE * areas[chosen].sum()
     return Segmentation(
         plant,
         neighbours=int(np.count_nonzero(plant_sized & ~chosen & ~rings)),
-        merged_far=bool(_far_from(stats[1:, :4].astype(float), core, chosen & plant_sized)),
+        merged_far=_far_from(boxes, core, chosen & plant_sized),
     )
 
 

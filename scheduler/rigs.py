@@ -87,17 +87,24 @@ def build_lights(site: Site, gimbal: Gimbal | None) -> Lights:
     return NoLamp()
 
 
+def site_calibration(site: Site) -> Calibration:
+    """The site's calibration file; a simulated rig without one images through
+    the ideal pinhole of its [sim] optics; a real rig without one is bad input."""
+    if site.calibration_path:
+        return Calibration.load(site.calibration_path)
+    if site.is_simulated:
+        return Calibration.ideal(site.camera.width, site.camera.height, site.sim.focal_px, rig_id=site.rig_id)
+    raise bad_input(
+        site.path,
+        "a real rig needs its calibration: run `selfcam calibrate --site "
+        f'{site.path}` and set calibration = "<file>.json"',
+        item="site",
+        key="calibration",
+    )
+
+
 def _real(site: Site, require_calibration: bool) -> BuiltRig:
-    path = site.calibration_path
-    if path is None and require_calibration:
-        raise bad_input(
-            site.path,
-            "a real rig needs its calibration: run `selfcam calibrate --site "
-            f'{site.path}` and set calibration = "<file>.json"',
-            item="site",
-            key="calibration",
-        )
-    calibration = Calibration.load(path) if path else None
+    calibration = site_calibration(site) if require_calibration or site.calibration_path else None
     clock = WallClock()
     gimbal = _real_gimbal(site)
     try:
@@ -174,12 +181,7 @@ def _simulated(site: Site, roster: Roster, day: int) -> BuiltRig:
         seed=site.sim.seed * 1000 + day,
         lamp=seen_lamp,
     )
-    calibration = (
-        Calibration.load(site.calibration_path)
-        if site.calibration_path
-        else Calibration.ideal(width, height, site.sim.focal_px, rig_id=site.rig_id)
-    )
-    return BuiltRig(Rig(camera, gimbal, zoom, clock), calibration, simulated=True)
+    return BuiltRig(Rig(camera, gimbal, zoom, clock), site_calibration(site), simulated=True)
 
 
 def sim_start_time(site: Site, night: dt.date) -> dt.datetime:

@@ -39,6 +39,7 @@ from rig.files import atomic_write_text
 from rig.zoom import window_fraction
 from scheduler.captures import read_manifest
 from scheduler.growth import LIT, Segmentation, segment
+from scheduler.rigs import site_calibration
 from scheduler.site import Site
 from validation.problems import bad_input
 
@@ -84,7 +85,7 @@ class BenchGeometry:
     ) -> np.ndarray | None:
         """The plane area each pixel (us, vs) covers, in mm²; None when a pixel's
         ray does not meet the plane (it looks above the horizon)."""
-        r_z = self._ray_heights(K, pan, tilt, us, vs)
+        r_z = self._world_rays(K, pan, tilt, us, vs)[:, 2]
         if np.any(r_z >= 0):
             return None
         height_mm = self.camera_height_m * 1000.0
@@ -93,23 +94,18 @@ class BenchGeometry:
     def plane_points_mm(self, K: np.ndarray, pan: float, tilt: float, us: np.ndarray, vs: np.ndarray) -> np.ndarray:
         """Where each pixel's ray meets the plane, in mm, on axes turned with the
         pan: across the line of sight and along it (N×2)."""
-        rotation = geometry.camera_to_world(pan, tilt)
-        rays = self._rays(K, us, vs) @ rotation.T
+        rays = self._world_rays(K, pan, tilt, us, vs)
         points = rays[:, :2] * (self.camera_height_m * 1000.0 / -rays[:, 2:3])
         p = math.radians(pan)
         across = np.array([math.cos(p), -math.sin(p)])
         along = np.array([math.sin(p), math.cos(p)])
         return np.stack([points @ across, points @ along], axis=1)
 
-    def _ray_heights(self, K: np.ndarray, pan: float, tilt: float, us: np.ndarray, vs: np.ndarray) -> np.ndarray:
-        """The world z of each pixel's unnormalised ray R·K⁻¹·(u, v, 1)."""
-        row = geometry.camera_to_world(pan, tilt)[2]
+    def _world_rays(self, K: np.ndarray, pan: float, tilt: float, us: np.ndarray, vs: np.ndarray) -> np.ndarray:
+        """Each pixel's unnormalised ray R·K⁻¹·(u, v, 1) in world axes (N×3)."""
         normalised = self._normalised(K, us, vs)
-        return row[0] * normalised[:, 0] + row[1] * normalised[:, 1] + row[2]
-
-    def _rays(self, K: np.ndarray, us: np.ndarray, vs: np.ndarray) -> np.ndarray:
-        normalised = self._normalised(K, us, vs)
-        return np.column_stack([normalised, np.ones(len(normalised))])
+        rays = np.column_stack([normalised, np.ones(len(normalised))])
+        return rays @ geometry.camera_to_world(pan, tilt).T
 
     def _normalised(self, K: np.ndarray, us: np.ndarray, vs: np.ndarray) -> np.ndarray:
         """K⁻¹·(u, v, 1) without its 1, lens distortion removed (to first order
@@ -122,7 +118,8 @@ class BenchGeometry:
 
 
 def site_geometry(site: Site) -> BenchGeometry:
-    """The site's calibration and camera height; bad input if either is missing."""
+    """The site's calibration (``scheduler.rigs.site_calibration``) and camera
+    height; bad input if either is missing."""
     height = site.camera_height_m
     if height is None:
         raise bad_input(
@@ -132,18 +129,7 @@ def site_geometry(site: Site) -> BenchGeometry:
             item="geometry",
             key="camera_height_m",
         )
-    if site.calibration_path:
-        calibration = Calibration.load(site.calibration_path)
-    elif site.is_simulated:
-        calibration = Calibration.ideal(site.camera.width, site.camera.height, site.sim.focal_px, rig_id=site.rig_id)
-    else:
-        raise bad_input(
-            site.path,
-            f"traits in mm² need the rig's calibration: run `selfcam calibrate --site {site.path}`",
-            item="site",
-            key="calibration",
-        )
-    return BenchGeometry(calibration, height)
+    return BenchGeometry(site_calibration(site), height)
 
 
 @dataclass(frozen=True)
@@ -217,16 +203,17 @@ def measure_capture(captures: Path, row: dict, geometry: BenchGeometry | None) -
         traits["quality"] = "image missing or unreadable"
         return traits
     seen = segment(image)
-    traits.update(_in_pixels(image, seen, sidecar))
-    if geometry is not None:
-        traits.update(_in_millimetres(image.shape, seen.plant, sidecar, geometry))
+    ys, xs = np.nonzero(seen.plant)
+    traits.update(_in_pixels(seen, xs, ys, sidecar))
+    if geometry is not None and len(xs):
+        traits.update(_in_millimetres(seen.plant, xs, ys, sidecar, geometry))
     traits["quality"] = "; ".join(_doubts(image, seen, sidecar, traits, geometry))
     return traits
 
 
-def _in_pixels(image: np.ndarray, seen: Segmentation, sidecar: Sidecar) -> dict:
+def _in_pixels(seen: Segmentation, xs: np.ndarray, ys: np.ndarray, sidecar: Sidecar) -> dict:
+    """Area, level-0 area, centroid and edge contact of the plant pixels (xs, ys)."""
     height, width = seen.plant.shape
-    ys, xs = np.nonzero(seen.plant)
     area = len(xs)
     level0 = None
     if sidecar.zoom is not None and area:
@@ -243,13 +230,15 @@ def _in_pixels(image: np.ndarray, seen: Segmentation, sidecar: Sidecar) -> dict:
     }
 
 
-def _in_millimetres(shape: tuple[int, ...], plant: np.ndarray, sidecar: Sidecar, geometry: BenchGeometry) -> dict:
-    if sidecar.missing or not np.any(plant):
+def _in_millimetres(
+    plant: np.ndarray, xs: np.ndarray, ys: np.ndarray, sidecar: Sidecar, geometry: BenchGeometry
+) -> dict:
+    """Area in mm² and extent on the plane of the plant pixels (xs, ys); nothing without the sidecar's pose."""
+    if sidecar.missing:
         return {}
     assert sidecar.pan is not None and sidecar.tilt is not None and sidecar.zoom is not None
-    image_size = (shape[1], shape[0])
+    image_size = (plant.shape[1], plant.shape[0])
     K = geometry.image_matrix(sidecar.sensor_size or image_size, image_size, sidecar.zoom)
-    ys, xs = np.nonzero(plant)
     areas = geometry.pixel_areas_mm2(K, sidecar.pan, sidecar.tilt, xs, ys)
     if areas is None:
         return {}
