@@ -85,7 +85,10 @@ class BenchGeometry:
     ) -> np.ndarray | None:
         """The plane area each pixel (us, vs) covers, in mm²; None when a pixel's
         ray does not meet the plane (it looks above the horizon)."""
-        r_z = self._world_rays(K, pan, tilt, us, vs)[:, 2]
+        # only the rays' world z is needed: one row of the rotation, not the whole product (a hot path)
+        normalised = self._normalised(K, us, vs)
+        down = geometry.camera_to_world(pan, tilt)[2]
+        r_z = down[0] * normalised[:, 0] + down[1] * normalised[:, 1] + down[2]
         if np.any(r_z >= 0):
             return None
         height_mm = self.camera_height_m * 1000.0
