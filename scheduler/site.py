@@ -171,6 +171,17 @@ SCHEMA: dict[str, dict[str, Field]] = {
             allowed="the camera's centre above the plane the plants' leaves lie in, in metres (0: not measured)",
         ),
     },
+    "flywheel": {
+        "keep_pairs": Field((bool,), default=False),
+        "pairs_max_mb": Field((int,), default=2000, check=in_range(1, 10**7)),
+        "pairs_width": Field((int,), default=320, check=in_range(64, 4096)),
+        "enabled": Field((bool,), default=False),
+        "budget_minutes": Field((int, float), default=30.0, check=in_range(1.0, 24 * 60.0)),
+        "replay_labels": Field((str,), default="", allowed='a labels CSV of simulated data, or "" (one is made once)'),
+        "replay_share": Field((int, float), default=0.5, check=in_range(0.0, 0.95)),
+        "min_pairs": Field((int,), default=50, check=in_range(1, 10**7)),
+        "margin_minutes": Field((int, float), default=15.0, check=in_range(0.0, 24 * 60.0)),
+    },
     "schedule": {
         "hour": Field(
             (int, str), default=22, allowed="an hour 0..23 or a cron expression", check=_cron_problem("hour")
@@ -302,6 +313,23 @@ class GeometrySection:
 
 
 @dataclass(frozen=True)
+class FlywheelSection:
+    """[flywheel]: keeping each plant's move frames as labelled pairs (how much disk, at what width),
+    and fine-tuning the learned policy on them after the night (time budget, simulated replay share,
+    the fewest pairs worth a fine-tune, how long before the next night it must stop)."""
+
+    keep_pairs: bool
+    pairs_max_mb: int
+    pairs_width: int
+    enabled: bool
+    budget_minutes: float
+    replay_labels: str
+    replay_share: float
+    min_pairs: int
+    margin_minutes: float
+
+
+@dataclass(frozen=True)
 class ScheduleSection:
     """[schedule]: when the service starts a night (cron fields), how late it may start, how long it
     waits for the rig."""
@@ -322,6 +350,7 @@ SECTIONS: dict[str, type] = {
     "lights": LightsSection,
     "notify": NotifySection,
     "geometry": GeometrySection,
+    "flywheel": FlywheelSection,
     "schedule": ScheduleSection,
 }
 
@@ -353,6 +382,7 @@ class Site:
     lights: LightsSection
     notify: NotifySection
     geometry: GeometrySection
+    flywheel: FlywheelSection
     schedule: ScheduleSection
 
     @property
