@@ -136,7 +136,7 @@ def closed_loop(
                     result,
                     day,
                     (width, height),
-                    pictures / f"{site['sim']['seed']}-d{day}-{result.plant.id}.jpg",
+                    pictures / f"{site.sim.seed}-d{day}-{result.plant.id}.jpg",
                 )
     return outcomes
 
