@@ -18,6 +18,12 @@ night's run as stopped, and exits 0. One scheduler per state folder
 (``scheduler.lock``); the job drives the rig under ``rig.lock``, as
 ``selfcam night`` does, waiting up to ``lock_wait_minutes`` for a manual run.
 The log rotates: ``selfcam.log`` plus 5 older files of 1 MB.
+
+With ``[flywheel] enabled``, a night that finished queues a one-off job,
+``selfcam-flywheel``, in the same SQLite store, on an executor of its own (so
+it never holds up the night's worker): it fine-tunes the learned policy on the
+rig's own pairs in a child process that must stop before the next night
+(scheduler/flywheel_job.py), and is stopped at once when a night starts.
 """
 
 from __future__ import annotations
@@ -44,6 +50,7 @@ from apscheduler.triggers.cron import CronTrigger
 from sqlalchemy.exc import OperationalError
 
 from rig.files import atomic_write_text
+from scheduler.flywheel_job import FLYWHEEL_LOG, flywheel_command, flywheel_deadline, run_flywheel_child
 from scheduler.journal import JOURNAL_FOLDER, Journal, Run
 from scheduler.lighting import lamp_off_at_start
 from scheduler.locks import RIG_LOCK, SCHEDULER_LOCK, Busy, exclusive, holder
@@ -58,17 +65,24 @@ log = logging.getLogger("selfcam.service")
 
 JOB_ID = "selfcam-night"
 CATCH_UP_JOB_ID = "selfcam-catch-up"
+FLYWHEEL_JOB_ID = "selfcam-flywheel"
 JOB_FUNC = "scheduler.service:scheduled_night"
+FLYWHEEL_FUNC = "scheduler.service:scheduled_flywheel"
 JOBS_DB = "jobs.sqlite"
 LOG_FILE = "selfcam.log"
 LAST_JOB = "last_job.json"
+LAST_FLYWHEEL = "last_flywheel.json"
 LOG_BYTES, LOG_BACKUPS = 1_000_000, 5
 
 
 class _Process:
-    """This process's service state: the job threads read the stop request."""
+    """This process's service state: the job threads read the stop request,
+    the flywheel job whether a night wants the rig; a finished night queues
+    the flywheel on the running scheduler."""
 
     stop = threading.Event()
+    night_due = threading.Event()
+    scheduler: BaseScheduler | None = None
 
 
 def night_trigger(site: Site) -> CronTrigger:
@@ -88,11 +102,12 @@ def job_store(state: Path) -> SQLAlchemyJobStore:
 
 def new_scheduler(site: Site, state: Path, kind: type[BaseScheduler] = BlockingScheduler) -> BaseScheduler:
     """The persistent store for the nightly job, a volatile one for a one-off
-    catch-up, and one worker thread: one rig, one night at a time."""
+    catch-up, and one worker thread: one rig, one night at a time; the
+    flywheel has a thread of its own, so a fine-tune never holds up a night."""
     state.mkdir(parents=True, exist_ok=True)
     return kind(
         jobstores={"default": job_store(state), "volatile": MemoryJobStore()},
-        executors={"default": ThreadPoolExecutor(max_workers=1)},
+        executors={"default": ThreadPoolExecutor(max_workers=1), "flywheel": ThreadPoolExecutor(max_workers=1)},
         timezone=site.timezone,
     )
 
@@ -198,9 +213,15 @@ def scheduled_night(site_path: str, state: str, fire_time: str | None = None) ->
             scheduled_for=fire.isoformat(),
             lock_wait_s=site.schedule.lock_wait_minutes * 60,
         )
-        outcome = run_night(request, should_stop=_Process.stop.is_set, watcher=LogWatcher())
+        _Process.night_due.set()  # a fine-tune still running stops now and frees the rig
+        try:
+            outcome = run_night(request, should_stop=_Process.stop.is_set, watcher=LogWatcher())
+        finally:
+            _Process.night_due.clear()
         record.update(_outcome_record(outcome))
         _notify(site, state, summary_of_outcome(site, outcome))
+        if site.flywheel.enabled and outcome.run is not None and not outcome.progress.stopped:
+            queue_flywheel(site, Path(state))
     except BadInput as error:
         record["result"] = "bad input: " + "; ".join(str(p) for p in error.problems)
         log.error("night not run: %s", record["result"])
@@ -215,6 +236,54 @@ def scheduled_night(site_path: str, state: str, fire_time: str | None = None) ->
         _notify_problem(site, state, record, "crashed")
         raise
     _write_last_job(Path(state), record)
+
+
+def queue_flywheel(site: Site, state: Path) -> None:
+    """Add the one-off flywheel job to the running scheduler's store, to run
+    now; it may start late (after a restart) only until its deadline."""
+    scheduler, now = _Process.scheduler, dt.datetime.now(site.timezone)
+    deadline = flywheel_deadline(night_trigger(site), site.flywheel.margin_minutes, now)
+    if scheduler is None or deadline is None or deadline <= now:
+        return
+    scheduler.add_job(
+        FLYWHEEL_FUNC,
+        "date",
+        run_date=now,
+        args=job_args(site, state),
+        id=FLYWHEEL_JOB_ID,
+        name=f"selfcam flywheel for {site.name}",
+        jobstore="default",
+        executor="flywheel",
+        replace_existing=True,
+        misfire_grace_time=max(1, int((deadline - now).total_seconds())),
+    )
+    log.info("flywheel queued: fine-tuning until %s at the latest", deadline.isoformat(timespec="minutes"))
+
+
+def scheduled_flywheel(site_path: str, state: str) -> None:
+    """The flywheel job: ``selfcam flywheel`` in a child process until its
+    deadline, ended early when a night starts or the service stops."""
+    started = dt.datetime.now(dt.UTC)
+    record: dict[str, Any] = {"started": started.isoformat(timespec="seconds"), "site": site_path}
+    site = load_site(site_path)
+    deadline = flywheel_deadline(night_trigger(site), site.flywheel.margin_minutes, dt.datetime.now(site.timezone))
+    if deadline is None or deadline <= dt.datetime.now(site.timezone):
+        record["result"] = "not run: the next night is too near"
+    else:
+        record["until"] = deadline.isoformat()
+        run = run_flywheel_child(
+            flywheel_command(site.path, deadline), Path(state) / FLYWHEEL_LOG, deadline, _why_stop_flywheel
+        )
+        record.update(result=run.describe(), returncode=run.returncode, stopped=run.stopped, killed=run.killed)
+    log.info("flywheel: %s (its log: %s)", record["result"], Path(state) / FLYWHEEL_LOG)
+    record["ended"] = dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
+    atomic_write_text(Path(state) / LAST_FLYWHEEL, json.dumps(record, indent=2) + "\n")
+
+
+def _why_stop_flywheel() -> str:
+    if _Process.stop.is_set():
+        return "service"
+    return "night" if _Process.night_due.is_set() else ""
 
 
 def _notify(site: Site, state: str | Path, summary: NightSummary) -> None:
@@ -287,7 +356,7 @@ def serve(site: Site) -> int:
     with exclusive(state / SCHEDULER_LOCK, f"selfcam schedule --site {site.path}"):
         log_path = setup_logging(state)
         lamp_off_at_start(site, state)
-        scheduler = new_scheduler(site, state)
+        scheduler = _Process.scheduler = new_scheduler(site, state)
         register_night_job(scheduler, site, state)
         _add_catch_up(scheduler, site, state)
         # messages a down mail server or webhook kept from earlier nights; a thread, so the schedule is not held up
@@ -371,6 +440,7 @@ class ServiceStatus:
     rig_holder: str | None
     last_job: dict[str, Any] | None
     last_night: tuple[dt.date, Run] | None
+    last_flywheel: dict[str, Any] | None = None
 
     def as_dict(self) -> dict[str, Any]:
         night = self.last_night
@@ -398,22 +468,27 @@ class ServiceStatus:
                 "stop_reason": night[1].stop_reason,
                 "stop_message": night[1].stop_message,
             },
+            "last_flywheel": self.last_flywheel,
             "log": str(self.state / LOG_FILE),
         }
 
 
 def service_status(site: Site) -> ServiceStatus:
     state = state_dir(site)
-    last_job = json.loads((state / LAST_JOB).read_text()) if (state / LAST_JOB).exists() else None
     return ServiceStatus(
         site,
         state,
         stored_job(state),
         holder(state / SCHEDULER_LOCK),
         holder(state / RIG_LOCK),
-        last_job,
+        _read_record(state / LAST_JOB),
         latest_night(site.output),
+        _read_record(state / LAST_FLYWHEEL),
     )
+
+
+def _read_record(path: Path) -> dict[str, Any] | None:
+    return json.loads(path.read_text()) if path.exists() else None
 
 
 def latest_night(captures: Path) -> tuple[dt.date, Run] | None:
@@ -450,5 +525,8 @@ def format_status(status: ServiceStatus) -> str:
             f"{len(n['imaged'])} imaged, {len(n['failed'])} failed, {len(n['fallbacks'])} fallbacks"
         )
         lines += [f"          failed {plant}: {why}" for plant, why in n["failed"].items()]
+    if d["last_flywheel"]:
+        fly = d["last_flywheel"]
+        lines.append(f"flywheel  {fly.get('started')}: {fly.get('result')} (log {status.state / FLYWHEEL_LOG})")
     lines.append(f"log       {d['log']}")
     return "\n".join(lines)
