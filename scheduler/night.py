@@ -126,6 +126,9 @@ class NightContext:
     free_bytes: Callable[[], int] | None = None  # default: the captures folder's file system
     on_event: Callable[..., None] = lambda event, **fields: None  # retries and results, for the journal
     save_upsampled: bool = False  # save the policy's scaled view instead of the camera's own pixels of it
+    # called with (plant, pose, frame, policy) for every frame a policy sees: the flywheel's pairs
+    # (scheduler/pairs.py); it must not raise, and must copy what it keeps (the frame is the policy's input)
+    keep_frame: Callable[[Plant, Pose, np.ndarray, Policy], None] | None = None
 
 
 @dataclass
@@ -221,6 +224,8 @@ def drive(
     run = PolicyRun(policy, outcome="not_converged", pose=pose)
     for step in range(ctx.settings.max_steps + 1):
         run.frame = rig.frame()
+        if ctx.keep_frame:
+            ctx.keep_frame(plant, pose, run.frame, policy)
         action, problem = _ask(policy, run.frame, pose.zoom, checked)
         if problem:
             return _misbehaved(run, f"at move {step}: {problem}")

@@ -33,10 +33,11 @@ from scheduler.night import (
     image_night,
     stopped_before_start,
 )
+from scheduler.pairs import PairKeeper, label_site_night
 from scheduler.rigs import BuiltRig, build_rig, sim_start_time
 from scheduler.roster import Plant, Roster
 from scheduler.site import Site
-from selfcam_jax.action import DeadBands
+from selfcam_jax.action import Action, DeadBands
 from selfcam_jax.classical import ClassicalPolicy
 from selfcam_jax.policy import Policy, load_policy
 from validation.problems import bad_input
@@ -150,7 +151,26 @@ def run_night(
                 request, policy, store, journal, outcome.run, remaining, should_stop, watcher, hooks
             )
         _close(journal, outcome)
+        if request.site.flywheel.keep_pairs and outcome.progress.results:
+            _label_pairs(request, store)
     return outcome
+
+
+def _label_pairs(request: NightRequest, store: CaptureStore) -> None:
+    """Label the night's kept frames (docs/flywheel.md); the night's images are
+    saved and its run closed already, so a failure here only costs the pairs."""
+    try:
+        summary = label_site_night(request.site, store.root, request.night)
+    except (OSError, ValueError) as error:
+        log.warning("night %s: labelling the pairs failed: %s: %s", request.night, type(error).__name__, error)
+        return
+    log.info(
+        "night %s: %d labelled pair(s) from %d plant(s), rejected %s",
+        request.night,
+        summary["pairs"],
+        summary["plants_with_pairs"],
+        summary["rejected"] or "none",
+    )
 
 
 def _open_run(journal: Journal, request: NightRequest, policy: Policy) -> NightOutcome:
@@ -183,15 +203,40 @@ def _image(
     built = _open_rig(request, hooks, journal, run, should_stop)
     if isinstance(built, NightProgress):
         return built
+    keeper = _pair_keeper(request.site, store, request.night, run)
     try:
-        ctx = _context(request, built, policy, store, journal, run, hooks)
+        ctx = _context(request, built, policy, store, journal, run, hooks, keeper)
         dark = light_the_bench(built.lights, built.rig, LightSettings.of(request.site))
         if dark:
             return stopped_before_start(ctx, plants, watcher, "lights", dark)
-        return image_night(ctx, plants, _truth(built) if built.simulated else None, should_stop, watcher)
+        watching = _KeepingWatcher(watcher, keeper) if keeper else watcher
+        return image_night(ctx, plants, _truth(built) if built.simulated else None, should_stop, watching)
     finally:
         switch_off(built.lights)  # after the last plant, and on any stop
         built.close()
+        if keeper:
+            keeper.close()
+
+
+def _pair_keeper(site: Site, store: CaptureStore, night: dt.date, run: Run) -> PairKeeper | None:
+    """The night's pair keeper when the site keeps pairs ([flywheel] keep_pairs)."""
+    if not site.flywheel.keep_pairs:
+        return None
+    return PairKeeper(store.root, night, site.flywheel.pairs_width, site.flywheel.pairs_max_mb * 1_000_000, run.id)
+
+
+class _KeepingWatcher(NightWatcher):
+    """The caller's watcher, and the pair keeper told each plant's result."""
+
+    def __init__(self, inner: NightWatcher, keeper: PairKeeper):
+        self.inner, self.keeper = inner, keeper
+
+    def step(self, plant: Plant, step: int, action: Action) -> None:
+        self.inner.step(plant, step, action)
+
+    def plant_done(self, result: PlantResult) -> None:
+        self.keeper.plant_done(result)
+        self.inner.plant_done(result)
 
 
 def _open_rig(
@@ -234,6 +279,7 @@ def _context(
     journal: Journal,
     run: Run,
     hooks: NightHooks,
+    keeper: PairKeeper | None = None,
 ) -> NightContext:
     site, rig = request.site, built.rig
     start = _sim_start(site, store, request.night) if built.simulated else dt.datetime.now(site.timezone)
@@ -273,6 +319,7 @@ def _context(
         save_upsampled=site.camera.save_upsampled,
         free_bytes=hooks.free_bytes,
         on_event=on_event,
+        keep_frame=keeper.keep_frame if keeper else None,
     )
 
 
