@@ -127,7 +127,7 @@ class NightContext:
     on_event: Callable[..., None] = lambda event, **fields: None  # retries and results, for the journal
     save_upsampled: bool = False  # save the policy's scaled view instead of the camera's own pixels of it
     # called with (plant, pose, frame, policy) for every frame a policy sees: the flywheel's pairs
-    # (scheduler/pairs.py); it must not raise, and must copy what it keeps (the frame is the policy's input)
+    # (scheduler/pairs.py); it must not raise, and may only read the frame (it is the policy's input)
     keep_frame: Callable[[Plant, Pose, np.ndarray, Policy], None] | None = None
 
 

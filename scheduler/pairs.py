@@ -104,7 +104,7 @@ def downsize(frame: np.ndarray, width: int) -> np.ndarray:
     """The frame at ``width`` pixels wide, its aspect kept (never enlarged)."""
     height, old_width = frame.shape[:2]
     if old_width <= width:
-        return frame.copy()
+        return frame
     size = (width, max(1, round(height * width / old_width)))
     return cv2.resize(frame, size, interpolation=cv2.INTER_AREA)
 
@@ -177,9 +177,10 @@ def _is_night(name: str) -> bool:
 
 
 class PairKeeper:
-    """Keeps one night's move frames. The night thread only downsizes (the
-    frame is then the keeper's own copy); encoding, writing and deleting run
-    in order on one worker thread. ``close`` waits for them."""
+    """Keeps one night's move frames. The night's thread only hands each frame
+    over (a frame is never written to once taken: the policy and the saved
+    image only read it); downsizing, encoding, writing and deleting run in
+    order on one worker thread. ``close`` waits for them."""
 
     def __init__(self, captures: Path, night: dt.date, width: int, max_bytes: int, run_id: str = ""):
         self.folder = night_folder(captures, night)
@@ -198,7 +199,7 @@ class PairKeeper:
         frames = self._frames.setdefault(plant.id, [])
         kept = KeptFrame(len(frames), pose.pan, pose.tilt, pose.zoom, policy.name, policy.model_id)
         frames.append(kept)
-        self._submit(self._write, plant.id, kept.step, downsize(frame, self.width))
+        self._submit(self._write, plant.id, kept.step, frame)
 
     def plant_done(self, result: PlantResult) -> None:
         """The plant's result is known: keep its frames if it converged, else drop them."""
@@ -236,12 +237,12 @@ class PairKeeper:
         if not self._bound.make_room(0):
             self._stop(f"this night's pairs alone exceed pairs_max_mb ({self._bound.max_bytes / 1e6:.0f} MB)")
 
-    def _write(self, plant_id: str, step: int, image: np.ndarray) -> None:
+    def _write(self, plant_id: str, step: int, frame: np.ndarray) -> None:
         self._keeping, folder = plant_id, self.folder / plant_id
         if step == 0 and folder.exists():  # the plant imaged again this night: its latest frames only
             self._bound.current -= folder_bytes(folder)
             shutil.rmtree(folder)
-        data = encode_jpeg(image)
+        data = encode_jpeg(downsize(frame, self.width))
         if not self._bound.make_room(len(data)):
             self._drop(plant_id)  # half a plant's frames make no pairs
             self._stop(f"this night's pairs reached pairs_max_mb ({self._bound.max_bytes / 1e6:.0f} MB)")
