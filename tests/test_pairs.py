@@ -13,6 +13,7 @@ import cv2
 import numpy as np
 import pytest
 
+from bench.soak import MisbehavingPolicy
 from rig.rig import Pose
 from scheduler.night import PlantResult
 from scheduler.pairs import (
@@ -27,7 +28,7 @@ from scheduler.pairs import (
     read_summary,
 )
 from scheduler.roster import Plant, load_roster
-from scheduler.runner import NightRequest, run_night
+from scheduler.runner import NightHooks, NightRequest, run_night
 from scheduler.site import load_site
 from selfcam_data.labels import read_labels
 from selfcam_jax.classical import ClassicalPolicy
@@ -96,6 +97,18 @@ def test_every_frame_of_a_converged_plant_is_kept_downsized(nights):
             image = folder / result.plant.id / frame_name(step)
             assert image.read_bytes()[:2] == b"\xff\xd8"  # JPEG
             assert cv2.imread(str(image)).shape == (144, PAIRS_WIDTH, 3)  # 320×180 at 256 wide
+
+
+def test_a_fallback_runs_frames_follow_the_models_under_one_count(tmp_path):
+    site, plants = _site(tmp_path, ROSTER_TEMPLATE, keep=True)
+    stalling = NightHooks(wrap_policy=lambda p: MisbehavingPolicy(p, "stall"))  # never converges
+    outcome = run_night(NightRequest(site, plants, NIGHT, DAY, max_steps=2), hooks=stalling)
+    result = next(r for r in outcome.results if r.converged and r.fallback == "classical")
+    record = json.loads((night_folder(site.output, NIGHT) / result.plant.id / STEPS_JSON).read_text())
+    policies = [frame["policy"] for frame in record["frames"]]
+    assert policies == ["faulty-model"] * 3 + ["classical"] * (len(policies) - 3)  # three frames: two moves
+    assert [frame["step"] for frame in record["frames"]] == list(range(len(policies)))
+    assert record["converged_step"] == len(policies) - 1
 
 
 def test_a_plant_that_did_not_converge_keeps_no_pairs(tmp_path):
