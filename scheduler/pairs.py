@@ -328,7 +328,7 @@ def _label_plant(
     try:
         centred = load_image(folder / frame_name(record["converged_step"]))
     except ImageError as error:
-        labels.rejections.append({"image": centred_name, "reason": UNREADABLE, "detail": str(error)})
+        labels.rejections.append(_rejected(centred_name, UNREADABLE, str(error)))
         return
     features = detect_features(centred, settings, centred_name)
     centred_truth = (0.0, 0.0) if truth is not None else (None, None)

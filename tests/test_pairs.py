@@ -150,7 +150,7 @@ def test_the_labels_read_back_with_their_partners_zoom_and_provenance(nights):
 def test_the_sift_labels_agree_with_the_simulators_truth(nights):
     """The truth is computed from the two poses through the ideal pinhole;
     the labels are measured by SIFT on what the simulator rendered, so their
-    agreement checks both. Measured on this night: median 0.13 px, max 0.53 px
+    agreement checks both. Measured on this night: median 0.13 px, max 0.50 px
     (5 pairs at 256×144)."""
     kept_out, _, _, _ = nights
     error = read_summary(kept_out, NIGHT)["label_error_px"]
