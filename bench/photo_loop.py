@@ -128,7 +128,7 @@ def closed_loop(
     outcomes = []
     for day in days:
         for result in run_nights(site, roster, policy, [day], max_steps):
-            outcome = _judge_result(world, result, day, width, height)
+            outcome = judge_result(world, result, day, width, height)
             outcomes.append(outcome)
             if pictures and result.pose and not (outcome.success and outcome.moves <= 4):
                 _picture(
@@ -154,7 +154,7 @@ def _picture(world: World, result: PlantResult, day: int, size: tuple[int, int],
     )
 
 
-def _judge_result(world: World, result: PlantResult, day: int, width: int, height: int) -> Outcome:
+def judge_result(world: World, result: PlantResult, day: int, width: int, height: int) -> Outcome:
     if result.pose is None:  # the plant failed: nothing saved counts as nothing framed
         return Outcome(False, False, False, True, False, result.steps)
     view = View(result.pose.pan, result.pose.tilt, result.pose.zoom, width, height)
