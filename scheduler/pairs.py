@@ -53,7 +53,7 @@ from scheduler.roster import Plant
 from scheduler.site import Site
 from selfcam_data.autolabel import ImageError, load_image
 from selfcam_data.labels import LabelRow, write_labels
-from selfcam_jax.classical import ClassicalConfig, vegetation_mask
+from selfcam_jax.classical import ClassicalConfig, find_subject, vegetation_mask
 from selfcam_jax.policy import Policy
 
 log = logging.getLogger("selfcam.pairs")
@@ -84,6 +84,11 @@ NO_LABEL = "no_label"  # the SIFT estimate failed its checks
 CUT_BY_FRAME = "cut_by_frame"  # the plant touches the offset frame's edge: its centre is not where it looks
 ZOOMED_PAST = "zoomed_past"  # taken nearer than the converged view: the label's zoom would be negative
 UNREADABLE = "unreadable"  # the kept JPEG cannot be read back
+OFF_THE_PLANT = "converged_off_the_plant"  # the converged frame has no whole plant at its centre
+# A converged frame is a partner only when the vegetation analysis finds a
+# plant this near its centre (normalised): a policy that "converged" on a pot, a
+# label or empty bench would otherwise teach the model its own mistake.
+CENTRED_PLANT_WITHIN = 0.15
 TRUTH_OUTSIDE = "truth_outside"  # simulated rigs: the label lies in the frame, the truth does not (an edge case)
 
 
@@ -330,6 +335,11 @@ def _label_plant(
     except ImageError as error:
         labels.rejections.append(_rejected(centred_name, UNREADABLE, str(error)))
         return
+    problem = off_the_plant(centred)
+    if problem:
+        for frame in record["frames"]:
+            labels.rejections.append(_rejected(f"{folder.name}/{frame_name(frame['step'])}", OFF_THE_PLANT, problem))
+        return
     features = detect_features(centred, settings, centred_name)
     centred_truth = (0.0, 0.0) if truth is not None else (None, None)
     centred_row = _row(record, centred_name, (0.0, 0.0), features.size, 0, true_d=centred_truth)
@@ -414,6 +424,19 @@ def _row(
         matches=estimate.matches if estimate else None,
         inliers=estimate.inliers if estimate else None,
     )
+
+
+def off_the_plant(converged_bgr: np.ndarray) -> str:
+    """Why a converged frame cannot be trusted as centred on a plant, or "":
+    the classical policy's plant finder sees no plant, or one off the centre.
+    (Whether it is cut is not asked here: a framed plant's leaves may reach the
+    edge of a downsized frame.)"""
+    subject = find_subject(converged_bgr)
+    if subject is None or subject.source != "vegetation":
+        return "no plant found in the converged frame"
+    if max(abs(subject.dx), abs(subject.dy)) > CENTRED_PLANT_WITHIN:
+        return f"the plant nearest the converged frame's centre is at ({subject.dx:+.2f}, {subject.dy:+.2f})"
+    return ""
 
 
 def plant_cut_by_frame(image_bgr: np.ndarray, point: tuple[float, float]) -> bool:

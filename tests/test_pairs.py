@@ -18,6 +18,7 @@ from rig.rig import Pose
 from scheduler.night import PlantResult
 from scheduler.pairs import (
     LABELS_CSV,
+    OFF_THE_PLANT,
     PROVENANCE_CSV,
     STEPS_JSON,
     PairKeeper,
@@ -31,6 +32,7 @@ from scheduler.roster import Plant, load_roster
 from scheduler.runner import NightHooks, NightRequest, run_night
 from scheduler.site import load_site
 from selfcam_data.labels import read_labels
+from selfcam_jax.action import Action, DeadBands
 from selfcam_jax.classical import ClassicalPolicy
 from tests.conftest import ROSTER_TEMPLATE, SITE_TEMPLATE
 from tests.night_sites import SIX_PLANTS, SOWN, small_frames
@@ -207,3 +209,26 @@ def test_a_keeping_failure_does_not_fail_the_night(tmp_path, caplog):
         outcome = run_night(NightRequest(site, plants, NIGHT, DAY))
     assert outcome.complete and len(list((site.output / NIGHT.isoformat()).glob("*.png"))) == 3
     assert "stopped keeping for night" in caplog.text
+
+
+class WanderThenStop:
+    """A model that sends the head away from the plant, then says it is centred."""
+
+    name, model_id = "wandering-model", "wandering-model-1"
+
+    def __init__(self) -> None:
+        self.calls = 0
+
+    def __call__(self, frame_bgr, zoom_level=None) -> Action:
+        self.calls += 1
+        dx = 0.0 if self.calls % 2 == 0 else 0.35  # every plant: one move right, then "converged"
+        return Action.from_offsets(dx, 0.0, 0, DeadBands(zoom=1))
+
+
+def test_a_model_that_converged_off_the_plant_gives_no_pairs(tmp_path):
+    site, plants = _site(tmp_path, SIX_PLANTS, keep=True)
+    wandering = NightHooks(wrap_policy=lambda p: WanderThenStop())
+    outcome = run_night(NightRequest(site, plants, NIGHT, DAY), hooks=wandering)
+    assert all(r.converged and r.fallback == "" for r in outcome.results), [r.error for r in outcome.results]
+    summary = read_summary(site.output, NIGHT)
+    assert summary["pairs"] == 0 and summary["rejected"] == {OFF_THE_PLANT: 2 * len(outcome.results)}
