@@ -25,6 +25,7 @@ COMMAND_MODULES = [
     "scheduler.commands.review",
     "scheduler.commands.train",
     "scheduler.commands.eval",
+    "scheduler.commands.flywheel",
     "scheduler.commands.predict",
     "scheduler.commands.collect",
     "scheduler.commands.synth",

@@ -106,8 +106,11 @@ def make_policy(site: Site, requested: str | None = None) -> Policy:
     name = requested or site.policy.name
     if name == "classical":
         return classical_policy(site)
+    # "learned": the flywheel registry's current model (docs/flywheel.md), else the shipped one (None).
+    from scheduler.flywheel import current_model_folder  # flywheel imports this module's state_dir
+
     try:
-        return load_policy(None if name == "learned" else name)
+        return load_policy(current_model_folder(site) if name == "learned" else name)
     except (FileNotFoundError, ModuleNotFoundError) as error:
         raise bad_input("policy", f"cannot load {name!r}: {error}; use --policy classical") from None
 

@@ -6,6 +6,7 @@ tests can check that every augmentation moves the labels with the pixels."""
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -32,6 +33,36 @@ def draw_frame(
         colour = (40, 40, 200)
     frame[mask > 0] = colour
     return frame, mask
+
+
+def drawn_label(
+    dx: float,
+    dy: float,
+    width: int,
+    height: int,
+    image: str,
+    object_id: str,
+    scene_id: str,
+    is_plant: bool,
+    zoom: int,
+    source: str,
+) -> LabelRow:
+    """The label of a frame ``draw_frame`` drew: the drawn centre, rounded to the pixel as drawn."""
+    x_px = round(width / 2 + dx * width / 2) - width / 2
+    y_px = -(round(height / 2 - dy * height / 2) - height / 2)
+    return LabelRow.from_pixels(
+        x_px=x_px,
+        y_px=y_px,
+        width=width,
+        height=height,
+        image=image,
+        object_id=object_id,
+        scene_id=scene_id,
+        subset="train",
+        is_plant=is_plant,
+        zoom=zoom,
+        source=source,
+    )
 
 
 def make_dataset(
@@ -64,26 +95,8 @@ def make_dataset(
                 path = folder / root / scene / relative.name
                 path.parent.mkdir(parents=True, exist_ok=True)
                 cv2.imwrite(str(path), image)
-            # The label is the drawn centre, rounded to the pixel as drawn.
-            x_px = round(width / 2 + dx * width / 2) - width / 2
-            y_px = -(round(height / 2 - dy * height / 2) - height / 2)
-            rows.append(
-                LabelRow.from_pixels(
-                    x_px=x_px,
-                    y_px=y_px,
-                    width=width,
-                    height=height,
-                    image=relative.as_posix(),
-                    object_id=object_id,
-                    scene_id=scene,
-                    subset=subset,
-                    is_plant=is_plant,
-                    zoom=optimal,
-                    source="sim",
-                    true_dx=x_px / (width / 2),
-                    true_dy=y_px / (height / 2),
-                )
-            )
+            row = drawn_label(dx, dy, width, height, relative.as_posix(), object_id, scene, is_plant, optimal, "sim")
+            rows.append(replace(row, subset=subset, true_dx=row.dx, true_dy=row.dy))
     csv_path = folder / "labels.csv"
     write_labels(csv_path, rows)
     return csv_path
