@@ -357,3 +357,21 @@ def test_help_answers():
     result = subprocess.run(selfcam("flywheel", "--help"), env=env(), capture_output=True, text=True)
     assert result.returncode == 0
     assert "--rollback" in result.stdout and "exit code is 3" in result.stdout
+
+
+@pytest.mark.slow
+def test_the_replay_set_is_made_once_and_mixed_in(tmp_path, base_model):
+    """replay_labels = "": a simulated plants set at the model's source size, made in the state folder."""
+    site = load_site(make_site(tmp_path, "", share=0.5))
+    flywheel.adopt(site, base_model)
+    write_pairs(site.output, 1.0)
+    outcome = flywheel.run_flywheel(site, progress=False, max_steps=5)
+    replay = flywheel.state_dir(site) / "replay" / "labels.csv"
+    examples = load_examples(replay)
+    assert len(examples) >= flywheel.REPLAY_IMAGES and all(e.is_plant for e in examples)
+    assert {e.width for e in examples} == {json.loads((base_model / "model.json").read_text())["source_width"]}
+    record = flywheel.load_registry(site).models[outcome.model_id]["flywheel"]
+    assert record["examples"]["replay"] == len(examples) and record["batch"]["replay"] == 4
+    made = replay.stat().st_mtime
+    flywheel.run_flywheel(site, progress=False, max_steps=1)
+    assert replay.stat().st_mtime == made  # reused, not made again
