@@ -50,7 +50,6 @@ class FinetuneSettings:
     budget_s: float  # wall time for the steps, the first step's compilation included
     replay_share: float = 0.5  # share of each batch drawn from the replay examples
     max_steps: int | None = None  # stop after this many steps even with time left
-    batch_size: int | None = None  # None: the model's training batch size
     seed: int = 0
     quiet: bool = False  # no progress bar
 
@@ -153,7 +152,7 @@ def finetune(
     config = training_config(source, description)
     bins = BinSpec(**description.get("bins", {}))
     placement = Placement.all_devices()
-    batch_size = settings.batch_size or config.data.batch_size
+    batch_size = config.data.batch_size  # the model's training batch size
     check_batch_size(batch_size, placement, "fine-tune batch size")
     pipeline = pipeline_for(config, batch_size, bins)
     shares = batch_shares(batch_size, settings.replay_share, len(replay))
