@@ -17,7 +17,8 @@ it was promoted, and for the model in use after the night the single-frame
 direction accuracy and the closed-loop success (centred and framed within 4
 moves, bench.photo_loop's rules) on **held-out plants**: the photo world's
 test-only sources, which no model and no rule of the project is fitted on.
-The rig's own plants' success that night stands beside them. A plot of the
+The model's loop success on the rig's own plants (their next visit, the
+learned policy alone, no fallback) stands beside them. A plot of the
 curves is written to ``<out>/flywheel.png``.
 """
 
@@ -32,15 +33,15 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.photo_loop import bench_site, closed_loop, judge_result, share, single_frame
+from bench.photo_loop import bench_site, closed_loop, share, single_frame
 from rig.files import atomic_write_text
 from scheduler.flywheel import run_flywheel
 from scheduler.pairs import read_summary
-from scheduler.rigs import sim_world
 from scheduler.roster import Roster, load_roster
 from scheduler.runner import NightRequest, make_policy, run_night, sim_day
 from scheduler.site import Site, load_site
 
+MIN_PAIRS = 20  # a lab's default is 50; a small bench reaches 20 by its second or third night
 HEADER = (
     "| night | pairs kept | SIFT error median / p90 (px) | fine-tune (s) | promoted | "
     "held-out single-frame model / X / Y | held-out loop success | own plants' loop success |\n"
@@ -56,7 +57,9 @@ def rig_site(site: Site, size: tuple[int, int], seed: int, out: Path, budget_min
         site,
         site=dataclasses.replace(site.site, output=str(out / "captures"), state=str(out / "state")),
         policy=dataclasses.replace(site.policy, name="learned"),
-        flywheel=dataclasses.replace(site.flywheel, keep_pairs=True, enabled=True, budget_minutes=budget_minutes),
+        flywheel=dataclasses.replace(
+            site.flywheel, keep_pairs=True, budget_minutes=budget_minutes, min_pairs=MIN_PAIRS
+        ),
     )
 
 
@@ -69,22 +72,23 @@ def measure_night(rig: Site, held_out: Site, roster: Roster, night: dt.date, vie
     """One night of the rig, its flywheel, and the model in use measured after it."""
     day = sim_day(rig, night)
     outcome = run_night(NightRequest(rig, roster, night, day))
-    world = sim_world(rig, roster)
-    own = [judge_result(world, r, day, rig.camera.width, rig.camera.height) for r in outcome.results]
     summary = read_summary(rig.output, night)
     started = time.perf_counter()
-    flywheel = run_flywheel(rig, until=None)
-    tuned_s = time.perf_counter() - started
+    flywheel = run_flywheel(rig, progress=False)
+    flywheel_s = time.perf_counter() - started
     policy = make_policy(rig)
     right = single_frame(held_out, roster, policy, day, views, seed=held_out.sim.seed + day)
     loop = closed_loop(held_out, roster, policy, [day], max_steps)
+    own = closed_loop(rig, roster, policy, [day], max_steps)
     return {
         "night": night.isoformat(),
         "converged": sum(r.converged for r in outcome.results),
         "pairs": summary,
-        "fine_tune_s": tuned_s,
+        "fine_tune_s": flywheel.seconds,
+        "flywheel_s": flywheel_s,
         "flywheel": flywheel.describe(),
         "promoted": flywheel.promoted,
+        "heldout": flywheel.heldout,
         "model_id": policy.model_id,
         "single_frame": {
             "model": float(np.mean(right[0] | right[1])),
@@ -148,7 +152,8 @@ def main() -> None:
     print(HEADER, flush=True)
     records = []
     for index in range(args.nights):
-        records.append(measure_night(rig, held_out, roster, first + dt.timedelta(days=index), args.views, args.max_steps))
+        night = first + dt.timedelta(days=index)
+        records.append(measure_night(rig, held_out, roster, night, args.views, args.max_steps))
         print(table_row(records[-1]), flush=True)
         atomic_write_text(args.out / "flywheel.json", json.dumps(records, indent=1) + "\n")
         plot(records, args.out / "flywheel.png")

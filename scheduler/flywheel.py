@@ -11,6 +11,10 @@ The model registry lives in the site's state folder::
     <state>/replay/                  the simulated replay set, made once when [flywheel] replay_labels = ""
     <state>/flywheel.lock            held while a fine-tune runs
 
+A fine-tune also holds the rig lock (``rig.lock``), as a night does: the two
+never overlap, and a night that comes waits for it (the service stops it
+first, scheduler/flywheel_job.py).
+
 ``current`` null means the model shipped with selfcam. registry.json is
 rewritten atomically and only after a model folder is complete, so a
 fine-tune stopped or killed at any moment leaves the registry, and with it the
@@ -31,7 +35,7 @@ from pathlib import Path
 from typing import Any
 
 from rig.files import atomic_write_text
-from scheduler.locks import exclusive
+from scheduler.locks import RIG_LOCK, exclusive
 from scheduler.runner import state_dir
 from scheduler.site import Site
 from selfcam_data.labels import LabelRow, read_labels, write_labels
@@ -319,7 +323,7 @@ def run_flywheel(
     max_steps: int | None = None,
 ) -> FlywheelOutcome:
     """Fine-tune, evaluate, promote or not (module doc). Raises locks.Busy
-    when another flywheel runs for this site."""
+    when another flywheel runs for this site, or a night drives the rig."""
     outcome = FlywheelOutcome()
     rows = gather_pairs(site.output)
     outcome.pairs = len(rows)
@@ -334,7 +338,7 @@ def run_flywheel(
         outcome.skipped = split
         return outcome
     outcome.split = split
-    with _flywheel_lock(site):
+    with _flywheel_lock(site), exclusive(state_dir(site) / RIG_LOCK, "selfcam flywheel (a fine-tune)"):
         registry = load_registry(site)
         outcome.removed = _remove_leftovers(site, registry)
         _fine_tune_and_judge(site, registry, split, outcome, until, should_stop, progress, budget_minutes, max_steps)

@@ -22,8 +22,6 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from apscheduler.triggers.cron import CronTrigger
-
 FLYWHEEL_LOG = "flywheel.log"
 KILL_AFTER_S = 60.0  # a child that ignores SIGTERM this long is killed
 STOPPED_EXIT = 3  # `selfcam flywheel`'s exit status when it was asked to stop
@@ -49,15 +47,24 @@ class FlywheelRun:
         ) + f" after {self.seconds:.0f} s"
 
 
-def flywheel_deadline(trigger: CronTrigger, margin_minutes: float, now: dt.datetime) -> dt.datetime | None:
-    """When the flywheel must have stopped: ``margin_minutes`` before the next
-    night; None when the schedule has no next night."""
-    fire = trigger.get_next_fire_time(None, now)
-    return None if fire is None else fire - dt.timedelta(minutes=margin_minutes)
+def flywheel_deadline(next_night: dt.datetime, margin_minutes: float) -> dt.datetime:
+    """When the flywheel must have stopped: ``margin_minutes`` before the next night."""
+    return next_night - dt.timedelta(minutes=margin_minutes)
 
 
-def flywheel_command(site_path: Path, until: dt.datetime) -> list[str]:
-    return [sys.executable, "-m", "scheduler.cli", "flywheel", "--site", str(site_path), "--until", until.isoformat()]
+def flywheel_command(site_path: Path, next_night: dt.datetime) -> list[str]:
+    """The child: it plans its own fine-tune to end the site's margin before ``next_night``."""
+    return [
+        sys.executable,
+        "-m",
+        "scheduler.cli",
+        "flywheel",
+        "--site",
+        str(site_path),
+        "--until",
+        next_night.isoformat(),
+        "--quiet",
+    ]
 
 
 def run_flywheel_child(

@@ -242,8 +242,11 @@ def queue_flywheel(site: Site, state: Path) -> None:
     """Add the one-off flywheel job to the running scheduler's store, to run
     now; it may start late (after a restart) only until its deadline."""
     scheduler, now = _Process.scheduler, dt.datetime.now(site.timezone)
-    deadline = flywheel_deadline(night_trigger(site), site.flywheel.margin_minutes, now)
-    if scheduler is None or deadline is None or deadline <= now:
+    next_night = night_trigger(site).get_next_fire_time(None, now)
+    if scheduler is None or next_night is None:
+        return
+    deadline = flywheel_deadline(next_night, site.flywheel.margin_minutes)
+    if deadline <= now:
         return
     scheduler.add_job(
         FLYWHEEL_FUNC,
@@ -266,13 +269,15 @@ def scheduled_flywheel(site_path: str, state: str) -> None:
     started = dt.datetime.now(dt.UTC)
     record: dict[str, Any] = {"started": started.isoformat(timespec="seconds"), "site": site_path}
     site = load_site(site_path)
-    deadline = flywheel_deadline(night_trigger(site), site.flywheel.margin_minutes, dt.datetime.now(site.timezone))
-    if deadline is None or deadline <= dt.datetime.now(site.timezone):
+    now = dt.datetime.now(site.timezone)
+    next_night = night_trigger(site).get_next_fire_time(None, now)
+    deadline = None if next_night is None else flywheel_deadline(next_night, site.flywheel.margin_minutes)
+    if next_night is None or deadline is None or deadline <= now:
         record["result"] = "not run: the next night is too near"
     else:
         record["until"] = deadline.isoformat()
         run = run_flywheel_child(
-            flywheel_command(site.path, deadline), Path(state) / FLYWHEEL_LOG, deadline, _why_stop_flywheel
+            flywheel_command(site.path, next_night), Path(state) / FLYWHEEL_LOG, deadline, _why_stop_flywheel
         )
         record.update(result=run.describe(), returncode=run.returncode, stopped=run.stopped, killed=run.killed)
     log.info("flywheel: %s (its log: %s)", record["result"], Path(state) / FLYWHEEL_LOG)

@@ -37,9 +37,10 @@ def python(code: str) -> list[str]:
 
 
 def test_the_deadline_is_the_margin_before_the_next_night():
-    trigger = CronTrigger(hour=22, minute=0, timezone=ZONE)
-    now = dt.datetime(2026, 12, 17, 23, 30, tzinfo=ZONE)
-    assert flywheel_deadline(trigger, 15, now) == dt.datetime(2026, 12, 18, 21, 45, tzinfo=ZONE)
+    next_night = CronTrigger(hour=22, minute=0, timezone=ZONE).get_next_fire_time(
+        None, dt.datetime(2026, 12, 17, 23, 30, tzinfo=ZONE)
+    )
+    assert flywheel_deadline(next_night, 15) == dt.datetime(2026, 12, 18, 21, 45, tzinfo=ZONE)
 
 
 def test_a_child_that_finishes_is_left_alone(tmp_path: Path):

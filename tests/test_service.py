@@ -22,18 +22,23 @@ from apscheduler.triggers.cron import CronTrigger
 
 from scheduler.captures import CaptureStore
 from scheduler.cli import main
+from scheduler.flywheel_job import FLYWHEEL_LOG
 from scheduler.journal import Journal, audit_night
 from scheduler.locks import RIG_LOCK, exclusive, holder
 from scheduler.runner import state_dir
 from scheduler.service import (
+    FLYWHEEL_JOB_ID,
     JOB_ID,
     JOBS_DB,
+    LAST_FLYWHEEL,
+    _Process,
     job_store,
     last_fire_time,
     missed_night,
     new_scheduler,
     night_trigger,
     register_night_job,
+    scheduled_night,
     stored_job,
 )
 from scheduler.site import load_site
@@ -296,3 +301,35 @@ def test_the_service_runs_a_missed_night_stops_on_sigterm_and_takes_it_up_on_res
     assert text.count("serving test-bench") == 2 and text.count("scheduler stopped") == 2
     assert "received SIGTERM" in text and "not completed; running it now" in text
     assert holder(state_dir(site) / "scheduler.lock") is None
+
+
+def test_a_finished_night_queues_the_flywheel_in_the_store_and_it_runs_on_its_own_thread(sim_site):
+    """With [flywheel] enabled, the night's job adds the one-off flywheel job to
+    the same SQLite store; it runs the real `selfcam flywheel` as a child on
+    the flywheel's own executor (here too few pairs: it says so and exits 0)."""
+    fire = minutes_ago(5)
+    site_path = scheduled_site(sim_site, fire)
+    site_path.write_text(site_path.read_text() + "\n[flywheel]\nkeep_pairs = true\nenabled = true\nmin_pairs = 1000\n")
+    site = load_site(site_path)
+    state = state_dir(site)
+    scheduler = new_scheduler(site, state, BackgroundScheduler)
+    ran = threading.Event()
+    scheduler.add_listener(
+        lambda event: ran.set() if event.job_id == FLYWHEEL_JOB_ID else None, EVENT_JOB_EXECUTED | EVENT_JOB_ERROR
+    )
+    scheduler.start(paused=True)
+    _Process.scheduler = scheduler
+    try:
+        scheduled_night(str(site_path), str(state), fire.isoformat())
+        job = scheduler.get_job(FLYWHEEL_JOB_ID)
+        assert job is not None and job.executor == "flywheel"
+        assert job_store(state).lookup_job(FLYWHEEL_JOB_ID) is not None  # in the SQLite store, beside the night's
+        scheduler.resume()
+        assert ran.wait(120)
+    finally:
+        _Process.scheduler = None
+        scheduler.shutdown(wait=True)
+    record = json.loads((state / LAST_FLYWHEEL).read_text())
+    assert record["result"].startswith("finished") and record["returncode"] == 0, record
+    assert "fewer than [flywheel] min_pairs = 1000" in (state / FLYWHEEL_LOG).read_text()
+    assert (site.output / "pairs" / fire.date().isoformat() / "labels.csv").is_file()

@@ -25,7 +25,9 @@ can bring the previous one back.
 The fine-tune runs for [flywheel] budget_minutes, and stops
 [flywheel] margin_minutes before --until. SIGTERM (or Ctrl-C) stops it
 cleanly: the model in use and the registry are untouched, nothing
-half-written is left, and the exit code is 3.
+half-written is left, and the exit code is 3. It holds the rig lock while
+it fine-tunes, as a night does: while a night drives the rig it does not
+start (exit 1).
 
 examples:
   selfcam flywheel --site configs/site.toml
@@ -88,7 +90,7 @@ def run(args: argparse.Namespace) -> int:
             site, until=until, should_stop=stop, progress=not args.quiet, budget_minutes=args.budget_minutes
         )
     except Busy as error:
-        print(f"error: another flywheel runs for this site: {error}", file=sys.stderr)
+        print(f"error: the rig or the registry is busy: {error}", file=sys.stderr)
         return 1
     print(outcome.describe())
     return EXIT_STOPPED if outcome.stopped else 0
