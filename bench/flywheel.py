@@ -126,6 +126,8 @@ def plot(records: list[dict], path: Path) -> None:
     left.legend(fontsize=8)
     right.bar(nights, [r["pairs"].get("pairs", 0) for r in records], color="tab:green")
     right.set(xlabel="night", ylabel="pairs kept", title="labelled pairs per night")
+    for axes in (left, right):
+        axes.set_xticks(nights)
     figure.tight_layout()
     figure.savefig(path, dpi=110)
     plt.close(figure)
