@@ -18,9 +18,13 @@ of the nightly run when a learned model misbehaves:
    not the subject.
 4. The offset of its bounding-box centre gives (dx, dy); its extent gives the
    zoom level that frames it (rig.zoom.framing_level, the same rule the
-   simulator's truth uses). It zooms in only once the subject is near the
-   centre (the thesis's gate on zoom labels), and zooms out whenever the
+   simulator's truth uses). It zooms in once the subject is well inside the
+   frame (the thesis's gate on zoom labels, wide enough that the move which
+   centres an uncut subject also zooms in on it), and zooms out whenever the
    subject's pixels touch the frame's edge, so it does not end on a cut plant.
+5. Zoomed in, the pan and tilt dead-bands are the same angle as at zoom 0
+   (a larger share of the frame), up to a ceiling inside what counts as
+   centred: a smaller step is one the gimbal may not make.
 """
 
 from __future__ import annotations
