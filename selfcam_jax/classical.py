@@ -18,9 +18,8 @@ of the nightly run when a learned model misbehaves:
    not the subject.
 4. The offset of its bounding-box centre gives (dx, dy); its extent gives the
    zoom level that frames it (rig.zoom.framing_level, the same rule the
-   simulator's truth uses). It zooms in once the subject is well inside the
-   frame (the thesis's gate on zoom labels, wide enough that the move which
-   centres an uncut subject also zooms in on it), and zooms out whenever the
+   simulator's truth uses). It zooms in only once the subject is near the
+   centre (the thesis's gate on zoom labels), and zooms out whenever the
    subject's pixels touch the frame's edge, so it does not end on a cut plant.
 5. Zoomed in, the pan and tilt dead-bands are the same angle as at zoom 0
    (a larger share of the frame), up to a ceiling inside what counts as
@@ -53,9 +52,10 @@ class ClassicalConfig:
     min_area: float = 0.0005  # smaller regions (share of the frame) are specks of noise
     grow_fraction: float = 0.01  # leaves this close (share of the width) to the plant belong to it
     body_share: float = 0.002  # a plant is as near the centre as this many of its pixels (share of the frame)
-    # Zoom only when |dx|, |dy| are below these: the pan of the same move centres
-    # the subject, and an uncut subject this far in has its extent seen whole.
-    zoom_gate: tuple[float, float] = (0.6, 0.8)
+    # Zoom only when |dx|, |dy| are below these. A wider gate (0.6, 0.8), zooming
+    # in the move that centres, saved moves on real plants but lost a plant of
+    # the procedural bench (docs/real-plants.md, Results).
+    zoom_gate: tuple[float, float] = (0.25, 0.5)
     edge_zoom_out: int = 2  # levels out per step while the subject touches the frame's edge
     fill: float = 0.72  # a little under the framing rule's 0.8: the mask misses faint leaf edges
     max_centre_band: float = 0.03  # the zoomed-in pan/tilt dead-band's ceiling, well inside 0.05 (centred)

@@ -23,20 +23,13 @@ def leafy_frame(centre: tuple[int, int], radius: int, size=(360, 640), backgroun
 
 
 def test_a_plant_right_of_and_above_centre_gives_positive_offsets():
-    frame = leafy_frame((590, 120), 40)
+    frame = leafy_frame((480, 120), 40)
     subject = find_subject(frame)
-    assert subject.dx == pytest.approx((590 - 320) / 320, abs=0.03)
+    assert subject.dx == pytest.approx((480 - 320) / 320, abs=0.03)
     assert subject.dy == pytest.approx(-(120 - 180) / 180, abs=0.05)
     action = load_policy("classical")(frame, zoom_level=0)
     assert (action.pan_dir, action.tilt_dir) == (POSITIVE, POSITIVE)
     assert action.dz == 0  # too far off centre to zoom yet (the thesis's gate)
-
-
-def test_a_plant_well_inside_the_frame_is_centred_and_zoomed_in_one_move():
-    frame = leafy_frame((430, 130), 36)  # dx ≈ 0.34, dy ≈ 0.28: inside the gate, not cut
-    action = load_policy("classical")(frame, zoom_level=0)
-    assert (action.pan_dir, action.tilt_dir) == (POSITIVE, POSITIVE)
-    assert action.dz > 1 and action.zoom_dir == POSITIVE
 
 
 def test_zoomed_in_a_centring_step_the_gimbal_cannot_make_is_no_move():
