@@ -21,9 +21,6 @@ of the nightly run when a learned model misbehaves:
    simulator's truth uses). It zooms in only once the subject is near the
    centre (the thesis's gate on zoom labels), and zooms out whenever the
    subject's pixels touch the frame's edge, so it does not end on a cut plant.
-5. Zoomed in, the pan and tilt dead-bands are the same angle as at zoom 0
-   (a larger share of the frame), up to a ceiling inside what counts as
-   centred: a smaller step is one the gimbal may not make.
 """
 
 from __future__ import annotations
@@ -33,7 +30,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from rig.zoom import clamp_level, focal_scale, framing_level
+from rig.zoom import clamp_level, framing_level
 from selfcam_jax.action import Action, DeadBands
 
 WORK_WIDTH = 320  # the analysis runs on a downscaled copy: faster, and noise-robust
@@ -52,13 +49,9 @@ class ClassicalConfig:
     min_area: float = 0.0005  # smaller regions (share of the frame) are specks of noise
     grow_fraction: float = 0.01  # leaves this close (share of the width) to the plant belong to it
     body_share: float = 0.002  # a plant is as near the centre as this many of its pixels (share of the frame)
-    # Zoom only when |dx|, |dy| are below these. A wider gate (0.6, 0.8), zooming
-    # in the move that centres, saved moves on real plants but lost a plant of
-    # the procedural bench (docs/real-plants.md, Results).
-    zoom_gate: tuple[float, float] = (0.25, 0.5)
+    zoom_gate: tuple[float, float] = (0.25, 0.5)  # zoom only when |dx|, |dy| are below these
     edge_zoom_out: int = 2  # levels out per step while the subject touches the frame's edge
     fill: float = 0.72  # a little under the framing rule's 0.8: the mask misses faint leaf edges
-    max_centre_band: float = 0.03  # the zoomed-in pan/tilt dead-band's ceiling, well inside 0.05 (centred)
     # Green non-plants (judged on regions of at least shape_area of the frame):
     shape_area: float = 0.002
     max_rect_fill: float = 0.86  # leaves never fill their rotated bounding rectangle this well
@@ -95,22 +88,10 @@ class ClassicalPolicy:
         if subject is None:
             return Action.from_offsets(0.0, 0.0, 0, self.bands, saliency_found=False)
         dz = self._zoom_step(subject, level)
-        bands = self.bands_at(level)
         if subject.cut_off and dz < 0:
             # Past the zoom dead-band on purpose: a cut plant is never "framed".
-            return Action.from_offsets(subject.dx, subject.dy, min(dz, -(bands.zoom + 1)), bands)
-        return Action.from_offsets(subject.dx, subject.dy, dz, bands)
-
-    def bands_at(self, level: int) -> DeadBands:
-        """The pan and tilt dead-bands at a zoom level: the given ones hold an
-        angle at zoom 0, and the same angle is ``focal_scale`` times more of a
-        zoomed frame. Zoomed in, an offset under the given band is a step the
-        gimbal may not make at all, so a fixed band would hover around a plant
-        that is centred already; the ceiling keeps the band inside what is
-        judged centred."""
-        scale, ceiling = focal_scale(level), self.config.max_centre_band
-        x, y = (max(band, min(band * scale, ceiling)) for band in (self.bands.x, self.bands.y))
-        return DeadBands(x=x, y=y, zoom=self.bands.zoom)
+            return Action.from_offsets(subject.dx, subject.dy, min(dz, -(self.bands.zoom + 1)), self.bands)
+        return Action.from_offsets(subject.dx, subject.dy, dz, self.bands)
 
     def _zoom_step(self, subject: Subject, level: int) -> int:
         if subject.cut_off:

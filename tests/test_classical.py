@@ -8,8 +8,8 @@ import pytest
 
 from rig.sim.world import View, World, WorldConfig
 from selfcam_jax import load_policy
-from selfcam_jax.action import NEGATIVE, NONE, POSITIVE, DeadBands
-from selfcam_jax.classical import ClassicalPolicy, find_subject
+from selfcam_jax.action import NEGATIVE, NONE, POSITIVE
+from selfcam_jax.classical import find_subject
 
 
 def leafy_frame(centre: tuple[int, int], radius: int, size=(360, 640), background=(120, 130, 150)) -> np.ndarray:
@@ -30,22 +30,6 @@ def test_a_plant_right_of_and_above_centre_gives_positive_offsets():
     action = load_policy("classical")(frame, zoom_level=0)
     assert (action.pan_dir, action.tilt_dir) == (POSITIVE, POSITIVE)
     assert action.dz == 0  # too far off centre to zoom yet (the thesis's gate)
-
-
-def test_zoomed_in_a_centring_step_the_gimbal_cannot_make_is_no_move():
-    frame = leafy_frame((328, 180), 120)  # dx = 0.025: over the site's 1/60, under the zoomed band
-    assert find_subject(frame).dx == pytest.approx(0.025, abs=0.004)
-    policy = load_policy("classical")
-    assert policy(frame, zoom_level=0).pan_dir == POSITIVE
-    assert policy(frame, zoom_level=16).pan_dir == NONE
-
-
-def test_the_zoomed_band_grows_with_the_focal_length_up_to_its_ceiling():
-    policy = ClassicalPolicy(bands=DeadBands(x=0.01, y=0.04, zoom=1))
-    assert policy.bands_at(0) == DeadBands(x=0.01, y=0.04, zoom=1)
-    assert policy.bands_at(10).x == pytest.approx(0.02)  # twice the focal length, twice the share
-    assert policy.bands_at(16).x == pytest.approx(policy.config.max_centre_band)
-    assert policy.bands_at(16).y == 0.04  # a wider given band is kept
 
 
 def test_a_centred_small_plant_asks_to_zoom_in_to_frame_it():
