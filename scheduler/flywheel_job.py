@@ -81,7 +81,6 @@ def run_flywheel_child(
     log_path.parent.mkdir(parents=True, exist_ok=True)
     with log_path.open("ab") as log:
         child = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT)
-        stopped = ""
         while child.poll() is None:
             stopped = "deadline" if dt.datetime.now(deadline.tzinfo) >= deadline else why_stop()
             if stopped:

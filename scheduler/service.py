@@ -281,8 +281,7 @@ def scheduled_flywheel(site_path: str, state: str) -> None:
         )
         record.update(result=run.describe(), returncode=run.returncode, stopped=run.stopped, killed=run.killed)
     log.info("flywheel: %s (its log: %s)", record["result"], Path(state) / FLYWHEEL_LOG)
-    record["ended"] = dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
-    atomic_write_text(Path(state) / LAST_FLYWHEEL, json.dumps(record, indent=2) + "\n")
+    _write_last_job(Path(state), record, LAST_FLYWHEEL)
 
 
 def _why_stop_flywheel() -> str:
@@ -318,9 +317,10 @@ def _outcome_record(outcome: NightOutcome) -> dict[str, Any]:
     }
 
 
-def _write_last_job(state: Path, record: dict[str, Any]) -> None:
+def _write_last_job(state: Path, record: dict[str, Any], name: str = LAST_JOB) -> None:
+    """How the last job (the night's, or the flywheel's) ended, for --status."""
     record["ended"] = dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
-    atomic_write_text(state / LAST_JOB, json.dumps(record, indent=2) + "\n")
+    atomic_write_text(state / name, json.dumps(record, indent=2) + "\n")
 
 
 class LogWatcher(NightWatcher):
