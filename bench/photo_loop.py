@@ -29,6 +29,7 @@ import argparse
 import dataclasses
 import statistics
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -165,22 +166,30 @@ def single_frame(site: Site, roster: Roster, policy, day: int, views: int, seed:
     """Per random view around each plant: whether the policy's pan and tilt
     directions match the truth's (rows: pan right, tilt right)."""
     world = sim_world(site, roster)
-    width, height = site.camera.width, site.camera.height
     bands, rng = DeadBands(), np.random.default_rng(seed)
     right = []
+    for plant_id, view in views_around(world, roster, day, views, rng, (site.camera.width, site.camera.height)):
+        truth = world.truth(view, day, plant_id)
+        action = policy(world.render(view, day, rng), view.zoom)
+        right.append(
+            (
+                action.pan_dir == bands.direction(truth.dx, bands.x),
+                action.tilt_dir == bands.direction(truth.dy, bands.y),
+            )
+        )
+    return np.array(right, bool).T
+
+
+def views_around(
+    world: World, roster: Roster, day: int, views: int, rng: np.random.Generator, size: tuple[int, int]
+) -> Iterator[tuple[str, View]]:
+    """Random views around each roster plant's centring pose (±3° pan, ±2°
+    tilt, zoom 0–8). A generator, so a caller that renders with the same
+    ``rng`` between draws gets the same frames as every other caller."""
     for plant in roster.enabled:
         pan0, tilt0 = world.centring_pose(plant.id, day)
         for _ in range(views):
-            view = View(pan0 + rng.uniform(-3, 3), tilt0 + rng.uniform(-2, 2), int(rng.integers(0, 9)), width, height)
-            truth = world.truth(view, day, plant.id)
-            action = policy(world.render(view, day, rng), view.zoom)
-            right.append(
-                (
-                    action.pan_dir == bands.direction(truth.dx, bands.x),
-                    action.tilt_dir == bands.direction(truth.dy, bands.y),
-                )
-            )
-    return np.array(right, bool).T
+            yield plant.id, View(pan0 + rng.uniform(-3, 3), tilt0 + rng.uniform(-2, 2), int(rng.integers(0, 9)), *size)
 
 
 def bench_site(site: Site, world: str, plants: str, size: tuple[int, int], seed: int) -> Site:

@@ -102,15 +102,30 @@ class ClassicalPolicy:
         return framing_level(subject.extent_w, subject.extent_h, level, self.config.fill) - level
 
 
-def find_subject(frame_bgr: np.ndarray, config: ClassicalConfig = ClassicalConfig()) -> Subject | None:
+@dataclass(frozen=True)
+class SubjectPixels:
+    """What the policy sees in a frame, at its working size (``WORK_WIDTH`` across)."""
+
+    mask: np.ndarray  # uint8 0/255: every plant pixel found (or the spectral-residual fallback's)
+    region: np.ndarray | None  # bool: the subject plant's pixels; None when there is none
+    source: str  # "vegetation" or "spectral-residual"
+
+
+def subject_pixels(frame_bgr: np.ndarray, config: ClassicalConfig = ClassicalConfig()) -> SubjectPixels:
+    """The plant mask of a frame and, within it, the plant nearest the centre."""
     small = normalise_exposure(_downscale(frame_bgr))
     mask, source = plant_mask(small, config), "vegetation"
     if np.count_nonzero(mask) < config.min_green_share * mask.size:
         mask, source = spectral_residual_mask(small), "spectral-residual"
-    region = nearest_plant(mask, config)
+    return SubjectPixels(mask, nearest_plant(mask, config), source)
+
+
+def find_subject(frame_bgr: np.ndarray, config: ClassicalConfig = ClassicalConfig()) -> Subject | None:
+    pixels = subject_pixels(frame_bgr, config)
+    region, source = pixels.region, pixels.source
     if region is None:
         return None
-    height, width = mask.shape
+    height, width = region.shape
     ys, xs = np.nonzero(region)
     x0, x1, y0, y1 = xs.min(), xs.max() + 1, ys.min(), ys.max() + 1
     cut = bool(x0 <= 0 or y0 <= 0 or x1 >= width or y1 >= height)

@@ -14,7 +14,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
-from tiny_dataset import make_dataset
+from tiny_dataset import make_dataset, tiny_config
 
 from selfcam_jax.config import config_from_toml_text, config_to_toml, load_config
 from selfcam_jax.train import RunOptions, lr_schedule, train
@@ -23,39 +23,10 @@ from validation.problems import BadInput
 REPO = Path(__file__).resolve().parents[1]
 PRESETS = sorted((REPO / "configs" / "train").rglob("*.toml"))
 
-TINY = """
-[data]
-labels = "{labels}"
-image_size = 32
-batch_size = 4
-workers = 1
-
-[saliency]
-enabled = {saliency}
-backbone = "resnet18"
-width = 0.0625
-epochs = 1
-batch_size = 4
-
-[network]
-arch = "resnet18"
-width = 0.0625
-
-[train]
-epochs = {epochs}
-lr = 0.02
-"""
-
 
 @pytest.fixture(scope="module")
 def labels(tmp_path_factory) -> Path:
     return make_dataset(tmp_path_factory.mktemp("tiny"), objects=6, views=4, test_objects=1)
-
-
-def tiny_config(folder: Path, labels: Path, saliency: bool = False, epochs: int = 2):
-    path = folder / "tiny.toml"
-    path.write_text(TINY.format(labels=labels, saliency="true" if saliency else "false", epochs=epochs))
-    return load_config(path)
 
 
 def test_every_preset_loads():

@@ -14,6 +14,7 @@ import numpy as np
 
 from rig.zoom import framing_level
 from selfcam_data.labels import LabelRow, write_labels
+from selfcam_jax.config import TrainConfig, load_config
 
 
 def draw_frame(
@@ -100,3 +101,35 @@ def make_dataset(
     csv_path = folder / "labels.csv"
     write_labels(csv_path, rows)
     return csv_path
+
+
+# A training preset shrunk to 32 px and 1/16 width, for these data sets.
+TINY_PRESET = """
+[data]
+labels = "{labels}"
+image_size = 32
+batch_size = 4
+workers = 1
+
+[saliency]
+enabled = {saliency}
+backbone = "resnet18"
+width = 0.0625
+epochs = 1
+batch_size = 4
+
+[network]
+arch = "resnet18"
+width = 0.0625
+
+[train]
+epochs = {epochs}
+lr = 0.02
+"""
+
+
+def tiny_config(folder: Path, labels: Path, saliency: bool = False, epochs: int = 2) -> TrainConfig:
+    """The tiny preset written to ``folder/tiny.toml`` and loaded."""
+    path = folder / "tiny.toml"
+    path.write_text(TINY_PRESET.format(labels=labels, saliency="true" if saliency else "false", epochs=epochs))
+    return load_config(path)
