@@ -90,15 +90,19 @@ def at_size(mask: np.ndarray, size: int) -> np.ndarray:
 
 @dataclass
 class Sheet:
-    """The first frames with their maps, for the docs: frame with the subject
-    outlined, the saliency map, the classical subject."""
+    """One frame of each of the first plants, for the docs: the frame with the
+    subject outlined, the saliency map, the classical subject."""
 
     size: int
     tiles: list[np.ndarray] = field(default_factory=list)
+    plants: set[str] = field(default_factory=set)
 
-    def add(self, frame_s: np.ndarray, subject: np.ndarray, saliency: np.ndarray, classical: np.ndarray) -> None:
-        if len(self.tiles) >= SHEET_FRAMES:
+    def add(
+        self, plant_id: str, frame_s: np.ndarray, subject: np.ndarray, saliency: np.ndarray, classical: np.ndarray
+    ) -> None:
+        if len(self.tiles) >= SHEET_FRAMES or plant_id in self.plants:
             return
+        self.plants.add(plant_id)
         outlined = frame_s.copy()
         contours, _ = cv2.findContours((subject > 0).astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
         cv2.drawContours(outlined, contours, -1, (255, 0, 255), 1)
@@ -143,12 +147,12 @@ class Scores:
 
 
 def bench_frames(site: Site, roster: Roster, day: int, views: int, seed: int) -> Iterator[tuple]:
-    """(frame, view, subject mask, every plant's mask) of the single-frame draws."""
+    """(plant id, frame, view, subject mask, every plant's mask) of the single-frame draws."""
     world = sim_world(site, roster)
     rng = np.random.default_rng(seed)
     for plant_id, view in views_around(world, roster, day, views, rng, (site.camera.width, site.camera.height)):
         frame = world.render(view, day, rng)
-        yield frame, view, world.saliency_mask(view, day, [plant_id]), world.saliency_mask(view, day)
+        yield plant_id, frame, view, world.saliency_mask(view, day, [plant_id]), world.saliency_mask(view, day)
 
 
 def load_saliency_model(parser: argparse.ArgumentParser, folder: Path) -> LearnedPolicy:
@@ -183,12 +187,13 @@ def main() -> None:
     with tqdm(total=len(args.seeds) * len(roster.enabled) * args.views, desc="frames", unit="frame") as bar:
         for seed in args.seeds:
             seeded = bench_site(site, args.world, args.plants, size, seed)
-            for frame, view, subject_full, plants_full in bench_frames(seeded, roster, args.day, args.views, seed):
+            frames = bench_frames(seeded, roster, args.day, args.views, seed)
+            for plant_id, frame, view, subject_full, plants_full in frames:
                 subject, plants = at_size(subject_full, model.image_size), at_size(plants_full, model.image_size)
                 saliency, region = scores.judge(model, frame, view.zoom, subject, plants)
                 if sheet is not None:
                     squashed = cv2.resize(frame, (model.image_size,) * 2, interpolation=cv2.INTER_AREA)
-                    sheet.add(squashed, subject, saliency, region)
+                    sheet.add(plant_id, squashed, subject, saliency, region)
                 bar.update()
     if sheet is not None:
         sheet.write(args.sheet)
