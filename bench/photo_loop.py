@@ -165,12 +165,10 @@ def judge_result(world: World, result: PlantResult, day: int, width: int, height
 def single_frame(site: Site, roster: Roster, policy, day: int, views: int, seed: int) -> np.ndarray:
     """Per random view around each plant: whether the policy's pan and tilt
     directions match the truth's (rows: pan right, tilt right)."""
-    world = sim_world(site, roster)
-    bands, rng = DeadBands(), np.random.default_rng(seed)
-    right = []
-    for plant_id, view in views_around(world, roster, day, views, rng, (site.camera.width, site.camera.height)):
+    bands, right = DeadBands(), []
+    for world, plant_id, view, frame in rendered_views(site, roster, day, views, seed):
         truth = world.truth(view, day, plant_id)
-        action = policy(world.render(view, day, rng), view.zoom)
+        action = policy(frame, view.zoom)
         right.append(
             (
                 action.pan_dir == bands.direction(truth.dx, bands.x),
@@ -180,16 +178,20 @@ def single_frame(site: Site, roster: Roster, policy, day: int, views: int, seed:
     return np.array(right, bool).T
 
 
-def views_around(
-    world: World, roster: Roster, day: int, views: int, rng: np.random.Generator, size: tuple[int, int]
-) -> Iterator[tuple[str, View]]:
-    """Random views around each roster plant's centring pose (±3° pan, ±2°
-    tilt, zoom 0–8). A generator, so a caller that renders with the same
-    ``rng`` between draws gets the same frames as every other caller."""
+def rendered_views(
+    site: Site, roster: Roster, day: int, views: int, seed: int
+) -> Iterator[tuple[World, str, View, np.ndarray]]:
+    """(world, plant id, view, frame) of random views around each roster
+    plant's centring pose (±3° pan, ±2° tilt, zoom 0–8), drawn and rendered
+    from one ``seed``: every single-frame benchmark sees the same frames."""
+    world = sim_world(site, roster)
+    rng = np.random.default_rng(seed)
+    size = (site.camera.width, site.camera.height)
     for plant in roster.enabled:
         pan0, tilt0 = world.centring_pose(plant.id, day)
         for _ in range(views):
-            yield plant.id, View(pan0 + rng.uniform(-3, 3), tilt0 + rng.uniform(-2, 2), int(rng.integers(0, 9)), *size)
+            view = View(pan0 + rng.uniform(-3, 3), tilt0 + rng.uniform(-2, 2), int(rng.integers(0, 9)), *size)
+            yield world, plant.id, view, world.render(view, day, rng)
 
 
 def bench_site(site: Site, world: str, plants: str, size: tuple[int, int], seed: int) -> Site:

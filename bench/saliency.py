@@ -39,13 +39,13 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from bench.photo_loop import bench_site, views_around
+from bench.photo_loop import bench_site, rendered_views
 from rig.files import atomic_write_image
-from scheduler.rigs import sim_world
 from scheduler.roster import Roster, load_roster
 from scheduler.site import Site, load_site
 from selfcam_jax.classical import subject_pixels
 from selfcam_jax.learned import LearnedPolicy
+from validation.problems import BadInput
 
 BINARY_AT = 0.5
 SHEET_FRAMES = 8
@@ -93,7 +93,6 @@ class Sheet:
     """One frame of each of the first plants, for the docs: the frame with the
     subject outlined, the saliency map, the classical subject."""
 
-    size: int
     tiles: list[np.ndarray] = field(default_factory=list)
     plants: set[str] = field(default_factory=set)
 
@@ -148,17 +147,15 @@ class Scores:
 
 def bench_frames(site: Site, roster: Roster, day: int, views: int, seed: int) -> Iterator[tuple]:
     """(plant id, frame, view, subject mask, every plant's mask) of the single-frame draws."""
-    world = sim_world(site, roster)
-    rng = np.random.default_rng(seed)
-    for plant_id, view in views_around(world, roster, day, views, rng, (site.camera.width, site.camera.height)):
-        frame = world.render(view, day, rng)
+    for world, plant_id, view, frame in rendered_views(site, roster, day, views, seed):
         yield plant_id, frame, view, world.saliency_mask(view, day, [plant_id]), world.saliency_mask(view, day)
 
 
 def load_saliency_model(parser: argparse.ArgumentParser, folder: Path) -> LearnedPolicy:
-    if not (folder / "model.json").is_file():
-        parser.error(f"--model {folder}: no model.json there; give a run folder of `selfcam train`")
-    model = LearnedPolicy.from_checkpoint(folder)
+    try:
+        model = LearnedPolicy.from_checkpoint(folder)
+    except (FileNotFoundError, BadInput) as error:
+        parser.error(f"--model {folder}: {error}")
     if model.model.saliency is None:
         parser.error(f'--model {folder}: this model has no saliency net ({folder / "model.json"}: "saliency": null)')
     return model
@@ -182,7 +179,7 @@ def main() -> None:
     site = load_site(args.site)
     roster = load_roster(site.roster_path, site.limits)
     size = tuple(int(v) for v in args.size.lower().split("x"))
-    sheet = Sheet(model.image_size) if args.sheet else None
+    sheet = Sheet() if args.sheet else None
     scores, started = Scores(), time.perf_counter()
     with tqdm(total=len(args.seeds) * len(roster.enabled) * args.views, desc="frames", unit="frame") as bar:
         for seed in args.seeds:
