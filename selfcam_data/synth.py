@@ -64,18 +64,21 @@ def build_world(plan: ScenePlan, recipe: SynthRecipe) -> World:
         rig_height_m=plan.rig_height_m,
         cluttered=plan.cluttered,
         clutter=plan.clutter,
-        focal_px=2.5 * recipe.capture_width,
+        focal_px=plan.focal_widths * recipe.capture_width,
         reference_width=recipe.capture_width,
         kind=plan.world,
         plant_sources="train",  # the photo world's test-only sources are never trained on
     )
-    world = World.random_scene(
-        plan.world_seed,
-        config,
-        subjects=len(plan.zoom_targets),
-        plant_share=recipe.plant_share,
-        plants_only=plan.plants_only,
-    )
+    if plan.roster:
+        world = World.for_roster(list(plan.roster), plan.world_seed, config)
+    else:
+        world = World.random_scene(
+            plan.world_seed,
+            config,
+            subjects=len(plan.zoom_targets),
+            plant_share=recipe.plant_share,
+            plants_only=plan.plants_only,
+        )
     world.lighting = plan.lighting
     return world
 
@@ -234,9 +237,12 @@ def make_scene(
     operator = SimOperator(world, plan.day)
     summary, rows = SceneSummary(plan.scene_id), []
     subjects = world.subjects()
-    assert len(subjects) == len(plan.zoom_targets), "the world made another number of subjects than planned"
-    for k, (subject, target, subset) in enumerate(zip(subjects, plan.zoom_targets, plan.subsets)):
-        choose_lens(world, subject.id, plan.day, target, size)
+    assert len(subjects) == plan.subject_count, "the world made another number of subjects than planned"
+    # A roster's bench keeps its one lens; elsewhere each subject gets the lens its zoom target needs.
+    targets: tuple[int | None, ...] = plan.zoom_targets or (None,) * len(subjects)
+    for k, (subject, target, subset) in enumerate(zip(subjects, targets, plan.subsets)):
+        if target is not None:
+            choose_lens(world, subject.id, plan.day, target, size)
         info = ObjectInfo(subject.id, plan.scene_id, subset, subject.is_plant, "sim")
         result = collect_object(
             rig,
@@ -337,7 +343,7 @@ def synthesise(
     root = Path(root)
     _claim_folder(recipe, root)
     plans = plan_scenes(recipe)
-    planned = {p.scene_id: recipe.per_object * len(p.zoom_targets) for p in plans}
+    planned = {p.scene_id: recipe.per_object * p.subject_count for p in plans}
     done = {p.scene_id: _read_summary(root, p.scene_id) for p in plans if part_paths(root, p.scene_id)[0].exists()}
     todo = [p for p in plans if p.scene_id not in done]
     finished = sum(planned[scene_id] for scene_id in done)

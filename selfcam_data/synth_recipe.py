@@ -4,9 +4,11 @@ its set exactly (selfcam_data/synth.py makes them).
 
 Randomised so that a model trained here has a chance on real photographs:
 plants and everyday objects (or, ``subjects = "plants"``, plants only among
-neighbours, as on a lab bench), cluttered and plain scenes, camera height, lens
-(chosen per object so the optimal zoom levels cover 0..16), growth day,
-lighting, white balance, vignetting, blur, sensor noise and JPEG artefacts.
+neighbours, as on a lab bench; or ``subjects = "roster"``, rows of pots laid
+out as a roster lays them out, seen through one fixed lens), cluttered and
+plain scenes, camera height, lens (chosen per object so the optimal zoom
+levels cover 0..16, except on a roster's bench), growth day, lighting, white
+balance, vignetting, blur, sensor noise and JPEG artefacts.
 
 The split is at object level: whole scenes are held out as test, the other
 scenes' objects are split train/val 75:25.
@@ -14,6 +16,7 @@ scenes' objects are split train/val 75:25.
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, fields, replace
 
 import numpy as np
@@ -26,6 +29,7 @@ from validation.toml import Field, check_table, in_range, one_of
 # Bump when a change here or in selfcam_data/synth.py makes a recipe give other images or labels.
 GENERATOR_VERSION = 2
 # 1: OpenCV's RNG was not reseeded per scene (sets rebuild exactly only with --workers 1).
+ROSTER_LENS = (2.0, 3.2)  # a roster bench's lens, focal length / image width (the example site's: 2.5)
 
 
 @dataclass(frozen=True)
@@ -50,7 +54,7 @@ class SynthRecipe:
     max_day: int = 20
     world: str = "procedural"  # or "photo": real plant photographs (training sources only, never test-only ones)
     # or "mixed": each scene drawn photo or procedural, half and half
-    subjects: str = "any"  # or "plants": a lab bench, see ScenePlan.plants_only
+    subjects: str = "any"  # or "plants": a lab bench, see ScenePlan.plants_only; or "roster": see ScenePlan.roster
     generator: int = GENERATOR_VERSION
 
     @property
@@ -100,7 +104,7 @@ class SynthRecipe:
 
 
 # What each setting may be (the whole numbers must be whole; the shares are numbers).
-_CHOICES = {"world": one_of("procedural", "photo", "mixed"), "subjects": one_of("any", "plants")}
+_CHOICES = {"world": one_of("procedural", "photo", "mixed"), "subjects": one_of("any", "plants", "roster")}
 _RANGES = {
     "images": (1, 10**7),
     "width": (16, 8192),
@@ -140,17 +144,26 @@ class ScenePlan:
     day: int
     lighting: Lighting
     jpeg_quality: int  # 0 = stored without JPEG artefacts
-    zoom_targets: tuple[int, ...]  # per subject: the zoom level its lens is chosen for
+    zoom_targets: tuple[int, ...]  # per subject: the zoom level its lens is chosen for (none on a roster's bench)
     subsets: tuple[str, ...] = ()
     world: str = "procedural"  # the world kind this scene is drawn in
     # Every subject a plant among neighbours at a roster's spacing (everyday
     # objects only as distractors), and no offset image labelled about a plant
     # while another plant is nearer the image centre.
     plants_only: bool = False
+    # A roster's bench instead (World.for_roster): each plant's id and stored
+    # (pan, tilt), in rows; every plant a subject, all seen through one lens
+    # (``focal_widths``), so a plant looks as large as it is, as on a site.
+    roster: tuple[tuple[str, float, float], ...] = ()
+    focal_widths: float = 2.5  # the lens where no subject's own is chosen: focal length / image width
 
     @property
     def scene_id(self) -> str:
         return f"w{self.world_seed}"
+
+    @property
+    def subject_count(self) -> int:
+        return len(self.roster) or len(self.zoom_targets)
 
 
 def plan_scenes(recipe: SynthRecipe) -> list[ScenePlan]:
@@ -160,7 +173,7 @@ def plan_scenes(recipe: SynthRecipe) -> list[ScenePlan]:
     planned = 0
     while planned < recipe.images:
         scenes.append(_draw_scene(recipe, len(scenes)))
-        planned += recipe.per_object * len(scenes[-1].zoom_targets)
+        planned += recipe.per_object * scenes[-1].subject_count
     return _assign_subsets(recipe, scenes)
 
 
@@ -180,7 +193,32 @@ def _draw_scene(recipe: SynthRecipe, index: int) -> ScenePlan:
             int(z) for z in rng.integers(0, Z_MAX + 1, size=int(rng.integers(1, recipe.max_subjects + 1)))
         ),
     )
-    return replace(plan, world=_scene_world(recipe, index), plants_only=recipe.subjects == "plants")
+    plan = replace(plan, world=_scene_world(recipe, index), plants_only=recipe.subjects != "any")
+    if recipe.subjects == "roster":
+        # Its own stream, so the other draws are those of a "plants" recipe with the same seed.
+        roster_rng = np.random.default_rng([recipe.seed, index, 9])
+        roster = _draw_roster(roster_rng, plan.rig_height_m)
+        plan = replace(plan, zoom_targets=(), roster=roster, focal_widths=float(roster_rng.uniform(*ROSTER_LENS)))
+    return plan
+
+
+def _draw_roster(rng: np.random.Generator, rig_height_m: float) -> tuple[tuple[str, float, float], ...]:
+    """One or two rows of two to four pots, as a lab sets them out in front of
+    the rig: the front row 0.7–1.3 m out, the rows 0.3–0.55 m apart, the pots
+    0.12–0.25 m apart along a row (the example roster's: 0.16–0.19 m),
+    each stored position a little off the regular grid."""
+    rows, per_row = int(rng.integers(1, 3)), int(rng.integers(2, 5))
+    front, row_gap, spacing = rng.uniform(0.7, 1.3), rng.uniform(0.3, 0.55), rng.uniform(0.12, 0.25)
+    centre_pan = rng.uniform(-15.0, 15.0)
+    plants = []
+    for row in range(rows):
+        distance = front + row * row_gap
+        tilt = -math.degrees(math.atan2(rig_height_m, distance))
+        step = math.degrees(spacing / distance)
+        for k in range(per_row):
+            pan = centre_pan + (k - (per_row - 1) / 2) * step + rng.normal(0, 0.5)
+            plants.append((f"r{row + 1}p{k + 1}", round(float(pan), 2), round(float(tilt + rng.normal(0, 0.5)), 2)))
+    return tuple(plants)
 
 
 def _scene_world(recipe: SynthRecipe, index: int) -> str:
@@ -218,15 +256,14 @@ def _assign_subsets(recipe: SynthRecipe, scenes: list[ScenePlan]) -> list[SceneP
     if recipe.test_share > 0 and len(scenes) > 1:
         test_count = max(1, test_count)
     test = set(rng.permutation(len(scenes))[:test_count].tolist())
-    objects = [(s.index, k) for s in scenes if s.index not in test for k in range(len(s.zoom_targets))]
+    objects = [(s.index, k) for s in scenes if s.index not in test for k in range(s.subject_count)]
     val_count = round(recipe.val_share * len(objects))
     val = {objects[i] for i in rng.permutation(len(objects))[:val_count].tolist()}
     return [
         replace(
             s,
             subsets=tuple(
-                "test" if s.index in test else "val" if (s.index, k) in val else "train"
-                for k in range(len(s.zoom_targets))
+                "test" if s.index in test else "val" if (s.index, k) in val else "train" for k in range(s.subject_count)
             ),
         )
         for s in scenes

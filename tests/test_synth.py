@@ -213,3 +213,43 @@ def test_a_lab_set_is_all_plants_from_both_worlds(tmp_path):
     assert report.images == len(rows) > 0 and not report.failed and all(r.is_plant for r in rows)
     assert all(abs(row.dx - row.true_dx) < 0.02 and abs(row.dy - row.true_dy) < 0.02 for row in rows)
     assert json.loads((tmp_path / "set" / "recipe.json").read_text())["subjects"] == "plants"
+
+
+# A roster's bench: one cluttered photo scene of two plants in a row, one angle each.
+ROSTER = replace(TINY, images=6, seed=13, world="mixed", subjects="roster", angles=1)
+
+
+def test_a_roster_bench_is_rows_of_plants_through_one_lens_with_the_other_draws_kept():
+    from selfcam_data.synth_recipe import ROSTER_LENS
+
+    plans = plan_scenes(replace(ROSTER, images=3000))
+    as_plants = plan_scenes(replace(ROSTER, images=3000, subjects="plants"))
+    for plan, other in zip(plans, as_plants):
+        assert plan.plants_only and not plan.zoom_targets and 2 <= len(plan.roster) <= 8
+        assert ROSTER_LENS[0] <= plan.focal_widths <= ROSTER_LENS[1]
+        unsplit = replace(other, subsets=())  # the split follows the subject counts, which differ
+        assert replace(plan, roster=(), focal_widths=2.5, zoom_targets=other.zoom_targets, subsets=()) == unsplit
+        rows: dict[str, list[tuple[float, float]]] = {}
+        for plant_id, pan, tilt in plan.roster:
+            rows.setdefault(plant_id.split("p")[0], []).append((pan, tilt))
+        for row in rows.values():  # a row: about one tilt, pans a pot's spacing apart
+            pans = sorted(pan for pan, _ in row)
+            assert max(t for _, t in row) - min(t for _, t in row) < 4
+            assert all(3 < b - a < 25 for a, b in zip(pans, pans[1:])), pans
+    world = build_world(plans[0], ROSTER)
+    assert [s.id for s in world.subjects()] == sorted(p for p, _, _ in plans[0].roster)
+    assert world.config.focal_px == plans[0].focal_widths * ROSTER.capture_width
+
+
+def test_a_roster_set_is_labelled_about_each_plant_at_the_size_the_lens_gives(tmp_path):
+    plan = plan_scenes(ROSTER)[0]
+    report = synthesise(ROSTER, tmp_path / "set", workers=1)
+    rows = read_labels(tmp_path / "set" / "labels.csv")
+    assert report.images == len(rows) > 0 and not report.failed and all(r.is_plant for r in rows)
+    assert {r.object_id for r in rows} == {p for p, _, _ in plan.roster}
+    assert all(abs(row.dx - row.true_dx) < 0.02 and abs(row.dy - row.true_dy) < 0.02 for row in rows)
+    world = build_world(plan, ROSTER)  # no lens chosen per plant: each zoom is the one the bench's lens needs
+    for plant_id in {r.object_id for r in rows}:
+        pan, tilt = world.centring_pose(plant_id, plan.day)
+        truth = world.truth(View(pan, tilt, 0, 640, 360), plan.day, plant_id)
+        assert {r.zoom for r in rows if r.object_id == plant_id} == {truth.optimal_zoom}

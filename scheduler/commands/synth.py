@@ -34,6 +34,7 @@ examples:
   selfcam synth --out data/synth --images 10000 --width 640 --height 360 --seed 0 --workers 2
   selfcam synth --out data/heldout --images 800 --seed 1 --test-share 1
   selfcam synth --out data/lab --images 9000 --world mixed --subjects plants --max-subjects 4
+  selfcam synth --out data/roster --images 4000 --world mixed --subjects roster
   selfcam synth --out data/copy --recipe data/synth/recipe.json
   selfcam synth --out data/synth --verify"""
 
@@ -56,9 +57,10 @@ HELPS = {
     "max_day": "growth days drawn from 0..this (default 20)",
     "world": "procedural (drawn plants), photo (real plant photographs, training sources only) or mixed "
     "(each scene one or the other, half and half; default procedural)",
-    "subjects": "any (plants and everyday objects) or plants (a lab bench: plants only, neighbours at a "
-    "roster's spacing, everyday objects as distractors, every label about the plant nearest the centre; "
-    "default any)",
+    "subjects": "any (plants and everyday objects), plants (a lab bench: plants only, neighbours at a "
+    "roster's spacing, everyday objects as distractors, every label about the plant nearest the centre) "
+    "or roster (the night's own bench: rows of pots from a drawn roster, one lens per scene, labelled "
+    "like plants; default any)",
 }
 
 
