@@ -73,6 +73,7 @@ def model_from_description(description: dict[str, Any]) -> SaliencyAugmentedNet:
         description["head_kind"],
         float(description["width"]),
         bins,
+        pool=description.get("pool", "average"),  # models trained before the setting existed average
     )
     return SaliencyAugmentedNet(network, saliency)
 

@@ -6,7 +6,7 @@ problem names the file, line, ``[section] key = value`` and what is allowed
     [data]      labels, val_fraction, image_size, batch_size, oversample_plants, workers, seed
     [augment]   flip, brightness, contrast, saturation, hue, zoom_crop, zoom_gate_x, zoom_gate_y
     [saliency]  enabled, backbone, width, epochs, lr, momentum, batch_size, pretrained, from_run
-    [network]   arch, width, head_kind, pretrained
+    [network]   arch, width, head_kind, pretrained, pool
     [train]     epochs, lr, momentum, decay_at, decay, seed, dtype, max_class_weight
 
 Relative paths are relative to the preset file's folder.
@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from selfcam_jax.data import AugmentConfig
-from selfcam_jax.nets import ARCHITECTURES, HEAD_KINDS, SALIENCY_BACKBONES
+from selfcam_jax.nets import ARCHITECTURES, HEAD_KINDS, POOLS, SALIENCY_BACKBONES
 from validation.problems import ProblemList, bad_input
 from validation.toml import (
     Field,
@@ -67,6 +67,7 @@ class NetworkSection:
     width: float = 1.0
     head_kind: str = "classification"
     pretrained: str = ""  # torchvision weights (.pth / .safetensors)
+    pool: str = "average"  # the heads read the average of the last features, or "moments": also where they are
 
 
 @dataclass(frozen=True)
@@ -110,6 +111,7 @@ CHOICES = {
     ("saliency", "backbone"): SALIENCY_BACKBONES,
     ("network", "arch"): ARCHITECTURES,
     ("network", "head_kind"): HEAD_KINDS,
+    ("network", "pool"): POOLS,
     ("train", "dtype"): ("float32", "bfloat16"),
 }
 POSITIVE = {

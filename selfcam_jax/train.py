@@ -116,7 +116,13 @@ def build_models(config: TrainConfig, bins: BinSpec = BinSpec()) -> tuple[nn.Mod
     if config.saliency.enabled:
         saliency = build_saliency(config.saliency.backbone, config.saliency.width, dtype)
     network = build_frame_to_action(
-        config.network.arch, 4 if saliency else 3, config.network.head_kind, config.network.width, bins, dtype
+        config.network.arch,
+        4 if saliency else 3,
+        config.network.head_kind,
+        config.network.width,
+        bins,
+        dtype,
+        config.network.pool,
     )
     return saliency, network
 
@@ -510,6 +516,7 @@ def export_model(
         "arch": config.network.arch,
         "width": config.network.width,
         "head_kind": config.network.head_kind,
+        "pool": config.network.pool,
         "in_channels": model.in_channels,
         "image_size": config.data.image_size,
         "source_width": source_width,

@@ -72,6 +72,28 @@ def test_head_shapes(arch, head_kind):
         assert outputs[name].dtype == jnp.float32
 
 
+def test_moments_pooling_tells_the_heads_where_each_feature_is():
+    from selfcam_jax.nets.layers import moments_pool
+
+    features = np.zeros((2, 4, 5, 2), np.float32)
+    features[0, 0, 4, 0] = 3.0  # top right
+    features[1, 3, 0, 0] = 1.0  # bottom left
+    features[:, :, :, 1] = 1.0  # everywhere: centred
+    pooled = np.asarray(moments_pool(jnp.asarray(features)))
+    np.testing.assert_allclose(pooled[:, :2], features.mean(axis=(1, 2)), atol=1e-6)
+    np.testing.assert_allclose(pooled[:, 2:4], [[1.0, 0.0], [-1.0, 0.0]], atol=1e-5)  # x, per channel
+    np.testing.assert_allclose(pooled[:, 4:], [[-1.0, 0.0], [1.0, 0.0]], atol=1e-5)  # y, per channel
+    assert np.all(np.asarray(moments_pool(jnp.zeros((1, 3, 3, 4))))[:, 4:] == 0)  # silent channels: no position
+
+
+@pytest.mark.parametrize("arch", ["resnet18", "mobilenet_v2"])
+def test_moments_pooled_heads_read_three_times_the_channels(arch):
+    average = build_frame_to_action(arch, in_channels=3, width=TINY)
+    moments = build_frame_to_action(arch, in_channels=3, width=TINY, pool="moments")
+    width_of = lambda net: abstract_variables(net, 3, 64)["params"]["heads"]["pan_dir"]["kernel"].shape[0]  # noqa: E731
+    assert width_of(moments) == 3 * width_of(average)
+
+
 def test_four_channel_stem_and_channel_check():
     net = build_frame_to_action("resnet18", in_channels=4, width=TINY)
     stem = abstract_variables(net, 4)["params"]["backbone"]["conv1"]["kernel"]
@@ -87,6 +109,7 @@ def test_four_channel_stem_and_channel_check():
         (dict(in_channels=2), "in_channels"),
         (dict(head_kind="ordinal"), "head_kind"),
         (dict(width=0), "width"),
+        (dict(pool="max"), "pool"),
     ],
 )
 def test_factory_rejects_bad_configuration(bad, message):

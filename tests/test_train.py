@@ -90,12 +90,13 @@ def shrunk(preset: Path, labels: Path):
 
 
 def distinct_presets() -> list[Path]:
-    """One preset per distinct shrunk model (arch, heads, saliency or not; the
-    PFA backbones have tests of their own in test_nets)."""
+    """One preset per distinct shrunk model (arch, heads, saliency or not,
+    pooling; the PFA backbones have tests of their own in test_nets)."""
     seen: dict[tuple, Path] = {}
     for preset in PRESETS:
         config = load_config(preset)
-        seen.setdefault((config.network.arch, config.network.head_kind, config.saliency.enabled), preset)
+        key = (config.network.arch, config.network.head_kind, config.saliency.enabled, config.network.pool)
+        seen.setdefault(key, preset)
     return list(seen.values())
 
 
@@ -106,6 +107,7 @@ def test_every_preset_trains_on_a_tiny_data_set(preset, tmp_path, labels):
     description = train(config, tmp_path / "run", RunOptions(quiet=True))
     assert description["arch"] == config.network.arch
     assert description["head_kind"] == config.network.head_kind
+    assert description["pool"] == config.network.pool
     assert (description["saliency"] is not None) == config.saliency.enabled
     assert description["in_channels"] == (4 if config.saliency.enabled else 3)
 

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 
 from selfcam_jax.binning import BinSpec, actions_from_outputs, decode_outputs
 from selfcam_jax.nets.heads import head_sizes
-from selfcam_jax.nets.layers import Dtype
+from selfcam_jax.nets.layers import POOLS, Dtype
 from selfcam_jax.nets.mobilenet import MobileNetV2
 from selfcam_jax.nets.pfa import PFA
 from selfcam_jax.nets.pipeline import SaliencyAugmentedNet, saliency_maps, threshold_saliency
@@ -39,23 +39,27 @@ def build_frame_to_action(
     width: float = 1.0,
     bins: BinSpec = BinSpec(),
     dtype: Dtype = jnp.float32,
+    pool: str = "average",
 ) -> nn.Module:
     """A frame-to-action net: ``arch`` in ARCHITECTURES, 3 (RGB) or 4 (RGB +
     saliency) input channels, classification or regression magnitude heads,
-    channels scaled by ``width``, computing in ``dtype`` (parameters float32)."""
+    channels scaled by ``width``, computing in ``dtype`` (parameters float32),
+    the last feature map pooled by ``pool`` (one of POOLS)."""
     if in_channels not in (3, 4):
         raise ValueError(f"in_channels must be 3 (RGB) or 4 (RGB + saliency), got {in_channels}")
     if head_kind not in HEAD_KINDS:
         raise ValueError(f"head_kind must be one of {HEAD_KINDS}, got {head_kind!r}")
     if width <= 0:
         raise ValueError(f"width must be positive, got {width}")
+    if pool not in POOLS:
+        raise ValueError(f"pool must be one of {POOLS}, got {pool!r}")
     sizes = head_sizes(head_kind, bins)
     regression = head_kind == "regression"
     if arch == "mobilenet_v2":
-        return MobileNetV2(sizes, in_channels, regression, width, dtype=dtype)
+        return MobileNetV2(sizes, in_channels, regression, width, dtype=dtype, pool=pool)
     if arch in RESNETS:
         stages, block = RESNETS[arch]
-        return MultiHeadResNet(stages, block, sizes, in_channels, regression, width, dtype)
+        return MultiHeadResNet(stages, block, sizes, in_channels, regression, width, dtype, pool=pool)
     raise ValueError(f"unknown architecture {arch!r}; choose one of {', '.join(ARCHITECTURES)}")
 
 
@@ -98,6 +102,7 @@ __all__ = [
     "ARCHITECTURES",
     "SALIENCY_BACKBONES",
     "HEAD_KINDS",
+    "POOLS",
     "INPUT_SIZE",
     "BinSpec",
     "MobileNetV2",

@@ -173,5 +173,34 @@ def upsample_axis(x: jax.Array, factor: int, axis: int) -> jax.Array:
     return stacked.reshape(x.shape[:axis] + (n * factor,) + x.shape[axis + 1 :])
 
 
+POOLS = ("average", "moments")
+
+
 def global_average_pool(x: jax.Array) -> jax.Array:
     return jnp.mean(x, axis=(1, 2))
+
+
+def moments_pool(x: jax.Array) -> jax.Array:
+    """Each channel's mean and, beside it, where in the frame it is: the
+    centroid of its (non-negative) activations in x and y, from −1 (left, top)
+    to 1 (right, bottom). An average alone keeps "what" but lets the heads
+    read "where" only through padding effects at the border, and the offset
+    heads are about nothing but where; the centroid gives them a position
+    finer than the feature map's own grid. N×H×W×C -> N×3C."""
+    height, width = x.shape[1:3]
+    weights = x.astype(jnp.float32)
+    total = jnp.sum(weights, axis=(1, 2)) + 1e-6
+    across = jnp.linspace(-1.0, 1.0, width) if width > 1 else jnp.zeros(1)
+    down = jnp.linspace(-1.0, 1.0, height) if height > 1 else jnp.zeros(1)
+    centre_x = jnp.einsum("nhwc,w->nc", weights, across) / total
+    centre_y = jnp.einsum("nhwc,h->nc", weights, down) / total
+    return jnp.concatenate([total / (height * width), centre_x, centre_y], axis=-1).astype(x.dtype)
+
+
+def pooled(x: jax.Array, pool: str) -> jax.Array:
+    """The feature the heads read: ``pool`` is one of POOLS."""
+    if pool == "moments":
+        return moments_pool(x)
+    if pool == "average":
+        return global_average_pool(x)
+    raise ValueError(f"pool must be one of {', '.join(POOLS)}, got {pool!r}")

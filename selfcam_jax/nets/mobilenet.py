@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 
 from selfcam_jax.nets.heads import ActionHeads
-from selfcam_jax.nets.layers import ConvNormAct, Dtype, ModuleDef, make_conv, make_depthwise_conv, make_norm
+from selfcam_jax.nets.layers import ConvNormAct, Dtype, ModuleDef, make_conv, make_depthwise_conv, make_norm, pooled
 from selfcam_jax.nets.resnet import check_channels
 
 # (expansion t, output channels c, repeats n, first stride s), the paper's Table 2.
@@ -72,6 +72,7 @@ class MobileNetV2(nn.Module):
     dropout_rate: float = 0.2
     dtype: Dtype = jnp.float32
     folded: bool = False  # BatchNorm folded into the convs (inference only)
+    pool: str = "average"  # or "moments" (selfcam_jax.nets.layers.moments_pool)
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False) -> dict[str, jax.Array]:
@@ -95,6 +96,6 @@ class MobileNetV2(nn.Module):
                 index += 1
         last_channels = make_divisible(1280 * max(1.0, self.width))
         x = ConvNormAct(last_channels, 1, conv, norm, relu6, name=f"features_{index}")(x)
-        x = jnp.mean(x, axis=(1, 2))
+        x = pooled(x, self.pool)
         x = nn.Dropout(self.dropout_rate, deterministic=not train)(x)
         return ActionHeads(self.head_sizes, self.regression, name="heads")(x)

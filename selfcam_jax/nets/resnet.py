@@ -17,9 +17,9 @@ from selfcam_jax.nets.heads import ActionHeads
 from selfcam_jax.nets.layers import (
     Dtype,
     ModuleDef,
-    global_average_pool,
     make_conv,
     make_norm,
+    pooled,
     scaled_channels,
     torch_padding,
 )
@@ -102,7 +102,8 @@ class ResNetBackbone(nn.Module):
 
 
 class MultiHeadResNet(nn.Module):
-    """Frame-to-action ResNet: backbone, global average pool, six heads."""
+    """Frame-to-action ResNet: backbone, pooled last tap (``pool``: the
+    global average, or "moments", the average and each channel's centroid), six heads."""
 
     stage_sizes: Sequence[int]
     block_cls: ModuleDef
@@ -112,6 +113,7 @@ class MultiHeadResNet(nn.Module):
     width: float = 1.0
     dtype: Dtype = jnp.float32
     folded: bool = False
+    pool: str = "average"
 
     def setup(self) -> None:
         self.backbone = ResNetBackbone(self.stage_sizes, self.block_cls, self.width, self.dtype, self.folded)
@@ -123,7 +125,7 @@ class MultiHeadResNet(nn.Module):
     def features(self, x: jax.Array, train: bool = False) -> jax.Array:
         """The pooled feature the heads read (what a torchvision ``fc`` sees)."""
         check_channels(x, self.in_channels)
-        return global_average_pool(self.backbone(x, train)[-1])
+        return pooled(self.backbone(x, train)[-1], self.pool)
 
 
 def check_channels(x: jax.Array, expected: int) -> None:
