@@ -197,16 +197,17 @@ def _draw_scene(recipe: SynthRecipe, index: int) -> ScenePlan:
     if recipe.subjects == "roster":
         # Its own stream, so the other draws are those of a "plants" recipe with the same seed.
         roster_rng = np.random.default_rng([recipe.seed, index, 9])
-        roster = _draw_roster(roster_rng, plan.rig_height_m)
+        roster = _draw_roster(roster_rng, plan.rig_height_m, f"s{plan.world_seed}")
         plan = replace(plan, zoom_targets=(), roster=roster, focal_widths=float(roster_rng.uniform(*ROSTER_LENS)))
     return plan
 
 
-def _draw_roster(rng: np.random.Generator, rig_height_m: float) -> tuple[tuple[str, float, float], ...]:
+def _draw_roster(rng: np.random.Generator, rig_height_m: float, scene: str) -> tuple[tuple[str, float, float], ...]:
     """One or two rows of two to four pots, as a lab sets them out in front of
     the rig: the front row 0.7–1.3 m out, the rows 0.3–0.55 m apart, the pots
-    0.12–0.25 m apart along a row (the example roster's: 0.16–0.19 m),
-    each stored position a little off the regular grid."""
+    0.12–0.25 m apart along a row (the example roster's: 0.16–0.19 m), each
+    stored position a little off the regular grid. Ids are "<scene>-r<row>p<k>",
+    so no two scenes share a plant (the split is by plant)."""
     rows, per_row = int(rng.integers(1, 3)), int(rng.integers(2, 5))
     front, row_gap, spacing = rng.uniform(0.7, 1.3), rng.uniform(0.3, 0.55), rng.uniform(0.12, 0.25)
     centre_pan = rng.uniform(-15.0, 15.0)
@@ -217,7 +218,9 @@ def _draw_roster(rng: np.random.Generator, rig_height_m: float) -> tuple[tuple[s
         step = math.degrees(spacing / distance)
         for k in range(per_row):
             pan = centre_pan + (k - (per_row - 1) / 2) * step + rng.normal(0, 0.5)
-            plants.append((f"r{row + 1}p{k + 1}", round(float(pan), 2), round(float(tilt + rng.normal(0, 0.5)), 2)))
+            plants.append(
+                (f"{scene}-r{row + 1}p{k + 1}", round(float(pan), 2), round(float(tilt + rng.normal(0, 0.5)), 2))
+            )
     return tuple(plants)
 
 

@@ -231,7 +231,8 @@ def test_a_roster_bench_is_rows_of_plants_through_one_lens_with_the_other_draws_
         assert replace(plan, roster=(), focal_widths=2.5, zoom_targets=other.zoom_targets, subsets=()) == unsplit
         rows: dict[str, list[tuple[float, float]]] = {}
         for plant_id, pan, tilt in plan.roster:
-            rows.setdefault(plant_id.split("p")[0], []).append((pan, tilt))
+            assert plant_id.startswith(plan.scene_id.replace("w", "s") + "-r")  # no plant in two scenes
+            rows.setdefault(plant_id.rsplit("p", 1)[0], []).append((pan, tilt))
         for row in rows.values():  # a row: about one tilt, pans a pot's spacing apart
             pans = sorted(pan for pan, _ in row)
             assert max(t for _, t in row) - min(t for _, t in row) < 4
@@ -245,8 +246,8 @@ def test_a_roster_set_is_labelled_about_each_plant_at_the_size_the_lens_gives(tm
     plan = plan_scenes(ROSTER)[0]
     report = synthesise(ROSTER, tmp_path / "set", workers=1)
     rows = read_labels(tmp_path / "set" / "labels.csv")
-    assert report.images == len(rows) > 0 and not report.failed and all(r.is_plant for r in rows)
-    assert {r.object_id for r in rows} == {p for p, _, _ in plan.roster}
+    assert report.images == len(rows) > 0 and not report.failed and not report.problems
+    assert all(r.is_plant for r in rows) and {r.object_id for r in rows} == {p for p, _, _ in plan.roster}
     assert all(abs(row.dx - row.true_dx) < 0.02 and abs(row.dy - row.true_dy) < 0.02 for row in rows)
     world = build_world(plan, ROSTER)  # no lens chosen per plant: each zoom is the one the bench's lens needs
     for plant_id in {r.object_id for r in rows}:
