@@ -1,7 +1,7 @@
 """Evaluation (thesis 4.3 and chapter 6): the Table 6.1 row of a model on a
 labelled set, the same split by "saliency map produced" (thesis 6.2) and by
-subset (cluttered, uncluttered, plants), and a confusion matrix per direction
-head; Markdown and JSON reports.
+subset (cluttered, uncluttered, plants), by how far the subject is off
+centre, and a confusion matrix per direction head; Markdown and JSON reports.
 
 What is scored is the **policy** the night runs: every frame goes through
 ``LearnedPolicy.decide_batch`` (the policy's own resize, mirror averaging,
@@ -47,6 +47,7 @@ class Predictions:
     predicted: dict[str, np.ndarray]
     true: dict[str, np.ndarray]
     produced: np.ndarray  # the saliency map survived the threshold
+    offsets: np.ndarray  # N×2: the true (dx, dy)
 
     @classmethod
     def from_outputs(
@@ -64,7 +65,7 @@ class Predictions:
             chosen["pan_mag"] = magnitude_bin(chosen["pan_mag"], bins.x_bins)
             chosen["tilt_mag"] = magnitude_bin(chosen["tilt_mag"], bins.y_bins)
             chosen["zoom_mag"] = np.clip(np.round(chosen["zoom_mag"]), 0, bins.zoom_max).astype(np.int32)
-        return cls(chosen, _true_classes(dx, dy, dz, bins), np.asarray(produced, bool))
+        return cls(chosen, _true_classes(dx, dy, dz, bins), np.asarray(produced, bool), _offsets(dx, dy))
 
     @classmethod
     def from_actions(
@@ -94,6 +95,7 @@ class Predictions:
             {k: v.astype(np.int32) for k, v in chosen.items()},
             _true_classes(dx, dy, dz, bins),
             np.asarray(produced, bool),
+            _offsets(dx, dy),
         )
 
     def __len__(self) -> int:
@@ -105,6 +107,7 @@ class Predictions:
             {k: v[keep] for k, v in self.predicted.items()},
             {k: v[keep] for k, v in self.true.items()},
             self.produced[keep],
+            self.offsets[keep],
         )
 
     def signed_bins(self, head: str, which: str) -> np.ndarray:
@@ -115,6 +118,31 @@ class Predictions:
 
 def _true_classes(dx: np.ndarray, dy: np.ndarray, dz: np.ndarray, bins: BinSpec) -> dict[str, np.ndarray]:
     return {k: np.asarray(v) for k, v in encode(np.asarray(dx), np.asarray(dy), np.asarray(dz), bins).items()}
+
+
+def _offsets(dx: np.ndarray, dy: np.ndarray) -> np.ndarray:
+    return np.stack([np.asarray(dx, np.float64), np.asarray(dy, np.float64)], axis=-1).reshape(-1, 2)
+
+
+OFFSET_EDGES = (0.0, 0.05, 0.1, 0.2, 0.4)  # |offset| bands of the "by offset" rows (the last one is open)
+
+
+def by_offset(p: Predictions) -> list[dict[str, float | None]]:
+    """Pan and tilt direction accuracy, and how often the policy says "none",
+    by how far the subject is off centre on that axis. The loop's last moves
+    are all near the centre: a net that is right far out and says "none" at
+    0.1 never ends centred, whatever its overall accuracy."""
+    rows = []
+    for low, high in zip(OFFSET_EDGES, (*OFFSET_EDGES[1:], np.inf)):
+        row: dict[str, float | None] = {"from": low, "to": None if np.isinf(high) else high}
+        for axis, head, column in (("x", "pan_dir", 0), ("y", "tilt_dir", 1)):
+            inside = (np.abs(p.offsets[:, column]) >= low) & (np.abs(p.offsets[:, column]) < high)
+            predicted, true = p.predicted[head][inside], p.true[head][inside]
+            row[f"{axis}_images"] = int(inside.sum())  # no frames: the shares are None (JSON null)
+            row[f"{axis}_accuracy"] = float(np.mean(predicted == true)) if predicted.size else None
+            row[f"{axis}_says_none"] = float(np.mean(predicted == 1)) if predicted.size else None
+        rows.append(row)
+    return rows
 
 
 def _rmse(a: np.ndarray, b: np.ndarray) -> float:
@@ -169,6 +197,7 @@ def report(
         "all": rows["all"],
         "by_saliency": split,
         "by_subset": subsets,
+        "by_offset": by_offset(p),
         "confusion": {h: confusion(p, h) for h in DIRECTION_HEADS},
     }
     if network is not None:
@@ -186,6 +215,24 @@ def table_row(label: str, metrics: Mapping[str, float], saliency: str = "", tran
         f"{metrics['y_accuracy']:.1%} | {metrics['x_mag_rmse']:.2f} | {metrics['y_mag_rmse']:.2f} | "
         f"{metrics['zoom_rmse']:.2f} | {'–' if inference is None else f'{inference:.4f}'} |"
     )
+
+
+OFFSET_HEADER = (
+    "| off centre | X images | X acc. | X says none | Y images | Y acc. | Y says none |\n|---|---|---|---|---|---|---|"
+)
+
+
+def offset_row(row: Mapping[str, float | None]) -> str:
+    band = f"{row['from']:g} and more" if row["to"] is None else f"{row['from']:g}–{row['to']:g}"
+
+    def share(value: float | None) -> str:
+        return "–" if value is None else f"{value:.0%}"
+
+    cells = [
+        f"{row[f'{axis}_images']} | {share(row[f'{axis}_accuracy'])} | {share(row[f'{axis}_says_none'])}"
+        for axis in ("x", "y")
+    ]
+    return f"| {band} | " + " | ".join(cells) + " |"
 
 
 def markdown(result: Mapping) -> str:
@@ -220,6 +267,8 @@ def markdown(result: Mapping) -> str:
     lines += [table_row(name, m, saliency, transfer) for name, m in result["by_saliency"].items()]
     lines += ["", "## By subset", "", TABLE_HEADER]
     lines += [table_row(name, m, saliency, transfer) for name, m in result["by_subset"].items()]
+    lines += ["", "## By offset (how far the subject is off centre on that axis)", "", OFFSET_HEADER]
+    lines += [offset_row(row) for row in result["by_offset"]]
     lines += ["", "## Confusion matrices (rows: true, columns: predicted)", ""]
     for head, matrix in result["confusion"].items():
         lines += [f"**{head}**", "", "| true \\ predicted | " + " | ".join(DIRECTION_NAMES) + " |", "|---|---|---|---|"]

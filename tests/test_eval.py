@@ -118,3 +118,15 @@ def test_the_shipped_recipe_records_every_setting_that_is_not_the_default(tmp_pa
         f"selfcam synth --out {data} --images 700 --seed 3 --width 320 --height 180 --world mixed --subjects plants"
     )
     assert train == f"selfcam train --config configs/train/shipped.toml --labels {data}/labels.csv --out {tmp_path}/run"
+
+
+def test_accuracy_by_offset_shows_where_the_policy_says_none(predictions):
+    # |dx| (0.5, 0.5, 0, 0.5): pan right on frames 0 and 1 of the three out past 0.4, and
+    # frame 2 (centred) called positive; |dy| (0.2, 0, 0.6, 0.3): frame 2 called "none" at 0.6.
+    rows = {row["from"]: row for row in report(predictions, {}, 0.0, {})["by_offset"]}
+    assert rows[0.0]["x_images"] == 1 and rows[0.0]["x_accuracy"] == 0.0 and rows[0.0]["x_says_none"] == 0.0
+    assert rows[0.4]["x_images"] == 3 and rows[0.4]["x_accuracy"] == pytest.approx(2 / 3)
+    assert rows[0.4]["y_images"] == 1 and rows[0.4]["y_says_none"] == 1.0 and rows[0.4]["y_accuracy"] == 0.0
+    assert rows[0.2]["y_images"] == 2 and rows[0.2]["y_accuracy"] == 1.0
+    assert rows[0.1]["x_images"] == 0 and rows[0.1]["x_accuracy"] is None
+    assert "| 0.4 and more | 3 | 67% | 0% | 1 | 0% | 100% |" in markdown(report(predictions, {}, 0.0, {}))
