@@ -90,6 +90,16 @@ def field(browser, plant_id: str, name: str, tag: str = "input"):
     return browser.find_element("css selector", selector)
 
 
+def answer(browser, element_id: str):
+    """An element of the page a form's submit leads to: the click returns
+    before that page has loaded, so it is waited for (a loaded machine takes
+    longer), and a page without it fails after 20 s."""
+    from selenium.webdriver.support import expected_conditions
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    return WebDriverWait(browser, 20).until(expected_conditions.presence_of_element_located(("id", element_id)))
+
+
 def test_every_page_loads_in_the_browser(server, browser):
     base, site_path = server
     night = sorted(p.name for p in (site_path.parent / "captures").iterdir() if p.name[:4].isdigit())[-1]
@@ -115,7 +125,7 @@ def test_roster_edit_is_saved_and_an_invalid_one_refused(server, browser):
     name.clear()
     name.send_keys("second, moved to the window")
     field(browser, "A2", "", "button").click()
-    assert "Saved A2" in browser.find_element("id", "saved").text
+    assert "Saved A2" in answer(browser, "saved").text
     browser.save_screenshot(str(ARTIFACTS / "roster-saved.png"))
     text = roster.read_text()
     assert 'name = "second, moved to the window"' in text and "# a comment that must survive edits" in text
@@ -124,7 +134,7 @@ def test_roster_edit_is_saved_and_an_invalid_one_refused(server, browser):
     zoom.clear()
     zoom.send_keys("99")
     field(browser, "B3", "", "button").click()
-    problems = browser.find_element("id", "problems").text
+    problems = answer(browser, "problems").text
     browser.save_screenshot(str(ARTIFACTS / "roster-refused.png"))
     assert "refused" in problems and "zoom = 99" in problems and "must be in 0..16" in problems
     assert roster.read_text() == text, "a refused edit leaves the file as it was"
