@@ -239,7 +239,7 @@ def make_scene(
     subjects = world.subjects()
     assert len(subjects) == plan.subject_count, "the world made another number of subjects than planned"
     # A roster's bench keeps its one lens; elsewhere each subject gets the lens its zoom target needs.
-    targets: tuple[int | None, ...] = plan.zoom_targets or (None,) * len(subjects)
+    targets: tuple[int | None, ...] = (None,) * len(subjects) if plan.roster else plan.zoom_targets
     for k, (subject, target, subset) in enumerate(zip(subjects, targets, plan.subsets)):
         if target is not None:
             choose_lens(world, subject.id, plan.day, target, size)

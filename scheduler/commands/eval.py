@@ -10,8 +10,9 @@ HELP = """Evaluate a trained model on a labelled set (docs/training.md): model a
 X and Y direction accuracy, magnitude RMSEs in bins and inference time (thesis
 Table 6.1), the same split by whether a saliency map was produced (thesis 6.2),
 by subset (cluttered, uncluttered, plants, objects) and by how far the subject
-is off centre, and a confusion matrix per direction head. What is scored is the policy the night runs (mirror
-averaging, settling, zoom range); the raw network's row stands beside it.
+is off centre, and a confusion matrix per direction head. What is scored is
+the policy the night runs (mirror averaging, settling, zoom range); the raw
+network's row stands beside it.
 Writes PREFIX.md and PREFIX.json.
 
 examples:

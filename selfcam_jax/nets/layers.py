@@ -173,9 +173,6 @@ def upsample_axis(x: jax.Array, factor: int, axis: int) -> jax.Array:
     return stacked.reshape(x.shape[:axis] + (n * factor,) + x.shape[axis + 1 :])
 
 
-POOLS = ("average", "moments")
-
-
 def global_average_pool(x: jax.Array) -> jax.Array:
     return jnp.mean(x, axis=(1, 2))
 
@@ -197,10 +194,12 @@ def moments_pool(x: jax.Array) -> jax.Array:
     return jnp.concatenate([total / (height * width), centre_x, centre_y], axis=-1).astype(x.dtype)
 
 
+POOLINGS: dict[str, Callable[[jax.Array], jax.Array]] = {"average": global_average_pool, "moments": moments_pool}
+POOLS = tuple(POOLINGS)
+
+
 def pooled(x: jax.Array, pool: str) -> jax.Array:
     """The feature the heads read: ``pool`` is one of POOLS."""
-    if pool == "moments":
-        return moments_pool(x)
-    if pool == "average":
-        return global_average_pool(x)
-    raise ValueError(f"pool must be one of {', '.join(POOLS)}, got {pool!r}")
+    if pool not in POOLINGS:
+        raise ValueError(f"pool must be one of {', '.join(POOLS)}, got {pool!r}")
+    return POOLINGS[pool](x)
