@@ -241,7 +241,7 @@ def _drop_non_plants(mask: np.ndarray, image_bgr: np.ndarray, config: ClassicalC
             region, gray[y : y + h, x : x + w], gradient[y : y + h, x : x + w], inner[y : y + h, x : x + w], config
         ):
             keep[index] = False
-    return keep[labels].astype(np.uint8) * 255
+    return keep[np.asarray(labels)].astype(np.uint8) * 255
 
 
 def _looks_made(
