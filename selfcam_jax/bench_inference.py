@@ -9,7 +9,8 @@ PyTorch side needs the optional ``bench`` extra (torch).
 Each row times the whole step a policy runs on a BGR frame: preprocessing,
 (saliency net, sigmoid, 1 % threshold, concatenation), frame-to-action net and
 its six heads. The JAX side is timed twice: as a policy runs it, BatchNorm
-folded into the convolutions (``selfcam_jax.fold``), and unfolded, as
+folded into the convolutions (``selfcam_jax.fold``) and, on a CPU, the
+convolutions computed as matrix products (``nets.matmul_conv``), and unfolded, as
 trained. The three are timed in alternating blocks with a pause between (so
 neither framework's spinning worker threads steal the other's cores), and the
 medians over all timed frames are compared. Before timing, each JAX route's
@@ -36,6 +37,7 @@ from selfcam_jax.nets import (
     build_frame_to_action,
     build_saliency,
     inference_compiler_options,
+    inference_matmul_convs,
     init_variables,
 )
 from selfcam_jax.pretrained import export_state_dict
@@ -68,6 +70,7 @@ class BenchSettings:
     warmup: int = 3  # untimed frames per framework before timing
     pause_s: float = 0.2  # idle time between blocks
     ynn: bool = True  # XLA:CPU convolutions through YNNPACK (nets.inference_compiler_options)
+    matmul_convs: bool = True  # folded nets' convolutions as matrix products (nets.inference_matmul_convs)
 
 
 Step = Callable[[], dict[str, np.ndarray]]
@@ -141,7 +144,7 @@ def build_contenders(model: BenchModel, settings: BenchSettings) -> Contenders:
 
     augmented, variables = _flax_models(model, settings)
     twin = _torch_twin(model, settings, augmented, variables)
-    folded, folded_variables = fold_model(augmented, variables)
+    folded, folded_variables = fold_model(augmented, variables, settings.matmul_convs and inference_matmul_convs())
     frame = _random_frame(settings.size)
     jax_frame = jnp.asarray(frame)
     options: dict[str, str | bool] = {**inference_compiler_options()} if settings.ynn else {}
@@ -236,6 +239,7 @@ def benchmark_model(model: BenchModel, settings: BenchSettings) -> dict[str, Any
         "width": settings.width,
         "frames_timed": settings.frames * settings.rounds,
         "xla_options": contenders.compiler_options,
+        "matmul_convs": settings.matmul_convs and inference_matmul_convs(),
         "machine": machine.describe(with_torch=True),
         "load_avg_1min": round(os.getloadavg()[0], 2),
     }

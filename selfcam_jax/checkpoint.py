@@ -21,7 +21,7 @@ import orbax.checkpoint as ocp
 from rig.files import atomic_write_text
 from selfcam_jax.binning import BinSpec
 from selfcam_jax.fold import fold_model
-from selfcam_jax.nets import SaliencyAugmentedNet, build_frame_to_action, build_saliency
+from selfcam_jax.nets import SaliencyAugmentedNet, build_frame_to_action, build_saliency, inference_matmul_convs
 from validation.problems import bad_input
 
 MODEL_FORMAT = 1
@@ -81,8 +81,10 @@ def model_from_description(description: dict[str, Any]) -> SaliencyAugmentedNet:
 def load_for_inference(folder: Path, description: dict[str, Any]) -> tuple[SaliencyAugmentedNet, dict]:
     """A trained model folder's nets and variables for running a policy:
     BatchNorm folded into the convolutions (``selfcam_jax.fold``), the same
-    outputs for fewer passes over the activations."""
-    return fold_model(model_from_description(description), load_variables(folder / VARIABLES))
+    outputs for fewer passes over the activations, and on a CPU the
+    convolutions computed as matrix products (``nets.inference_matmul_convs``)."""
+    model, variables = model_from_description(description), load_variables(folder / VARIABLES)
+    return fold_model(model, variables, matmul_convs=inference_matmul_convs())
 
 
 class Checkpoints:

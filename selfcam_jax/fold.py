@@ -85,10 +85,14 @@ def fold_variables(variables: Tree) -> dict[str, Any]:
     return {"params": fold_params(variables["params"], variables.get("batch_stats", {}))}
 
 
-def fold_model(model: SaliencyAugmentedNet, variables: Tree) -> tuple[SaliencyAugmentedNet, dict[str, Any]]:
+def fold_model(
+    model: SaliencyAugmentedNet, variables: Tree, matmul_convs: bool = False
+) -> tuple[SaliencyAugmentedNet, dict[str, Any]]:
     """A saliency-augmented model and its variables (``{"network", "saliency"}``)
     -> the folded model and variables, computing the same outputs (to float32
-    rounding)."""
-    saliency = None if model.saliency is None else model.saliency.clone(folded=True)
-    folded = dataclasses.replace(model, network=model.network.clone(folded=True), saliency=saliency)
+    rounding). ``matmul_convs``: the folded nets compute their convolutions
+    as matrix products (``selfcam_jax.nets.matmul_conv``; the same variables)."""
+    inference = {"folded": True, "matmul_convs": matmul_convs}
+    saliency = None if model.saliency is None else model.saliency.clone(**inference)
+    folded = dataclasses.replace(model, network=model.network.clone(**inference), saliency=saliency)
     return folded, {name: fold_variables(tree) for name, tree in variables.items()}

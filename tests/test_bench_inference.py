@@ -37,12 +37,21 @@ def test_json_rows_on_a_tiny_saliency_model(monkeypatch, capsys):
     assert row["unfolded_ratio"] == pytest.approx(row["jax_unfolded_ms"] / row["torch_ms"], rel=0.02, abs=1e-3)
     assert row["params"] > 0 and row["gflops"] > 0
     assert "xla_cpu_experimental_ynn_fusion_type" in row["xla_options"]
+    assert row["matmul_convs"] is True  # on a CPU the policy's route computes convolutions as products
     # All sides ran the same weights, folded or not: the outputs agree.
     assert row["max_rel_diff"] < 1e-4 and row["unfolded_max_rel_diff"] < 1e-4
     # The machine the numbers belong to.
     machine = row["machine"]
     assert machine["cpu"] and machine["cores"] >= 1 and isinstance(machine["isa"], list)
     assert machine["jax"] and machine["torch"] and machine["torch_threads"] >= 1
+
+
+def test_xla_convs_times_the_folded_nets_with_xla_convolutions(monkeypatch, capsys):
+    monkeypatch.setitem(MODELS, "tiny", BenchModel("tiny", "resnet18"))
+    monkeypatch.setattr(bench_inference.BenchSettings, "warmup", 1)
+    assert main(["bench", "inference", "--json", "--models", "tiny", "--xla-convs", *TINY]) == 0
+    row = json.loads(capsys.readouterr().out)[0]
+    assert row["matmul_convs"] is False and row["max_rel_diff"] < 1e-4
 
 
 def test_the_table_names_its_machine():

@@ -55,6 +55,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="compile with XLA's default options (without sending every convolution to YNNPACK)",
     )
+    parser.add_argument(
+        "--xla-convs",
+        action="store_true",
+        help="run the folded nets' convolutions as XLA's own convolutions, not as matrix products",
+    )
 
 
 def _settings(args: argparse.Namespace) -> tuple[list[str], BenchSettings]:
@@ -76,7 +81,12 @@ def _settings(args: argparse.Namespace) -> tuple[list[str], BenchSettings]:
             problems.add("must be at least 1", key=f"--{key}", value=getattr(args, key))
     problems.raise_if_any()
     return names, BenchSettings(
-        size=args.size, width=args.width, frames=args.frames, rounds=args.rounds, ynn=not args.plain_xla
+        size=args.size,
+        width=args.width,
+        frames=args.frames,
+        rounds=args.rounds,
+        ynn=not args.plain_xla,
+        matmul_convs=not args.xla_convs,
     )
 
 

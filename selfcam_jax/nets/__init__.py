@@ -85,6 +85,15 @@ def inference_compiler_options() -> dict[str, str]:
     return dict(CPU_INFERENCE_COMPILER_OPTIONS) if jax.default_backend() == "cpu" else {}
 
 
+def inference_matmul_convs() -> bool:
+    """Whether inference nets compute their convolutions as matrix products
+    (``matmul_conv``): on XLA:CPU, where at batch 1 a ResNet's convolutions
+    on large maps run on one core and a product runs on all (ResNet-50 25 %
+    faster on a 2-core AMD EPYC, docs/networks.md); not on accelerators,
+    whose own convolutions are what they are built for."""
+    return jax.default_backend() == "cpu"
+
+
 # The initialiser runs once, so it is compiled without LLVM's optimisations:
 # its random-number code otherwise takes ~8× longer to compile (20 s for a
 # ResNet-18 on 2 cores) than it will ever take to run.
@@ -114,6 +123,7 @@ __all__ = [
     "build_saliency",
     "decode_outputs",
     "inference_compiler_options",
+    "inference_matmul_convs",
     "init_variables",
     "saliency_maps",
     "threshold_saliency",

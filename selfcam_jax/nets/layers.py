@@ -15,6 +15,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from selfcam_jax.nets.matmul_conv import conv_as_matmul
+
 ModuleDef = Any
 Dtype = Any
 
@@ -35,10 +37,15 @@ def torch_padding(kernel: int | tuple[int, int], dilation: int = 1) -> tuple[tup
     return tuple(((k - 1) // 2 * dilation,) * 2 for k in kernel)
 
 
-def make_conv(dtype: Dtype, folded: bool = False) -> ModuleDef:
+def make_conv(dtype: Dtype, folded: bool = False, matmul_convs: bool = False) -> ModuleDef:
     """A convolution in the compute dtype: bias-free where a BatchNorm follows
-    it, with a bias where that BatchNorm has been folded into it."""
-    return functools.partial(nn.Conv, use_bias=folded, dtype=dtype, kernel_init=conv_init)
+    it, with a bias where that BatchNorm has been folded into it;
+    ``matmul_convs``: computed as a matrix product where that is faster on
+    XLA:CPU (``selfcam_jax.nets.matmul_conv``), with the same variables."""
+    lowering = conv_as_matmul if matmul_convs else jax.lax.conv_general_dilated
+    return functools.partial(
+        nn.Conv, use_bias=folded, dtype=dtype, kernel_init=conv_init, conv_general_dilated=lowering
+    )
 
 
 # PyTorch's BatchNorm2d default, which the imported weights were trained with.

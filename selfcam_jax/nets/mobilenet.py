@@ -73,11 +73,13 @@ class MobileNetV2(nn.Module):
     dtype: Dtype = jnp.float32
     folded: bool = False  # BatchNorm folded into the convs (inference only)
     pool: str = "average"  # or "moments" (selfcam_jax.nets.layers.moments_pool)
+    matmul_convs: bool = False  # convolutions as matrix products (inference on CPU)
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False) -> dict[str, jax.Array]:
         check_channels(x, self.in_channels)
-        conv, norm = make_conv(self.dtype, self.folded), make_norm(train, self.dtype, self.folded)
+        conv = make_conv(self.dtype, self.folded, self.matmul_convs)
+        norm = make_norm(train, self.dtype, self.folded)
         depthwise = make_depthwise_conv(self.dtype, self.folded)
         x = jnp.asarray(x, self.dtype)
         x = ConvNormAct(make_divisible(32 * self.width), 3, conv, norm, relu6, strides=2, name="features_0")(x)

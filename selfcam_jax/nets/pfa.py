@@ -119,24 +119,26 @@ class SpatialAttention(nn.Module):
 class PFA(nn.Module):
     """The saliency network. ``backbone`` is "vgg16" or a ResNet name
     ("resnet18" … "resnet152"); ``width`` scales every layer's channels;
-    ``folded``: BatchNorm folded into the convs (inference only)."""
+    ``folded``: BatchNorm folded into the convs (inference only);
+    ``matmul_convs``: convolutions as matrix products (inference on CPU)."""
 
     backbone: str = "resnet50"
     width: float = 1.0
     dtype: Dtype = jnp.float32
     folded: bool = False
+    matmul_convs: bool = False
 
     def setup(self) -> None:
         if self.backbone == "vgg16":
             self.encoder = VGG16Backbone(self.width, self.dtype)
         elif self.backbone in RESNETS:
             stages, block = RESNETS[self.backbone]
-            self.encoder = ResNetBackbone(stages, block, self.width, self.dtype, self.folded)
+            self.encoder = ResNetBackbone(stages, block, self.width, self.dtype, self.folded, self.matmul_convs)
         else:
             raise ValueError(
                 f"unknown saliency backbone {self.backbone!r}; choose vgg16 or one of {', '.join(RESNETS)}"
             )
-        self.decoder = PFADecoder(self.width, self.dtype, self.folded)
+        self.decoder = PFADecoder(self.width, self.dtype, self.folded, self.matmul_convs)
 
     def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
         c1, c2, c3, c4, c5 = self.encoder(x, train)
@@ -150,12 +152,14 @@ class PFADecoder(nn.Module):
     width: float = 1.0
     dtype: Dtype = jnp.float32
     folded: bool = False
+    matmul_convs: bool = False
 
     @nn.compact
     def __call__(
         self, c1: jax.Array, c2: jax.Array, c3: jax.Array, c4: jax.Array, c5: jax.Array, train: bool = False
     ) -> jax.Array:
-        conv, norm = make_conv(self.dtype, self.folded), make_norm(train, self.dtype, self.folded)
+        conv = make_conv(self.dtype, self.folded, self.matmul_convs)
+        norm = make_norm(train, self.dtype, self.folded)
         low, cpfe = scaled_channels(64, self.width), scaled_channels(32, self.width)
 
         high = [CPFE(cpfe, conv, norm, name=f"c{level}_cpfe")(tap) for level, tap in ((3, c3), (4, c4), (5, c5))]

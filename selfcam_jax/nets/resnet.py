@@ -76,17 +76,20 @@ def shortcut(block: BasicBlock | Bottleneck, x: jax.Array, out_channels: int) ->
 class ResNetBackbone(nn.Module):
     """Stem (7×7/2 conv, BN, ReLU, 3×3/2 max-pool) and four stages. Returns the
     taps [stem (stride 2), layer1 (4), layer2 (8), layer3 (16), layer4 (32)].
-    ``folded``: BatchNorm folded into the convs (inference only)."""
+    ``folded``: BatchNorm folded into the convs (inference only);
+    ``matmul_convs``: convolutions as matrix products (inference on CPU)."""
 
     stage_sizes: Sequence[int]
     block_cls: ModuleDef
     width: float = 1.0
     dtype: Dtype = jnp.float32
     folded: bool = False
+    matmul_convs: bool = False
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False) -> list[jax.Array]:
-        conv, norm = make_conv(self.dtype, self.folded), make_norm(train, self.dtype, self.folded)
+        conv = make_conv(self.dtype, self.folded, self.matmul_convs)
+        norm = make_norm(train, self.dtype, self.folded)
         x = jnp.asarray(x, self.dtype)
         x = conv(scaled_channels(64, self.width), (7, 7), 2, padding=torch_padding(7), name="conv1")(x)
         x = nn.relu(norm(name="bn1")(x))
@@ -114,9 +117,12 @@ class MultiHeadResNet(nn.Module):
     dtype: Dtype = jnp.float32
     folded: bool = False
     pool: str = "average"
+    matmul_convs: bool = False
 
     def setup(self) -> None:
-        self.backbone = ResNetBackbone(self.stage_sizes, self.block_cls, self.width, self.dtype, self.folded)
+        self.backbone = ResNetBackbone(
+            self.stage_sizes, self.block_cls, self.width, self.dtype, self.folded, self.matmul_convs
+        )
         self.heads = ActionHeads(self.head_sizes, self.regression)
 
     def __call__(self, x: jax.Array, train: bool = False) -> dict[str, jax.Array]:
