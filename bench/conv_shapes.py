@@ -32,6 +32,7 @@ import numpy as np
 
 from selfcam_jax import machine
 from selfcam_jax.nets import inference_compiler_options
+from selfcam_jax.nets.layers import torch_padding
 from selfcam_jax.nets.matmul_conv import FLAX_2D, conv_as_matmul
 
 REPEATS = 6
@@ -48,9 +49,9 @@ class Shape:
     count: int  # how many a ResNet-50 holds
 
     @property
-    def padding(self) -> tuple[tuple[int, int], tuple[int, int]]:
-        pad = (self.kernel - 1) // 2
-        return ((pad, pad), (pad, pad))
+    def chains(self) -> bool:
+        """Its output has its input's shape, so it can run on its own output, as in a net."""
+        return self.stride == 1 and self.channels == self.features
 
 
 # torchvision's ResNet-50 (the stride on the 3×3 convolution of a bottleneck)
@@ -107,11 +108,10 @@ def _jax_route(shape: Shape, convolve: Callable, frames: int) -> tuple[Timing, n
     strides = (shape.stride, shape.stride)
 
     def layer(v: jax.Array) -> jax.Array:
-        return jax.nn.relu(convolve(v, w, strides, shape.padding, dimension_numbers=FLAX_2D) + b)
+        return jax.nn.relu(convolve(v, w, strides, torch_padding(shape.kernel), dimension_numbers=FLAX_2D) + b)
 
     def repeated(x: jax.Array) -> list[jax.Array]:
-        # a shape that keeps its size runs on its own output, as in a net
-        if shape.stride == 1 and shape.channels == shape.features:
+        if shape.chains:
             v = x[0]
             for _ in range(REPEATS):
                 v = layer(v)
@@ -134,7 +134,7 @@ def _torch_route(shape: Shape, frames: int) -> tuple[Timing, np.ndarray]:
 
     def repeated() -> torch.Tensor:
         with torch.inference_mode():
-            if shape.stride == 1 and shape.channels == shape.features:
+            if shape.chains:
                 v = inputs[0]
                 for _ in range(REPEATS):
                     v = torch.relu(conv(v))

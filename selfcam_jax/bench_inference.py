@@ -88,6 +88,7 @@ class Contenders:
     params: int
     flops: float
     compiler_options: dict[str, str | bool]
+    matmul_convs: bool  # the folded nets compute their convolutions as matrix products
 
 
 def _random_frame(size: int) -> np.ndarray:
@@ -144,7 +145,8 @@ def build_contenders(model: BenchModel, settings: BenchSettings) -> Contenders:
 
     augmented, variables = _flax_models(model, settings)
     twin = _torch_twin(model, settings, augmented, variables)
-    folded, folded_variables = fold_model(augmented, variables, settings.matmul_convs and inference_matmul_convs())
+    matmul_convs = settings.matmul_convs and inference_matmul_convs()
+    folded, folded_variables = fold_model(augmented, variables, matmul_convs)
     frame = _random_frame(settings.size)
     jax_frame = jnp.asarray(frame)
     options: dict[str, str | bool] = {**inference_compiler_options()} if settings.ynn else {}
@@ -167,6 +169,7 @@ def build_contenders(model: BenchModel, settings: BenchSettings) -> Contenders:
         params,
         flops,
         options,
+        matmul_convs,
     )
 
 
@@ -239,7 +242,7 @@ def benchmark_model(model: BenchModel, settings: BenchSettings) -> dict[str, Any
         "width": settings.width,
         "frames_timed": settings.frames * settings.rounds,
         "xla_options": contenders.compiler_options,
-        "matmul_convs": settings.matmul_convs and inference_matmul_convs(),
+        "matmul_convs": contenders.matmul_convs,
         "machine": machine.describe(with_torch=True),
         "load_avg_1min": round(os.getloadavg()[0], 2),
     }

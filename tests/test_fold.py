@@ -52,6 +52,13 @@ def tiny_model(arch: str, saliency: str | None) -> tuple[SaliencyAugmentedNet, d
     return SaliencyAugmentedNet(net, saliency_net), variables
 
 
+def assert_trained_outputs(outputs: dict, expected: dict) -> None:
+    """An inference net's head outputs are the trained net's, to the tolerance
+    of tests/test_pretrained.py scaled by the largest output."""
+    scale = max(float(np.abs(value).max()) for value in expected.values())
+    assert max_difference(outputs, jax.tree.map(np.asarray, expected)) < TOLERANCE * max(1.0, scale)
+
+
 def frames(count: int = 2, size: int = SIZE) -> np.ndarray:
     return np.random.default_rng(3).integers(0, 256, (count, size, size, 3)).astype(np.float32)
 
@@ -64,8 +71,7 @@ def test_the_folded_model_computes_what_the_unfolded_one_does(arch, saliency):
     expected, expected_produced = jax.jit(model.apply)(variables, frames())
     outputs, produced = jax.jit(folded.apply)(folded_variables, frames())
     assert produced.tolist() == expected_produced.tolist()
-    scale = max(float(np.abs(value).max()) for value in expected.values())
-    assert max_difference(outputs, jax.tree.map(np.asarray, expected)) < TOLERANCE * max(1.0, scale)
+    assert_trained_outputs(outputs, expected)
 
 
 @pytest.mark.parametrize("arch, saliency", [("resnet50", "resnet50"), ("mobilenet_v2", None), ("resnet18", "vgg16")])

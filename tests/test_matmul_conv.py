@@ -15,8 +15,7 @@ from selfcam_jax import nets
 from selfcam_jax.fold import fold_model
 from selfcam_jax.nets import inference_compiler_options, inference_matmul_convs, matmul_conv
 from selfcam_jax.nets.matmul_conv import FLAX_2D, conv_as_matmul
-from tests.test_fold import frames, tiny_model
-from tests.test_pretrained import TOLERANCE, max_difference
+from tests.test_fold import assert_trained_outputs, frames, tiny_model
 
 # (kernel, strides, rhs dilation, padding) as the nets use them, and odd sizes
 CONVOLUTIONS = [
@@ -107,8 +106,7 @@ def test_inference_nets_with_products_compute_the_trained_outputs(arch, saliency
     compiled = jax.jit(lowered_model.apply).lower(lowered_variables, frames()).compile(options)
     outputs, produced = compiled(lowered_variables, frames())
     assert produced.tolist() == expected_produced.tolist()
-    scale = max(float(np.abs(value).max()) for value in expected.values())
-    assert max_difference(outputs, jax.tree.map(np.asarray, expected)) < TOLERANCE * max(1.0, scale)
+    assert_trained_outputs(outputs, expected)
 
 
 def test_the_nets_hold_no_matmul_convs_unless_asked():
