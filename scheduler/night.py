@@ -1,6 +1,7 @@
 """One night's run: for each enabled plant, move to its stored
 pan/tilt/zoom, then loop frame → policy → move until the policy says the plant
-is centred and framed or the step limit is reached, and save the image.
+is centred and framed (or asks for a move under one motor step, which the head
+cannot make) or the step limit is reached, and save the image.
 
 What can go wrong, and what a night does about it:
 
@@ -44,7 +45,7 @@ import numpy as np
 
 from rig.calibration.model import Calibration
 from rig.cameras import CameraError
-from rig.gimbals.base import GimbalError, GimbalGone, LimitError
+from rig.gimbals.base import GimbalError, GimbalGone, LimitError, StepSize
 from rig.rig import Pose, Rig
 from rig.zoom import clamp_level
 from scheduler.captures import CaptureStore, row_from_sidecar
@@ -256,6 +257,11 @@ def drive(
         problem = wander(plant, target, ctx.settings.max_wander_deg) if checked else None
         if problem:
             return _misbehaved(run, f"at move {step}: {problem}")
+        if stays_put(ctx.rig.gimbal.steps, pose, target):
+            # Zoomed in, one motor step can be more than the dead-band: the
+            # head is as near the asked-for view as it can step.
+            run.outcome, run.trace[-1]["under_one_step"] = "converged", True
+            return run
         pose = run.pose = rig.move_to(*target)
     return run
 
@@ -342,6 +348,13 @@ def next_pose(ctx: NightContext, frame: np.ndarray, pose: Pose, action: Action) 
     )
     pan, tilt = ctx.rig.gimbal.limits.clamp(pan, tilt)
     return pan, tilt, clamp_level(pose.zoom + action.dz)
+
+
+def stays_put(steps: StepSize, pose: Pose, target: tuple[float, float, int]) -> bool:
+    """Whether the move to ``target`` rounds to no motor step on either axis
+    and keeps the zoom: the gimbal would not move at all."""
+    pan, tilt, zoom = target
+    return zoom == pose.zoom and steps.quantise(pan, tilt) == steps.quantise(pose.pan, pose.tilt)
 
 
 def _check_action(action: Action) -> None:

@@ -1,7 +1,8 @@
-"""A plant whose policy never converges: the night goes back to the view the
-policy itself scored best and saves that one, marked ``best_frame`` in the
-sidecar and the manifest, with the pose (and, simulated, the truth) of that
-view; a run whose last view is its best saves it as it stands."""
+"""How a plant's run ends. A policy that never converges: the night goes
+back to the view the policy itself scored best and saves that one, marked
+``best_frame`` in the sidecar and the manifest, with the pose (and, simulated,
+the truth) of that view; a run whose last view is its best saves it as it
+stands. A move smaller than one motor step ends the run as converged."""
 
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ from scheduler.night import BEST_FRAME, LoopSettings, NightContext, image_plant
 from scheduler.rigs import build_rig
 from scheduler.roster import load_roster
 from scheduler.site import load_site
-from selfcam_jax.action import Action
+from selfcam_jax.action import Action, DeadBands
 from tests.night_sites import shrink
 
 
@@ -24,13 +25,13 @@ class Scripted:
 
     name, model_id = "scripted", "scripted-v1"
 
-    def __init__(self, offsets: list[float]):
-        self.offsets, self.calls = offsets, 0
+    def __init__(self, offsets: list[float], bands: DeadBands = DeadBands()):
+        self.offsets, self.bands, self.calls = offsets, bands, 0
 
     def __call__(self, frame, zoom_level=None) -> Action:
         dx = self.offsets[min(self.calls, len(self.offsets) - 1)]
         self.calls += 1
-        return Action.from_offsets(dx, 0.0, 0)
+        return Action.from_offsets(dx, 0.0, 0, self.bands)
 
 
 def one_plant(sim_site, policy, tmp_path):
@@ -76,3 +77,20 @@ def test_a_run_that_ends_on_its_best_view_saves_it_as_it_is(sim_site, tmp_path):
     assert result.status == "not_converged" and result.fallback == "" and result.best_step is None
     last = result.trace[-1]
     assert (result.pose.pan, result.pose.tilt) == pytest.approx((last["pan"], last["tilt"]))
+
+
+def test_a_move_under_one_motor_step_ends_the_run_as_converged(sim_site, tmp_path):
+    """Zoomed in, a step of the head can be more than the dead-band; asked for
+    less than half a step, the head would not move, and the frame would not change."""
+    policy = Scripted([0.001], DeadBands(x=0.0005))
+    result, store = one_plant(sim_site, policy, tmp_path)
+    assert result.status == "converged" and result.steps == 0 and policy.calls == 1
+    assert result.trace[-1]["pan_dir"] == 1 and result.trace[-1]["under_one_step"]
+    assert store.rows()[0]["converged"] == "True"
+
+
+def test_a_move_of_a_motor_step_or_more_is_made(sim_site, tmp_path):
+    policy = Scripted([0.01, 0.001], DeadBands(x=0.0005))  # 0.01 of the half-frame: several steps
+    result, _ = one_plant(sim_site, policy, tmp_path)
+    assert result.status == "converged" and result.steps == 1 and policy.calls == 2
+    assert result.trace[1]["pan"] > result.trace[0]["pan"]
