@@ -55,6 +55,7 @@ class ClassicalConfig:
     # Green non-plants (judged on regions of at least shape_area of the frame):
     shape_area: float = 0.002
     max_rect_fill: float = 0.86  # leaves never fill their rotated bounding rectangle this well
+    min_core_share: float = 0.25  # ... unless a box-like core is this small a share of its plant: a leaf
     max_solidity: float = 0.93  # ... nor their convex hull, unless textured like a leaf
     min_texture: float = 0.05  # leaf-like texture: mean gradient over mean brightness
     max_hollowness: float = 2.0  # a region whose outline holds this many times its area is a ring
@@ -74,7 +75,7 @@ class Subject:
 
 class ClassicalPolicy:
     name = "classical"
-    model_id = "classical-exg-v2"
+    model_id = "classical-exg-v3"  # named in every sidecar: a new version whenever what it frames changes
 
     # Framing is judged to a level either way: a one-level zoom step would
     # chase the segmentation's noise, so it is inside the dead-band.
@@ -210,60 +211,101 @@ def _drop_made_cores(mask: np.ndarray, config: ClassicalConfig) -> np.ndarray:
     """Cut box-like solid parts out of a region: a green pot or tray that a
     stem or leaf touches joins the plant's region, but its solid core (what
     survives an opening wider than any leaf is thin) still fills its rotated
-    rectangle, which a rosette's round core does not."""
+    rectangle, which a rosette's round core does not. A core that is only a
+    small share of its plant (leaves within the grow margin) is one of its
+    leaves, however oblong."""
     side = 2 * max(1, mask.shape[1] // 128) + 1
     core = cv2.morphologyEx(mask, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (side, side)))
-    count, labels, stats, _ = cv2.connectedComponentsWithStats(core, connectivity=8)
+    _, found, stats, _ = cv2.connectedComponentsWithStats(core, connectivity=8)
+    labels = np.asarray(found, np.int32)
+    plants = _plants(mask, config)
+    plant_areas = np.bincount(plants[mask > 0], minlength=int(plants.max()) + 1)
     made = np.zeros(mask.shape, np.uint8)
     for index in np.flatnonzero(stats[:, cv2.CC_STAT_AREA] >= config.shape_area * mask.size)[1:]:
-        (_, _), (rw, rh), _ = cv2.minAreaRect(cv2.findNonZero((labels == index).astype(np.uint8)))
-        if stats[index, cv2.CC_STAT_AREA] >= config.max_rect_fill * rw * rh:
-            made[labels == index] = 255
+        pixels = labels == index
+        area = stats[index, cv2.CC_STAT_AREA]
+        (_, _), (rw, rh), _ = cv2.minAreaRect(cv2.findNonZero(pixels.astype(np.uint8)))
+        plant_area = plant_areas[np.bincount(plants[pixels]).argmax()]
+        if area >= config.max_rect_fill * rw * rh and area >= config.min_core_share * plant_area:
+            made[pixels] = 255
     if not made.any():
         return mask
     return cv2.bitwise_and(mask, cv2.bitwise_not(cv2.dilate(made, np.ones((side, side), np.uint8))))
 
 
+def _plants(mask: np.ndarray, config: ClassicalConfig) -> np.ndarray:
+    """Labels of the plants in a mask: regions within the grow margin of each
+    other are one plant."""
+    grow = max(1, int(round(config.grow_fraction * mask.shape[1])))
+    joined = cv2.dilate(mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * grow + 1, 2 * grow + 1)))
+    return np.asarray(cv2.connectedComponents(joined, connectivity=8)[1])
+
+
 def _drop_non_plants(mask: np.ndarray, image_bgr: np.ndarray, config: ClassicalConfig) -> np.ndarray:
     """Remove specks, and green regions whose shape and texture say they are
-    objects: leaves are neither rectangles nor smooth convex blobs."""
-    count, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    objects: leaves are neither rectangles, rings nor smooth convex blobs.
+    A box-like or smooth blob within the grow margin of a leafy region, and
+    small beside it, is kept though: a leaf whose thin stalk the mask lost (a
+    leaf seen zoomed in is as smooth as a lime, and an oblong one fills its
+    rotated rectangle)."""
+    _, found, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    labels = np.asarray(found, np.int32)
     areas = stats[:, cv2.CC_STAT_AREA]
     keep = areas >= config.min_area * mask.size
     keep[0] = False
     gray = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2GRAY).astype(np.float32)
     gradient = np.abs(cv2.Sobel(gray, cv2.CV_32F, 1, 0)) + np.abs(cv2.Sobel(gray, cv2.CV_32F, 0, 1))
     inner = cv2.erode(mask, np.ones((3, 3), np.uint8)) > 0  # the outline's own gradient is not texture
+    solid: list[int] = []
     for index in np.flatnonzero(keep & (areas >= config.shape_area * mask.size)):
         x, y, w, h = stats[index, :4]
-        region = labels[y : y + h, x : x + w] == index
-        if _looks_made(
-            region, gray[y : y + h, x : x + w], gradient[y : y + h, x : x + w], inner[y : y + h, x : x + w], config
-        ):
-            keep[index] = False
-    return keep[np.asarray(labels)].astype(np.uint8) * 255
+        window = (slice(y, y + h), slice(x, x + w))
+        kind = _made_kind(labels[window] == index, gray[window], gradient[window], inner[window], config)
+        keep[index] = kind is None
+        if kind in ("box", "smooth"):
+            solid.append(int(index))
+    if solid:
+        keep[_leaves_among(labels, keep, solid, config)] = True
+    return keep[labels].astype(np.uint8) * 255
 
 
-def _looks_made(
+def _leaves_among(labels: np.ndarray, leafy: np.ndarray, solid: list[int], config: ClassicalConfig) -> list[int]:
+    """The solid regions (label numbers) that are leaves of a plant: within
+    the grow margin of leafy regions, and at most ``min_core_share`` of their
+    leafy area."""
+    leafy_pixels = leafy[labels]
+    plants = _plants((leafy_pixels | np.isin(labels, solid)).astype(np.uint8) * 255, config)
+    leafy_area = np.bincount(plants[leafy_pixels], minlength=int(plants.max()) + 1)
+    leaves = []
+    for index in solid:
+        pixels = labels == index
+        plant = np.bincount(plants[pixels]).argmax()
+        if np.count_nonzero(pixels) <= config.min_core_share * leafy_area[plant]:
+            leaves.append(index)
+    return leaves
+
+
+def _made_kind(
     region: np.ndarray, gray: np.ndarray, gradient: np.ndarray, inner: np.ndarray, config: ClassicalConfig
-) -> bool:
-    """A made object: it fills its rotated bounding rectangle (a tray, a mat, a
-    card's patch), it is a hollow ring (a green pot's rim around the soil), or
-    it is convex and smooth (a lime, a ball, a plastic lid)."""
+) -> str | None:
+    """What made object a region looks like, or None for leaves: "box" when it
+    fills its rotated bounding rectangle (a tray, a mat, a card's patch),
+    "ring" when it is hollow (a green pot's rim around the soil), "smooth"
+    when it is convex and smooth (a lime, a ball, a plastic lid)."""
     points = cv2.findNonZero(region.astype(np.uint8))
     area = float(np.count_nonzero(region))
     (_, _), (rw, rh), _ = cv2.minAreaRect(points)
     if area >= config.max_rect_fill * rw * rh:
-        return True
+        return "box"
     outline, _ = cv2.findContours(region.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
     if sum(cv2.contourArea(c) for c in outline) >= config.max_hollowness * area:
-        return True
+        return "ring"
     hull_area = cv2.contourArea(cv2.convexHull(points)) + 1.0
     inside = region & inner
     if area < config.max_solidity * hull_area or not inside.any():
-        return False
+        return None
     texture = float(gradient[inside].mean()) / (float(gray[inside].mean()) + 1.0)
-    return texture < config.min_texture
+    return "smooth" if texture < config.min_texture else None
 
 
 def nearest_plant(mask: np.ndarray, config: ClassicalConfig = ClassicalConfig()) -> np.ndarray | None:
@@ -272,11 +314,9 @@ def nearest_plant(mask: np.ndarray, config: ClassicalConfig = ClassicalConfig())
     its ``body_share`` nearest pixels (of the frame; a quarter of a thin plant's),
     so the tip of a neighbour's leaf reaching the centre does not make the
     neighbour nearest."""
-    grow = max(1, int(round(config.grow_fraction * mask.shape[1])))
-    joined = cv2.dilate(mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * grow + 1, 2 * grow + 1)))
-    count, plants = cv2.connectedComponents(joined, connectivity=8)
+    plants = _plants(mask, config)
     ys, xs = np.nonzero(mask)
-    if count <= 1 or ys.size == 0:
+    if ys.size == 0:
         return None
     height, width = mask.shape
     # Distances in half-frame units, so the shorter axis of a wide frame is not undercounted.

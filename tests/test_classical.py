@@ -9,7 +9,7 @@ import pytest
 from rig.sim.world import View, World, WorldConfig
 from selfcam_jax import load_policy
 from selfcam_jax.action import NEGATIVE, NONE, POSITIVE
-from selfcam_jax.classical import find_subject
+from selfcam_jax.classical import find_subject, plant_mask
 
 
 def leafy_frame(centre: tuple[int, int], radius: int, size=(360, 640), background=(120, 130, 150)) -> np.ndarray:
@@ -63,6 +63,36 @@ def test_a_green_surface_cut_by_the_edge_loses_to_the_plant():
     frame[:60, :] = (60, 170, 80)  # a green tray along the top edge
     subject = find_subject(frame)
     assert subject.dx == pytest.approx((300 - 320) / 320, abs=0.05)
+
+
+def flat_leaf(frame: np.ndarray, centre: tuple[int, int], axes: tuple[int, int], colour=(40, 160, 60)) -> None:
+    """A flat-coloured oblong leaf: as smooth and convex as a lime, as a leaf seen zoomed in is."""
+    cv2.ellipse(frame, centre, axes, 0, 0, 360, colour, -1)
+
+
+def test_a_smooth_leaf_whose_stalk_is_lost_still_belongs_to_its_rosette():
+    frame = leafy_frame((300, 180), 40)
+    flat_leaf(frame, (384, 180), (30, 7))  # 14 px from the rosette's leaf: the stalk between is lost
+    subject = find_subject(frame)
+    assert subject.extent_w * 640 == pytest.approx(414 - 255, abs=8)
+    assert subject.dx == pytest.approx(((255 + 414) / 2 - 320) / 320, abs=0.02)
+
+
+def test_a_lone_smooth_green_blob_is_still_not_a_plant():
+    frame = leafy_frame((200, 180), 40)
+    flat_leaf(frame, (500, 180), (36, 30))  # a lime lying alone on the bench
+    mask = plant_mask(cv2.resize(frame, (320, 180), interpolation=cv2.INTER_AREA))
+    assert mask[90, 250] == 0 and mask[90, 100] == 255
+
+
+def test_an_oblong_leaf_on_a_thin_stalk_is_not_cut_out_as_a_made_core():
+    """A leaf that fills its rotated rectangle like a tray's core does, but is a
+    small share of its plant: a leaf, kept."""
+    frame = leafy_frame((300, 180), 70)
+    cv2.rectangle(frame, (390, 172), (450, 188), (40, 160, 60), -1)  # an oblong leaf blade
+    cv2.line(frame, (370, 180), (390, 180), (40, 160, 60), 2)  # on a thin stalk
+    subject = find_subject(frame)
+    assert subject.extent_w * 640 == pytest.approx(451 - 221, abs=8)  # the rosette's leaves are 17 px thick
 
 
 def test_it_finds_simulated_plants_against_the_truth():
