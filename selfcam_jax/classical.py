@@ -55,7 +55,7 @@ class ClassicalConfig:
     # Green non-plants (judged on regions of at least shape_area of the frame):
     shape_area: float = 0.002
     max_rect_fill: float = 0.86  # leaves never fill their rotated bounding rectangle this well
-    min_core_share: float = 0.25  # ... unless a box-like core is this small a share of its plant: a leaf
+    min_core_share: float = 0.25  # a box-like or smooth part at most this share of a plant is its leaf
     max_solidity: float = 0.93  # ... nor their convex hull, unless textured like a leaf
     min_texture: float = 0.05  # leaf-like texture: mean gradient over mean brightness
     max_hollowness: float = 2.0  # a region whose outline holds this many times its area is a ring
