@@ -4,7 +4,8 @@ It is the baseline the thesis asked for in its future work, and the fallback
 of the nightly run when a learned model misbehaves:
 
 1. Saliency from the excess-green vegetation index (2g − r − b on chromatic
-   coordinates) on green, saturated pixels, grown by hysteresis into fainter
+   coordinates) on green, saturated pixels (green with the frame's white
+   balance and without it, so a tinted bench does not turn green), grown by hysteresis into fainter
    green pixels that touch them, so thin leaves and leaf edges stay whole;
    where nothing green is found, the spectral-residual saliency of Hou &
    Zhang (2007) instead.
@@ -114,8 +115,9 @@ class SubjectPixels:
 
 def subject_pixels(frame_bgr: np.ndarray, config: ClassicalConfig = ClassicalConfig()) -> SubjectPixels:
     """The plant mask of a frame and, within it, the plant nearest the centre."""
-    small = normalise_exposure(_downscale(frame_bgr))
-    mask, source = plant_mask(small, config), "vegetation"
+    downscaled = _downscale(frame_bgr)
+    small = normalise_exposure(downscaled)
+    mask, source = plant_mask(small, config, normalise_exposure(downscaled, balance=False)), "vegetation"
     if np.count_nonzero(mask) < config.min_green_share * mask.size:
         mask, source = spectral_residual_mask(small), "spectral-residual"
     return SubjectPixels(mask, nearest_plant(mask, config), source)
@@ -182,12 +184,20 @@ def spectral_residual_mask(image_bgr: np.ndarray) -> np.ndarray:
     return (saliency > 3 * saliency.mean()).astype(np.uint8) * 255
 
 
-def plant_mask(image_bgr: np.ndarray, config: ClassicalConfig = ClassicalConfig()) -> np.ndarray:
+def plant_mask(
+    image_bgr: np.ndarray, config: ClassicalConfig = ClassicalConfig(), unbalanced: np.ndarray | None = None
+) -> np.ndarray:
     """The vegetation mask grown by hysteresis into faint green that touches it,
-    with the green regions that are not plants removed."""
+    with the green regions that are not plants removed. ``unbalanced``: the
+    same frame without the white balance. A pixel then anchors the mask only
+    where it is green in both: a grey-world balance turns the soil green on a
+    red bench, and a green light turns a grey bench green, but a leaf is green
+    either way."""
     hsv = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2HSV)
     exg = excess_green(image_bgr)
     strong = _vegetation(hsv, exg, config)
+    if unbalanced is not None:  # green under the light as it came, too
+        strong &= vegetation_mask(unbalanced, config)
     hue_low, hue_high = config.green_hues
     # Faint green must also stand out from its surroundings: a thin leaf does,
     # a pale green bench or wall (as faint, but everywhere) does not.
@@ -331,14 +341,15 @@ def nearest_plant(mask: np.ndarray, config: ClassicalConfig = ClassicalConfig())
     return (plants == min(nearness, key=lambda plant: nearness[plant])) & (mask > 0)
 
 
-def normalise_exposure(image_bgr: np.ndarray) -> np.ndarray:
-    """Grey-world white balance, then a gain that puts the 98th percentile of
-    brightness at 230: colour thresholds then mean the same under dim, bright or
-    tinted light. The balance is held to ±25 % per channel, so a frame filled
-    by a green plant is not turned grey."""
+def normalise_exposure(image_bgr: np.ndarray, balance: bool = True) -> np.ndarray:
+    """Grey-world white balance (unless ``balance`` is false), then a gain that
+    puts the 98th percentile of brightness at 230: colour thresholds then mean
+    the same under dim, bright or tinted light. The balance is held to ±25 %
+    per channel, so a frame filled by a green plant is not turned grey."""
     pixels = image_bgr.astype(np.float32)
     means = pixels.reshape(-1, 3).mean(axis=0) + 1e-3
-    pixels *= np.clip(means.mean() / means, 0.8, 1.25)
+    if balance:
+        pixels *= np.clip(means.mean() / means, 0.8, 1.25)
     brightest = pixels.max(axis=2).ravel()
     rank = int(0.98 * (brightest.size - 1))
     bright = float(np.partition(brightest, rank)[rank]) + 1e-3  # the 98th percentile, without a full sort

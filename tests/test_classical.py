@@ -95,6 +95,19 @@ def test_an_oblong_leaf_on_a_thin_stalk_is_not_cut_out_as_a_made_core():
     assert subject.extent_w * 640 == pytest.approx(451 - 221, abs=8)  # the rosette's leaves are 17 px thick
 
 
+def test_soil_on_a_red_bench_is_not_taken_for_a_plant():
+    """Grey-world balance on a frame that is mostly red bench turns brown soil
+    olive green; the soil is not green as the light came, a leaf is."""
+    frame = leafy_frame((320, 180), 24, background=(30, 60, 200))  # BGR: a red bench
+    soil = np.zeros(frame.shape[:2], np.uint8)
+    cv2.ellipse(soil, (320, 180), (150, 80), 0, 0, 360, 255, -1)
+    leaves = frame.copy()
+    frame[soil > 0] = (28, 58, 84)  # brown soil, as the photo world's pots hold it
+    frame[(soil > 0) & (leaves[..., 1] == 160)] = (40, 160, 60)  # the rosette on it
+    subject = find_subject(frame)
+    assert subject.extent_w * 640 == pytest.approx(2 * 24 + 6, abs=8)
+
+
 def test_it_finds_simulated_plants_against_the_truth():
     world = World.for_roster([("P", 0.0, -35.0)], seed=5, config=WorldConfig(clutter=10))
     errors = []

@@ -132,7 +132,7 @@ def test_the_labels_read_back_with_their_partners_zoom_and_provenance(nights):
     provenance = list(csv.DictReader(open(folder / PROVENANCE_CSV)))
     assert [p["image"] for p in provenance] == [r.image for r in rows]
     summary = read_summary(kept_out, NIGHT)
-    assert summary["pairs"] >= 3 and summary["rows"] == len(rows)
+    assert summary["pairs"] >= 2 and summary["rows"] == len(rows)  # the six pots converge in few moves
     for row, origin in zip(rows, provenance):
         assert (folder / row.image).is_file()
         assert row.object_id == origin["plant_id"] and row.scene_id == NIGHT.isoformat()
@@ -152,12 +152,13 @@ def test_the_labels_read_back_with_their_partners_zoom_and_provenance(nights):
 def test_the_sift_labels_agree_with_the_simulators_truth(nights):
     """The truth is computed from the two poses through the ideal pinhole;
     the labels are measured by SIFT on what the simulator rendered, so their
-    agreement checks both. Measured on this night: median 0.13 px, max 0.50 px
-    (5 pairs at 256×144)."""
+    agreement checks both. Measured on this night: median 0.40 px, max 0.57 px
+    (2 pairs at 256×144; the classical policy converges in fewer moves than it
+    did, so the six pots give fewer pairs)."""
     kept_out, _, _, _ = nights
     error = read_summary(kept_out, NIGHT)["label_error_px"]
-    assert error["count"] >= 3
-    assert error["median"] <= 0.5 and error["max"] <= 1.5
+    assert error["count"] >= 2, error
+    assert error["median"] <= 0.5 and error["max"] <= 1.5, error
     rows = [r for r in read_labels(night_folder(kept_out, NIGHT) / LABELS_CSV) if r.centred_image]
     pixels = [np.hypot((r.dx - r.true_dx) * r.width / 2, (r.dy - r.true_dy) * r.height / 2) for r in rows]
     assert np.median(pixels) == pytest.approx(error["median"], abs=1e-3)
