@@ -5,8 +5,9 @@ of the nightly run when a learned model misbehaves:
 
 1. Saliency from the excess-green vegetation index (2g − r − b on chromatic
    coordinates) on green, saturated pixels (green with the frame's white
-   balance and without it, so a tinted bench does not turn green), grown by hysteresis into fainter
-   green pixels that touch them, so thin leaves and leaf edges stay whole;
+   balance and without it, so a tinted bench does not turn green), grown by
+   hysteresis into fainter green pixels that touch them, so thin leaves and
+   leaf edges stay whole;
    where nothing green is found, the spectral-residual saliency of Hou &
    Zhang (2007) instead.
 2. Green regions that are not plants are dropped by their shape, texture and
