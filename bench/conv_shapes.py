@@ -30,6 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from rig.files import atomic_write_text
 from selfcam_jax import machine
 from selfcam_jax.nets import inference_compiler_options
 from selfcam_jax.nets.layers import torch_padding
@@ -161,7 +162,8 @@ def measure(shape: Shape, frames: int) -> dict:
     }
 
 
-def format_table(rows: list[dict]) -> str:
+def format_table(rows: list[dict], described: dict) -> str:
+    """``described``: the machine, as ``machine.describe`` gives it."""
     header = (
         f"{'convolution':<22} {'count':>5} {'XLA ms':>7} {'cores':>5} {'product ms':>10} {'cores':>5}"
         f" {'PyTorch ms':>10} {'cores':>5} {'XLA ratio':>9} {'product ratio':>13}"
@@ -179,7 +181,7 @@ def format_table(rows: list[dict]) -> str:
         f"ResNet-50's convolutions in all (ms, each shape × its count): XLA {totals['xla']:.1f},"
         f" product {totals['product']:.1f}, PyTorch {totals['torch']:.1f}"
     )
-    lines.append(f"machine: {machine.summary(machine.describe(with_torch=True))}")
+    lines.append(f"machine: {machine.summary(described)}")
     return "\n".join(lines)
 
 
@@ -203,10 +205,10 @@ def main(argv: list[str] | None = None) -> int:
     for shape in RESNET50:
         rows.append(measure(shape, args.frames))
         print(f"  {shape.name}: done", file=sys.stderr, flush=True)
-    print(format_table(rows))
+    described = machine.describe(with_torch=True)
+    print(format_table(rows, described))
     if args.json:
-        with open(args.json, "w") as out:
-            json.dump({"machine": machine.describe(with_torch=True), "rows": rows}, out, indent=1)
+        atomic_write_text(args.json, json.dumps({"machine": described, "rows": rows}, indent=1) + "\n")
     return 0
 
 

@@ -11,7 +11,7 @@ import jax
 import numpy as np
 import pytest
 
-from selfcam_jax import nets
+from selfcam_jax import machine, nets
 from selfcam_jax.fold import fold_model
 from selfcam_jax.nets import inference_compiler_options, inference_matmul_convs, matmul_conv
 from selfcam_jax.nets.matmul_conv import FLAX_2D, conv_as_matmul
@@ -126,6 +126,6 @@ def test_the_per_convolution_bench_times_every_route_on_the_same_sums():
     for route in ("xla", "product", "torch"):
         assert row[route]["ms"] > 0 and row[route]["cores"] > 0
     assert row["product_ratio"] == pytest.approx(row["product"]["ms"] / row["torch"]["ms"], rel=0.01)
-    table = conv_shapes.format_table([row])
+    table = conv_shapes.format_table([row], machine.describe(with_torch=True))
     assert table.splitlines()[2].split()[:3] == ["tiny", "3×3", "2"]
     assert table.splitlines()[-1].startswith("machine: ")
