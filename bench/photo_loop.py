@@ -2,6 +2,7 @@
 
     python -m bench.photo_loop [--world photo|procedural] [--plants test|train] [--policies classical learned]
                                [--seeds 101 102 103] [--days 0 7 14] [--size 1280x720] [--views 6]
+                               [--pictures DIR] [--outcomes NEW.csv] [--against OLD.csv]
 
 Runs whole nights of the roster (its plants at the roster's spacing, so
 neighbours are in view) on a world built from the test-only plant sources by
@@ -21,6 +22,9 @@ and judges where each policy left the camera against the world's exact truth:
 It also prints single-frame direction accuracy (model = pan or tilt direction
 right, X = pan, Y = tilt, against the truth through the dead-bands) on random
 views around each plant. Output: Markdown tables (docs/real-plants.md).
+``--outcomes`` also writes each plant's outcome to a CSV file, and
+``--against`` an older one lists the runs whose outcome changed
+(``bench.outcomes``): what a change to a policy won and lost, plant by plant.
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import statistics
+import sys
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -36,8 +41,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from bench import outcomes as outcome_files
 from bench.closed_loop import run_nights, with_seed
 from rig import zoom
+from rig.files import atomic_write_text
 from rig.sim.world import View, World
 from scheduler.night import PlantResult
 from scheduler.rigs import sim_world
@@ -62,10 +69,15 @@ class Outcome:
     fits_at_zero: bool
     wrong_subject: bool
     moves: int
+    run: str = ""  # which: "<world seed>-d<day>-<plant>", as its picture is named
 
     @property
     def success(self) -> bool:
         return self.centred and self.framed
+
+    @property
+    def within_4(self) -> bool:
+        return self.success and self.moves <= 4
 
 
 def box_fill(bbox: tuple[float, float, float, float], width: int, height: int) -> float:
@@ -129,16 +141,11 @@ def closed_loop(
     outcomes = []
     for day in days:
         for result in run_nights(site, roster, policy, [day], max_steps):
-            outcome = judge_result(world, result, day, width, height)
+            run = f"{site.sim.seed}-d{day}-{result.plant.id}"
+            outcome = dataclasses.replace(judge_result(world, result, day, width, height), run=run)
             outcomes.append(outcome)
-            if pictures and result.pose and not (outcome.success and outcome.moves <= 4):
-                _picture(
-                    world,
-                    result,
-                    day,
-                    (width, height),
-                    pictures / f"{site.sim.seed}-d{day}-{result.plant.id}.jpg",
-                )
+            if pictures and result.pose and not outcome.within_4:
+                _picture(world, result, day, (width, height), pictures / f"{run}.jpg")
     return outcomes
 
 
@@ -220,7 +227,7 @@ def loop_row(label: str, outcomes: list[Outcome]) -> str:
     return (
         f"| {label} | {len(outcomes)} | {share(outcomes, lambda o: o.centred):.0%} | "
         f"{share(outcomes, lambda o: o.framed):.0%} | {share(outcomes, lambda o: o.success):.0%} | "
-        f"{share(outcomes, lambda o: o.success and o.moves <= 4):.0%} | "
+        f"{share(outcomes, lambda o: o.within_4):.0%} | "
         f"{share(fitting, lambda o: o.leaf_cut):.0%} of {len(fitting)} | "
         f"{share(outcomes, lambda o: o.wrong_subject):.0%} | {statistics.median(o.moves for o in outcomes):g} |"
     )
@@ -231,7 +238,13 @@ def frame_row(label: str, right: np.ndarray) -> str:
     return f"| {label} | {pan.size} | {np.mean(pan | tilt):.0%} | {np.mean(pan):.0%} | {np.mean(tilt):.0%} |"
 
 
-def main() -> None:
+def outcome_row(policy: str, outcome: Outcome) -> dict[str, object]:
+    """One row of an outcomes file (``bench.outcomes``)."""
+    flags = {name: getattr(outcome, name) for name in outcome_files.FIELDS[2:]}
+    return {"policy": policy, "run": outcome.run, **flags}
+
+
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--site", default="configs/site.example.toml")
     parser.add_argument("--world", choices=("photo", "procedural"), default="photo")
@@ -248,12 +261,21 @@ def main() -> None:
     parser.add_argument("--views", type=int, default=6, help="single-frame views per plant and seed (0: none)")
     parser.add_argument("--max-steps", type=int, default=8)
     parser.add_argument("--pictures", type=Path, help="write each failure's final frame here")
-    args = parser.parse_args()
+    parser.add_argument("--outcomes", type=Path, help="write each plant's outcome to this CSV file (bench.outcomes)")
+    parser.add_argument(
+        "--against", type=Path, help="an older --outcomes file: list the runs whose outcome changed since"
+    )
+    args = parser.parse_args(argv)
+    try:  # before the long run, so a wrong path fails at once
+        before = outcome_files.read_outcomes(args.against) if args.against else None
+    except outcome_files.OutcomesFileError as error:
+        print(f"error: --against {error}", file=sys.stderr)
+        raise SystemExit(2) from None
     site = load_site(args.site)
     roster = load_roster(site.roster_path, site.limits)
     size = tuple(int(v) for v in args.size.lower().split("x"))
     world = args.world if args.world == "procedural" else f"photo ({args.plants} plants)"
-    loops, frames = [], []
+    loops, frames, rows = [], [], []
     for name in args.policies:
         policy = load_policy(None if name == "learned" else name)
         outcomes, right, started = [], [], time.perf_counter()
@@ -263,6 +285,7 @@ def main() -> None:
             outcomes += closed_loop(seeded, roster, policy, args.days, args.max_steps, pictures)
             if args.views:
                 right.append(single_frame(seeded, roster, policy, args.days[len(args.days) // 2], args.views, seed))
+        rows += [outcome_row(name, outcome) for outcome in outcomes]
         label = f"{name} / {world}, {args.size}"
         loops.append(loop_row(label, outcomes) + f" <!-- {time.perf_counter() - started:.0f} s -->")
         if right:
@@ -271,6 +294,13 @@ def main() -> None:
     print("\n" + LOOP_HEADER + "\n" + "\n".join(loops))
     if frames:
         print("\n" + FRAME_HEADER + "\n" + "\n".join(frames))
+    if args.outcomes:
+        atomic_write_text(args.outcomes, outcome_files.to_csv(rows))
+    if before is not None:
+        after = {(str(row["policy"]), str(row["run"])): {k: str(v) for k, v in row.items()} for row in rows}
+        changed = outcome_files.changes(before, after)
+        print(f"\nRuns whose outcome changed against {args.against}:")
+        print("\n".join(f"- {line}" for line in changed) if changed else "- none")
 
 
 if __name__ == "__main__":

@@ -1,0 +1,91 @@
+"""Each plant's outcome in a framing benchmark, as a CSV file, and the runs
+whose outcome changed between two such files.
+
+    python -m bench.photo_loop --plants train --policies classical --outcomes before.csv
+    # ... change the policy ...
+    python -m bench.photo_loop --plants train --policies classical --outcomes after.csv --against before.csv
+
+A row is one plant on one night of one world: its policy, its run
+(``<world seed>-d<day>-<plant>``, the name ``--pictures`` gives its final
+frame), and how its final frame measured up. ``--against`` then lists every
+run whose outcome differs from the older file's, so a change of a few points
+can be traced to the plants it framed and lost, and their pictures looked at.
+The file opens as it is in pandas (``pd.read_csv``): the flags are True/False.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+from pathlib import Path
+
+FIELDS = (
+    "policy",
+    "run",
+    "centred",
+    "framed",
+    "success",
+    "within_4",
+    "leaf_cut",
+    "fits_at_zero",
+    "wrong_subject",
+    "moves",
+)
+COMPARED = FIELDS[2:]
+
+Key = tuple[str, str]  # (policy, run)
+
+
+class OutcomesFileError(ValueError):
+    """An outcomes file that cannot be compared against: the message names the file and what is wrong."""
+
+
+def to_csv(rows: list[dict[str, object]]) -> str:
+    """The rows (each with every one of ``FIELDS``) as CSV text with a header."""
+    text = io.StringIO()
+    writer = csv.DictWriter(text, FIELDS, lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(rows)
+    return text.getvalue()
+
+
+def read_outcomes(path: Path) -> dict[Key, dict[str, str]]:
+    """Every row of an outcomes file, by (policy, run). Raises
+    ``OutcomesFileError`` naming the file, and the line or column, when it is
+    missing, lacks a column, or holds a run twice."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as error:
+        raise OutcomesFileError(f"{path}: cannot read it ({error.strerror or error})") from error
+    reader = csv.DictReader(io.StringIO(text))
+    missing = [name for name in FIELDS if name not in (reader.fieldnames or [])]
+    if missing:
+        raise OutcomesFileError(
+            f"{path}: no column {', '.join(missing)}; an outcomes file has the columns {', '.join(FIELDS)}"
+        )
+    rows: dict[Key, dict[str, str]] = {}
+    for line, row in enumerate(reader, start=2):
+        key = (row["policy"], row["run"])
+        if key in rows:
+            raise OutcomesFileError(f"{path}, line {line}: run {row['run']} of policy {row['policy']} is there twice")
+        rows[key] = row
+    return rows
+
+
+def changes(before: dict[Key, dict[str, str]], after: dict[Key, dict[str, str]]) -> list[str]:
+    """A line for each run both files hold whose outcome differs (what
+    changed, old → new), in the newer file's order; then how many runs only
+    one of them holds."""
+    lines = []
+    for key, new in after.items():
+        old = before.get(key)
+        moved = [f"{name} {old[name]} → {new[name]}" for name in COMPARED if old and old[name] != new[name]]
+        if moved:
+            lines.append(f"{key[0]} {key[1]}: {', '.join(moved)}")
+    only_new = sum(key not in before for key in after)
+    only_old = sum(key not in after for key in before)
+    if only_new:
+        lines.append(f"{only_new} run(s) not in the older file")
+    if only_old:
+        lines.append(f"{only_old} run(s) of the older file not run this time")
+    return lines

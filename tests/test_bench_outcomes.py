@@ -1,0 +1,92 @@
+"""Per-plant outcome files of the photo benchmark, and the runs that changed
+between two of them: a real (short) benchmark run on the training plants."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import pytest
+
+from bench import outcomes
+from bench.photo_loop import main
+
+SITE = str(Path(__file__).resolve().parents[1] / "configs" / "site.example.toml")
+SHORT_RUN = [
+    "--site",
+    SITE,
+    "--plants",
+    "train",
+    "--policies",
+    "classical",
+    "--seeds",
+    "101",
+    "--days",
+    "0",
+    "--views",
+    "0",
+]
+
+
+def row(run: str, centred: bool = True, moves: int = 2) -> dict[str, object]:
+    return {
+        "policy": "classical",
+        "run": run,
+        "centred": centred,
+        "framed": True,
+        "success": centred,
+        "within_4": centred and moves <= 4,
+        "leaf_cut": False,
+        "fits_at_zero": True,
+        "wrong_subject": False,
+        "moves": moves,
+    }
+
+
+def written(tmp_path: Path, name: str, rows: list[dict[str, object]]) -> Path:
+    path = tmp_path / name
+    path.write_text(outcomes.to_csv(rows))
+    return path
+
+
+def test_the_changes_name_each_run_and_what_moved(tmp_path: Path):
+    before = outcomes.read_outcomes(written(tmp_path, "a.csv", [row("101-d0-A1"), row("101-d0-A2"), row("101-d0-B1")]))
+    after = outcomes.read_outcomes(
+        written(tmp_path, "b.csv", [row("101-d0-A1"), row("101-d0-A2", centred=False, moves=6), row("102-d0-A1")])
+    )
+    assert outcomes.changes(before, after) == [
+        "classical 101-d0-A2: centred True → False, success True → False, within_4 True → False, moves 2 → 6",
+        "1 run(s) not in the older file",
+        "1 run(s) of the older file not run this time",
+    ]
+    assert outcomes.changes(before, before) == []
+
+
+def test_a_file_without_a_column_or_with_a_run_twice_is_refused_by_name(tmp_path: Path):
+    bad = tmp_path / "old.csv"
+    bad.write_text("policy,run,centred\nclassical,101-d0-A1,True\n")
+    with pytest.raises(outcomes.OutcomesFileError, match=r"old\.csv: no column framed, success"):
+        outcomes.read_outcomes(bad)
+    twice = written(tmp_path, "twice.csv", [row("101-d0-A1"), row("101-d0-A1")])
+    with pytest.raises(outcomes.OutcomesFileError, match=r"twice\.csv, line 3: run 101-d0-A1 of policy classical"):
+        outcomes.read_outcomes(twice)
+
+
+def test_the_benchmark_writes_its_outcomes_and_finds_no_change_on_the_same_run(tmp_path: Path, capsys):
+    first, second = tmp_path / "first.csv", tmp_path / "second.csv"
+    main([*SHORT_RUN, "--outcomes", str(first)])
+    with first.open() as handle:
+        rows = list(csv.DictReader(handle))
+    assert [r["run"] for r in rows] == [f"101-d0-{plant}" for plant in ("A1", "A2", "A3", "A4", "B1", "B2", "B3", "B4")]
+    assert {r["centred"] for r in rows} <= {"True", "False"} and all(r["moves"].isdigit() for r in rows)
+    capsys.readouterr()
+    main([*SHORT_RUN, "--outcomes", str(second), "--against", str(first)])
+    assert capsys.readouterr().out.endswith(f"Runs whose outcome changed against {first}:\n- none\n")
+    assert second.read_text() == first.read_text()  # the benchmark is deterministic
+
+
+def test_a_missing_against_file_fails_before_the_run_with_exit_2(tmp_path: Path, capsys):
+    with pytest.raises(SystemExit) as stop:
+        main([*SHORT_RUN, "--against", str(tmp_path / "nope.csv")])
+    assert stop.value.code == 2
+    assert "nope.csv: cannot read it" in capsys.readouterr().err
