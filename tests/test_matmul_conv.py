@@ -1,5 +1,6 @@
 """Convolutions as matrix products (selfcam_jax.nets.matmul_conv): every
-kind of convolution the nets hold computes what XLA's convolution computes;
+kind of convolution the nets hold computes what XLA's convolution computes,
+gathered or, past the gathering limit, as shifted products;
 what a product cannot compute, or would gather too much for, is left to XLA;
 and the inference nets built with it compute the trained nets' outputs,
 compiled with the inference options on this CPU and with XLA's own code
@@ -43,8 +44,7 @@ def _primitives(function, *operands) -> set[str]:
     return {equation.primitive.name for equation in jax.make_jaxpr(function)(*operands).jaxpr.eqns}
 
 
-@pytest.mark.parametrize("kernel, strides, dilation, padding", CONVOLUTIONS)
-def test_a_product_computes_the_convolution(kernel, strides, dilation, padding):
+def _assert_a_product_computes_the_convolution(kernel, strides, dilation, padding) -> None:
     lhs, rhs = _operands(kernel)
 
     def as_product(lhs, rhs):
@@ -55,6 +55,19 @@ def test_a_product_computes_the_convolution(kernel, strides, dilation, padding):
     )
     assert "conv_general_dilated" not in _primitives(as_product, lhs, rhs)
     np.testing.assert_allclose(np.asarray(as_product(lhs, rhs)), np.asarray(expected), rtol=1e-5, atol=1e-4)
+
+
+@pytest.mark.parametrize("kernel, strides, dilation, padding", CONVOLUTIONS)
+def test_a_product_computes_the_convolution(kernel, strides, dilation, padding):
+    _assert_a_product_computes_the_convolution(kernel, strides, dilation, padding)
+
+
+@pytest.mark.parametrize("kernel, strides, dilation, padding", [c for c in CONVOLUTIONS if c[1] == (1, 1)])
+def test_past_the_gathering_limit_shifted_products_compute_the_convolution(
+    monkeypatch, kernel, strides, dilation, padding
+):
+    monkeypatch.setattr(matmul_conv, "MAX_COLUMNS", 0)  # these small inputs are under MAX_SHIFTED
+    _assert_a_product_computes_the_convolution(kernel, strides, dilation, padding)
 
 
 def test_grouped_and_input_dilated_convolutions_stay_xla_convolutions():
@@ -75,6 +88,7 @@ def test_grouped_and_input_dilated_convolutions_stay_xla_convolutions():
 def test_a_convolution_that_would_gather_too_much_stays_an_xla_convolution(monkeypatch):
     lhs, rhs = _operands((3, 3))
     gathered = 2 * 11 * 9 * 3 * 3 * 5  # batch × output pixels × kernel taps × channels
+    monkeypatch.setattr(matmul_conv, "MAX_SHIFTED", 0)  # nor as shifted products
 
     def traced(limit: int) -> set[str]:
         monkeypatch.setattr(matmul_conv, "MAX_COLUMNS", limit)
@@ -83,6 +97,20 @@ def test_a_convolution_that_would_gather_too_much_stays_an_xla_convolution(monke
 
     assert "conv_general_dilated" not in traced(gathered)
     assert "conv_general_dilated" in traced(gathered - 1)
+
+
+def test_shifted_products_need_stride_1_and_a_small_input_or_small_products(monkeypatch):
+    lhs, rhs = _operands((3, 3))  # input 2·11·9·5 = 990 values; products 2·13·11·9·6 = 15444
+    monkeypatch.setattr(matmul_conv, "MAX_COLUMNS", 0)
+
+    def routes(limit: int, strides: tuple[int, int] = (1, 1)) -> set[str]:
+        monkeypatch.setattr(matmul_conv, "MAX_SHIFTED", limit)
+        padding = ((1, 1), (1, 1))
+        return _primitives(lambda x, w: conv_as_matmul(x, w, strides, padding, dimension_numbers=FLAX_2D), lhs, rhs)
+
+    assert "conv_general_dilated" not in routes(990)
+    assert "conv_general_dilated" in routes(989)
+    assert "conv_general_dilated" in routes(10**6, strides=(2, 2))
 
 
 def test_on_cpu_inference_nets_compute_convolutions_as_products(monkeypatch):

@@ -8,16 +8,20 @@ computes a convolution as one product instead:
 
 - a 1×1 convolution is the product of the (strided) pixels with the kernel;
 - a k×l one first gathers, for every output pixel, the k·l input pixels
-  under the kernel side by side ("im2col"), then multiplies once.
+  under the kernel side by side ("im2col"), then multiplies once;
+- where gathering would cost too much, a k×l one of stride 1 multiplies
+  the input once by every tap's kernel side by side, then adds the k·l
+  products, each shifted by its tap ("shifted products").
 
-Both compute the same sums as the convolution, in another order, so outputs
+All compute the same sums as the convolution, in another order, so outputs
 agree to float32 rounding. Gathering costs memory: on 112×112 maps the
 gathered pixels of a 3×3 convolution over 64 channels (29 MB) made it 5×
 slower than XLA's own, while on 56×56 maps (7 MB) it was faster. So a
-convolution whose gathered pixels would exceed ``MAX_COLUMNS`` values stays
-XLA's, and so do grouped convolutions, input dilation and layouts other
-than Flax's (NHWC, HWIO). Measured in docs/networks.md, "Inference speed on
-CPU".
+convolution whose gathered pixels would exceed ``MAX_COLUMNS`` values is
+computed as shifted products when its input holds at most ``MAX_SHIFTED``
+values, or its products do; else it stays XLA's, and so do grouped
+convolutions, input dilation and layouts other than Flax's (NHWC, HWIO).
+Measured in docs/networks.md, "Inference speed on CPU".
 """
 
 from __future__ import annotations
@@ -37,6 +41,11 @@ FLAX_2D = jax.lax.ConvDimensionNumbers(lhs_spec=(0, 3, 1, 2), rhs_spec=(3, 2, 0,
 # on 56×56×64 maps (1.8 M) and its 7×7 stem on a 224×224 frame (1.8 M) are
 # lowered; the saliency decoder's 3×3 convolutions on 112×112×64 maps (7.2 M) are not.
 MAX_COLUMNS = 2**21
+# 2**20 float32 values (4 MiB): the saliency decoder's 3×3 convolution over
+# 112×112×64 maps (0.8 M in) and its 56×56×256 one take 0.7–0.9× and 0.5–0.7×
+# of XLA's time as shifted products; over 112×112×128 (1.6 M in, 7.5 M of
+# products) they took 1.7×, so that one stays XLA's.
+MAX_SHIFTED = 2**20
 
 
 def _explicit_padding(
@@ -111,9 +120,35 @@ def conv_as_matmul(
         (size + low + high - extent) // stride + 1
         for size, (low, high), extent, stride in zip(lhs.shape[1:3], pads, reach, strides, strict=True)
     )
-    if lhs.shape[0] * out[0] * out[1] * kernel[0] * kernel[1] * rhs.shape[2] > MAX_COLUMNS:
+    gathered = lhs.shape[0] * out[0] * out[1] * kernel[0] * kernel[1] * rhs.shape[2]
+    padded = (lhs.shape[1] + sum(pads[0])) * (lhs.shape[2] + sum(pads[1]))
+    products = lhs.shape[0] * padded * kernel[0] * kernel[1] * rhs.shape[3]
+    shifted = strides == (1, 1) and min(lhs.size, products) <= MAX_SHIFTED
+    if gathered > MAX_COLUMNS and not shifted:
         return xla_conv()
     if any(p != (0, 0) for p in pads):
         lhs = jnp.pad(lhs, ((0, 0), pads[0], pads[1], (0, 0)))
+    if gathered > MAX_COLUMNS:
+        return _shifted_products(lhs, rhs, dilation, (out[0], out[1]), precision, **kwargs)
     columns = _columns(lhs, kernel, strides, dilation, (out[0], out[1]))
     return jnp.einsum("nhwc,cd->nhwd", columns, rhs.reshape(-1, rhs.shape[-1]), precision=precision, **kwargs)
+
+
+def _shifted_products(
+    x: jax.Array, rhs: jax.Array, dilation: tuple[int, int], out: tuple[int, int], precision: Any, **kwargs: Any
+) -> jax.Array:
+    """A stride-1 convolution of the padded input ``x``: one product with every
+    tap's kernel side by side (N, H, W, kh·kw·O), then the taps' slices of it
+    added, each shifted by its tap, in one fused pass."""
+    kh, kw, channels, features = rhs.shape
+    taps = rhs.transpose(2, 0, 1, 3).reshape(channels, kh * kw * features)
+    products = jnp.einsum("nhwc,cd->nhwd", x, taps, precision=precision, **kwargs)
+    (dh, dw), (out_h, out_w) = dilation, out
+    total = None
+    for i in range(kh):
+        for j in range(kw):
+            tap = (i * kw + j) * features
+            part = products[:, i * dh : i * dh + out_h, j * dw : j * dw + out_w, tap : tap + features]
+            total = part if total is None else total + part
+    assert total is not None  # a kernel has at least one tap
+    return total
