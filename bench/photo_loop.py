@@ -238,6 +238,14 @@ def frame_row(label: str, right: np.ndarray) -> str:
     return f"| {label} | {pan.size} | {np.mean(pan | tilt):.0%} | {np.mean(pan):.0%} | {np.mean(tilt):.0%} |"
 
 
+def camera_size(text: str) -> tuple[int, int]:
+    """``--size``: "WIDTHxHEIGHT" in pixels, both at least 16."""
+    width, _, height = text.lower().partition("x")
+    if not (width.isdigit() and height.isdigit() and int(width) >= 16 and int(height) >= 16):
+        raise argparse.ArgumentTypeError(f"{text!r} is not WIDTHxHEIGHT in pixels (e.g. 1280x720), both at least 16")
+    return int(width), int(height)
+
+
 def outcome_row(policy: str, outcome: Outcome) -> dict[str, object]:
     """One row of an outcomes file (``bench.outcomes``)."""
     flags = {name: getattr(outcome, name) for name in outcome_files.FIELDS[2:]}
@@ -257,7 +265,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--policies", nargs="+", default=["classical", "learned"])
     parser.add_argument("--seeds", nargs="+", type=int, default=[101, 102, 103])
     parser.add_argument("--days", nargs="+", type=int, default=[0, 7, 14])
-    parser.add_argument("--size", default="1280x720", help="camera width x height")
+    parser.add_argument("--size", type=camera_size, default="1280x720", help="camera width x height, e.g. 1280x720")
     parser.add_argument("--views", type=int, default=6, help="single-frame views per plant and seed (0: none)")
     parser.add_argument("--max-steps", type=int, default=8)
     parser.add_argument("--pictures", type=Path, help="write each failure's final frame here")
@@ -273,7 +281,7 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(2) from None
     site = load_site(args.site)
     roster = load_roster(site.roster_path, site.limits)
-    size = tuple(int(v) for v in args.size.lower().split("x"))
+    size = args.size
     world = args.world if args.world == "procedural" else f"photo ({args.plants} plants)"
     loops, frames, rows = [], [], []
     for name in args.policies:
@@ -286,7 +294,7 @@ def main(argv: list[str] | None = None) -> None:
             if args.views:
                 right.append(single_frame(seeded, roster, policy, args.days[len(args.days) // 2], args.views, seed))
         rows += [outcome_row(name, outcome) for outcome in outcomes]
-        label = f"{name} / {world}, {args.size}"
+        label = f"{name} / {world}, {size[0]}x{size[1]}"
         loops.append(loop_row(label, outcomes) + f" <!-- {time.perf_counter() - started:.0f} s -->")
         if right:
             frames.append(frame_row(label, np.concatenate(right, axis=1)))

@@ -90,3 +90,10 @@ def test_a_missing_against_file_fails_before_the_run_with_exit_2(tmp_path: Path,
         main([*SHORT_RUN, "--against", str(tmp_path / "nope.csv")])
     assert stop.value.code == 2
     assert "nope.csv: cannot read it" in capsys.readouterr().err
+
+
+def test_a_camera_size_that_is_not_width_x_height_exits_2_naming_it(capsys):
+    with pytest.raises(SystemExit) as stop:
+        main([*SHORT_RUN, "--size", "1280by720"])
+    assert stop.value.code == 2
+    assert "'1280by720' is not WIDTHxHEIGHT" in capsys.readouterr().err
