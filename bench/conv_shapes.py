@@ -1,10 +1,14 @@
 """Where XLA:CPU loses to PyTorch, one convolution at a time: each
-convolution shape of a ResNet-50 at batch 1 on a 224×224 frame, computed as
-XLA's convolution (through YNNPACK, as ``nets.inference_compiler_options``
-asks), as a matrix product (``nets.matmul_conv``, as the inference nets run
-it on a CPU), and by PyTorch's oneDNN, each followed by its bias and ReLU.
+convolution shape of a ResNet-50 at batch 1 on a 224×224 frame (or, with
+``--net pfa-decoder``, of the PFA saliency decoder on a ResNet-50's taps),
+computed as XLA's convolution (through YNNPACK, as
+``nets.inference_compiler_options`` asks), as a matrix product
+(``nets.matmul_conv``, as the inference nets run it on a CPU: gathered, or
+shifted products past the gathering limit, or XLA's where neither pays), and
+by PyTorch's oneDNN, each followed by its bias and ReLU.
 
     .venv/bin/python -m bench.conv_shapes             # needs the bench extra (torch)
+    .venv/bin/python -m bench.conv_shapes --net pfa-decoder
     .venv/bin/python -m bench.conv_shapes --json out.json
 
 For each shape it prints the milliseconds per convolution and how many cores
@@ -45,14 +49,19 @@ class Shape:
     size: int  # input height and width
     channels: int
     features: int
-    kernel: int
+    kernel: int | tuple[int, int]  # side, or (height, width)
     stride: int
-    count: int  # how many a ResNet-50 holds
+    count: int  # how many the net holds
+    dilation: int = 1
 
     @property
     def chains(self) -> bool:
         """Its output has its input's shape, so it can run on its own output, as in a net."""
         return self.stride == 1 and self.channels == self.features
+
+    @property
+    def kernel_hw(self) -> tuple[int, int]:
+        return (self.kernel, self.kernel) if isinstance(self.kernel, int) else self.kernel
 
 
 # torchvision's ResNet-50 (the stride on the 3×3 convolution of a bottleneck)
@@ -76,6 +85,22 @@ RESNET50 = [
     Shape("layer4 1×1 2048→512", 7, 2048, 512, 1, 1, 2),
 ]
 
+# The PFA decoder (nets/pfa.py) on a ResNet-50's taps of a 224×224 frame: C1
+# 112×112×64, C2 56×56×256, C3 28×28×512 (C4 and C5's CPFEs are smaller).
+PFA_DECODER = [
+    Shape("c3 atrous 3×3 r3", 28, 512, 32, 3, 1, 1, dilation=3),
+    Shape("c3 atrous 3×3 r5", 28, 512, 32, 3, 1, 1, dilation=5),
+    Shape("c3 atrous 3×3 r7", 28, 512, 32, 3, 1, 1, dilation=7),
+    Shape("c1 3×3 64", 112, 64, 64, 3, 1, 1),
+    Shape("c2 3×3 256→64", 56, 256, 64, 3, 1, 1),
+    Shape("c12 3×3 128→64", 112, 128, 64, 3, 1, 1),
+    Shape("attention 1×9 64→32", 112, 64, 32, (1, 9), 1, 1),
+    Shape("attention 9×1 64→32", 112, 64, 32, (9, 1), 1, 1),
+    Shape("attention 9×1 32→1", 112, 32, 1, (9, 1), 1, 1),
+    Shape("attention 1×9 32→1", 112, 32, 1, (1, 9), 1, 1),
+]
+NETS = {"resnet50": ("ResNet-50", RESNET50), "pfa-decoder": ("The PFA decoder", PFA_DECODER)}
+
 
 @dataclass(frozen=True)
 class Timing:
@@ -97,19 +122,20 @@ def _time(call: Callable[[], object], frames: int) -> Timing:
 def _inputs(shape: Shape) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     rng = np.random.default_rng(0)
     x = rng.normal(size=(REPEATS, 1, shape.size, shape.size, shape.channels)).astype(np.float32)
-    fan_in = shape.kernel**2 * shape.channels
-    w = (rng.normal(size=(shape.kernel, shape.kernel, shape.channels, shape.features)) / np.sqrt(fan_in)).astype(
-        np.float32
-    )
+    kh, kw = shape.kernel_hw
+    fan_in = kh * kw * shape.channels
+    w = (rng.normal(size=(kh, kw, shape.channels, shape.features)) / np.sqrt(fan_in)).astype(np.float32)
     return x, w, rng.normal(size=shape.features).astype(np.float32) * 0.1
 
 
 def _jax_route(shape: Shape, convolve: Callable, frames: int) -> tuple[Timing, np.ndarray]:
     x, w, b = (jnp.asarray(a) for a in _inputs(shape))
-    strides = (shape.stride, shape.stride)
+    strides, dilation = (shape.stride, shape.stride), (shape.dilation, shape.dilation)
+    padding = torch_padding(shape.kernel_hw, shape.dilation)
 
     def layer(v: jax.Array) -> jax.Array:
-        return jax.nn.relu(convolve(v, w, strides, torch_padding(shape.kernel), dimension_numbers=FLAX_2D) + b)
+        z = convolve(v, w, strides, padding, rhs_dilation=dilation, dimension_numbers=FLAX_2D)
+        return jax.nn.relu(z + b)
 
     def repeated(x: jax.Array) -> list[jax.Array]:
         if shape.chains:
@@ -127,7 +153,9 @@ def _torch_route(shape: Shape, frames: int) -> tuple[Timing, np.ndarray]:
     import torch
 
     x, w, b = _inputs(shape)
-    conv = torch.nn.Conv2d(shape.channels, shape.features, shape.kernel, shape.stride, (shape.kernel - 1) // 2)
+    (kh, kw), rate = shape.kernel_hw, shape.dilation
+    padding = ((kh - 1) // 2 * rate, (kw - 1) // 2 * rate)
+    conv = torch.nn.Conv2d(shape.channels, shape.features, (kh, kw), shape.stride, padding, dilation=rate)
     conv.weight.data = torch.from_numpy(w.transpose(3, 2, 0, 1).copy())
     conv.bias.data = torch.from_numpy(b)
     conv = conv.eval().to(memory_format=torch.channels_last)  # type: ignore[call-overload]
@@ -162,8 +190,8 @@ def measure(shape: Shape, frames: int) -> dict:
     }
 
 
-def format_table(rows: list[dict], described: dict) -> str:
-    """``described``: the machine, as ``machine.describe`` gives it."""
+def format_table(rows: list[dict], described: dict, net: str = "ResNet-50") -> str:
+    """``described``: the machine, as ``machine.describe`` gives it; ``net``: whose convolutions the rows are."""
     header = (
         f"{'convolution':<22} {'count':>5} {'XLA ms':>7} {'cores':>5} {'product ms':>10} {'cores':>5}"
         f" {'PyTorch ms':>10} {'cores':>5} {'XLA ratio':>9} {'product ratio':>13}"
@@ -178,7 +206,7 @@ def format_table(rows: list[dict], described: dict) -> str:
         )
     totals = {route: sum(row[route]["ms"] * row["count"] for row in rows) for route in ("xla", "product", "torch")}
     lines.append(
-        f"ResNet-50's convolutions in all (ms, each shape × its count): XLA {totals['xla']:.1f},"
+        f"{net}'s convolutions in all (ms, each shape × its count): XLA {totals['xla']:.1f},"
         f" product {totals['product']:.1f}, PyTorch {totals['torch']:.1f}"
     )
     lines.append(f"machine: {machine.summary(described)}")
@@ -189,6 +217,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--frames", type=int, default=20, help="timed calls per route and shape (default 20)")
     parser.add_argument("--json", metavar="FILE", help="also write the rows as JSON to FILE")
+    parser.add_argument(
+        "--net", choices=tuple(NETS), default="resnet50", help="whose convolution shapes to time (default resnet50)"
+    )
     args = parser.parse_args(argv)
     if args.frames < 1:
         print(f"bench.conv_shapes: --frames must be at least 1, got {args.frames}", file=sys.stderr)
@@ -201,12 +232,13 @@ def main(argv: list[str] | None = None) -> int:
         print("bench.conv_shapes needs PyTorch: pip install -e '.[bench]'", file=sys.stderr)
         return 2
     torch.set_num_threads(machine.usable_cores())
+    net, shapes = NETS[args.net]
     rows = []
-    for shape in RESNET50:
+    for shape in shapes:
         rows.append(measure(shape, args.frames))
         print(f"  {shape.name}: done", file=sys.stderr, flush=True)
     described = machine.describe(with_torch=True)
-    print(format_table(rows, described))
+    print(format_table(rows, described, net))
     if args.json:
         atomic_write_text(args.json, json.dumps({"machine": described, "rows": rows}, indent=1) + "\n")
     return 0

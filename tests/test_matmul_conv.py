@@ -157,3 +157,25 @@ def test_the_per_convolution_bench_times_every_route_on_the_same_sums():
     table = conv_shapes.format_table([row], machine.describe(with_torch=True))
     assert table.splitlines()[2].split()[:3] == ["tiny", "3×3", "2"]
     assert table.splitlines()[-1].startswith("machine: ")
+
+
+@pytest.mark.parametrize("kernel, dilation", [((1, 9), 1), (3, 2)])
+def test_the_per_convolution_bench_times_the_saliency_decoders_kinds_too(kernel, dilation):
+    pytest.importorskip("torch")
+    from bench import conv_shapes
+
+    shape = conv_shapes.Shape("tiny", 12, 4, 6, kernel, 1, 1, dilation=dilation)
+    assert conv_shapes.measure(shape, frames=2)["max_rel_diff"] < 1e-5
+    assert {s.name for s in conv_shapes.NETS["pfa-decoder"][1]} >= {"c1 3×3 64", "c12 3×3 128→64"}
+
+
+def test_the_shifted_products_bench_compares_two_routes_to_the_same_outputs(monkeypatch, capsys):
+    from bench import shifted_products
+
+    monkeypatch.setattr(matmul_conv, "MAX_COLUMNS", 0)  # so that the small net's convolutions take them
+    assert shifted_products.main(["--backbone", "resnet18", "--width", "0.25", "--size", "64", "--calls", "2"]) == 0
+    out = capsys.readouterr().out
+    difference = float(out.split("outputs differ by ")[1].split()[0])
+    assert 0 < difference < 1e-5  # two routes (not the same code twice), the same sums
+    assert "ratio " in out and out.rstrip().splitlines()[-1].startswith("machine: ")
+    assert shifted_products.main(["--calls", "0"]) == 2

@@ -41,10 +41,10 @@ FLAX_2D = jax.lax.ConvDimensionNumbers(lhs_spec=(0, 3, 1, 2), rhs_spec=(3, 2, 0,
 # on 56×56×64 maps (1.8 M) and its 7×7 stem on a 224×224 frame (1.8 M) are
 # lowered; the saliency decoder's 3×3 convolutions on 112×112×64 maps (7.2 M) are not.
 MAX_COLUMNS = 2**21
-# 2**20 float32 values (4 MiB): the saliency decoder's 3×3 convolution over
-# 112×112×64 maps (0.8 M in) and its 56×56×256 one take 0.7–0.9× and 0.5–0.7×
-# of XLA's time as shifted products; over 112×112×128 (1.6 M in, 7.5 M of
-# products) they took 1.7×, so that one stays XLA's.
+# 2**20 float32 values (4 MiB): with shifted products the PFA-ResNet-50
+# saliency net takes 0.92–0.97 of its time without (bench/shifted_products.py);
+# its decoder's 3×3 over 112×112×128 (1.6 M in, 7.5 M of products) took
+# 1.7–1.9× XLA's time as shifted products, so that one stays XLA's.
 MAX_SHIFTED = 2**20
 
 
