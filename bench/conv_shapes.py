@@ -153,9 +153,10 @@ def _torch_route(shape: Shape, frames: int) -> tuple[Timing, np.ndarray]:
     import torch
 
     x, w, b = _inputs(shape)
-    (kh, kw), rate = shape.kernel_hw, shape.dilation
-    padding = ((kh - 1) // 2 * rate, (kw - 1) // 2 * rate)
-    conv = torch.nn.Conv2d(shape.channels, shape.features, (kh, kw), shape.stride, padding, dilation=rate)
+    padding = tuple(low for low, _ in torch_padding(shape.kernel_hw, shape.dilation))  # as the JAX side pads
+    conv = torch.nn.Conv2d(
+        shape.channels, shape.features, shape.kernel_hw, shape.stride, padding, dilation=shape.dilation
+    )
     conv.weight.data = torch.from_numpy(w.transpose(3, 2, 0, 1).copy())
     conv.bias.data = torch.from_numpy(b)
     conv = conv.eval().to(memory_format=torch.channels_last)  # type: ignore[call-overload]

@@ -248,7 +248,7 @@ def camera_size(text: str) -> tuple[int, int]:
 
 def outcome_row(policy: str, outcome: Outcome) -> dict[str, object]:
     """One row of an outcomes file (``bench.outcomes``)."""
-    flags = {name: getattr(outcome, name) for name in outcome_files.FIELDS[2:]}
+    flags = {name: getattr(outcome, name) for name in outcome_files.COMPARED}
     return {"policy": policy, "run": outcome.run, **flags}
 
 

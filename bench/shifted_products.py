@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from collections.abc import Callable
 
 import jax
@@ -23,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from selfcam_jax import machine
+from selfcam_jax.bench_inference import BenchSettings, time_steps
 from selfcam_jax.fold import fold_variables
 from selfcam_jax.nets import build_saliency, inference_compiler_options, init_variables, matmul_conv
 from selfcam_jax.nets.pfa import RESNETS
@@ -46,19 +46,6 @@ def compiled_sides(backbone: str, size: int, width: float) -> tuple[Callable[[],
     return sides[0], sides[1]
 
 
-def alternate(sides: tuple[Callable[[], np.ndarray], ...], calls: int) -> list[float]:
-    """Each side's median seconds per call, over ``calls`` alternating calls."""
-    for side in sides:
-        side()
-    times: list[list[float]] = [[] for _ in sides]
-    for _ in range(calls):
-        for side, into in zip(sides, times, strict=True):
-            started = time.perf_counter()
-            side()
-            into.append(time.perf_counter() - started)
-    return [float(np.median(t)) for t in times]
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--backbone", choices=tuple(RESNETS), default="resnet50")
@@ -74,10 +61,12 @@ def main(argv: list[str] | None = None) -> int:
     without, with_shifted = compiled_sides(args.backbone, args.size, args.width)
     a, b = without(), with_shifted()
     difference = float(np.abs(a - b).max() / max(float(np.abs(a).max()), 1e-12))
-    plain, shifted = alternate((without, with_shifted), args.calls)
+    # one call per block, alternating, after one untimed call each
+    alternating = BenchSettings(frames=1, rounds=args.calls, warmup=1, pause_s=0.0)
+    plain, shifted = (timing.medians_ms()[0] for timing in time_steps([without, with_shifted], alternating))
     print(f"PFA-{args.backbone} ×{args.width:g} at {args.size}×{args.size}, {args.calls} alternating calls each:")
-    print(f"  without shifted products {plain * 1e3:8.1f} ms")
-    print(f"  with shifted products    {shifted * 1e3:8.1f} ms")
+    print(f"  without shifted products {plain:8.1f} ms")
+    print(f"  with shifted products    {shifted:8.1f} ms")
     print(f"  ratio {shifted / plain:.3f}   outputs differ by {difference:.1e} (relative)")
     print(f"machine: {machine.summary(machine.describe())}")
     return 0
