@@ -1,8 +1,9 @@
 """The saliency net with and without shifted products (``nets.matmul_conv``):
 the PFA net as a policy runs it on a CPU (BatchNorm folded, convolutions as
-matrix products), compiled twice, once with the shifted products switched off
-(``MAX_SHIFTED = 0``: the convolutions past the gathering limit go back to
-XLA), and called alternately in one process, so both see the same load.
+matrix products, freed memory kept), compiled twice, once with the shifted
+products switched off (``MAX_SHIFTED = 0``: the convolutions past the
+gathering limit go back to XLA), and called alternately in one process, so
+both see the same load.
 
     .venv/bin/python -m bench.shifted_products                    # PFA-ResNet-50, 224×224
     .venv/bin/python -m bench.shifted_products --calls 60 --backbone resnet18 --size 112
@@ -26,6 +27,7 @@ from selfcam_jax.bench_inference import BenchSettings, time_steps
 from selfcam_jax.fold import fold_variables
 from selfcam_jax.nets import build_saliency, inference_compiler_options, init_variables, matmul_conv
 from selfcam_jax.nets.pfa import RESNETS
+from selfcam_jax.working_memory import keep_freed_memory
 
 
 def compiled_sides(backbone: str, size: int, width: float) -> tuple[Callable[[], np.ndarray], Callable[[], np.ndarray]]:
@@ -58,6 +60,7 @@ def main(argv: list[str] | None = None) -> int:
             "bench.shifted_products: --calls must be at least 1, --size at least 32, --width above 0", file=sys.stderr
         )
         return 2
+    keep_freed_memory()  # as a policy runs
     without, with_shifted = compiled_sides(args.backbone, args.size, args.width)
     a, b = without(), with_shifted()
     difference = float(np.abs(a - b).max() / max(float(np.abs(a).max()), 1e-12))

@@ -15,7 +15,9 @@ trained. The three are timed in alternating blocks with a pause between (so
 neither framework's spinning worker threads steal the other's cores), and the
 medians over all timed frames are compared. Before timing, each JAX route's
 outputs are compared with PyTorch's, so the row is known to time the same
-computation.
+computation. As a policy does, the benchmark first has glibc keep freed
+memory for the next call (``selfcam_jax.working_memory``); that holds for
+the whole process, PyTorch's side included.
 """
 
 from __future__ import annotations
@@ -41,6 +43,7 @@ from selfcam_jax.nets import (
     init_variables,
 )
 from selfcam_jax.pretrained import export_state_dict
+from selfcam_jax.working_memory import keep_freed_memory
 
 
 @dataclass(frozen=True)
@@ -71,6 +74,7 @@ class BenchSettings:
     pause_s: float = 0.2  # idle time between blocks
     ynn: bool = True  # XLA:CPU convolutions through YNNPACK (nets.inference_compiler_options)
     matmul_convs: bool = True  # folded nets' convolutions as matrix products (nets.inference_matmul_convs)
+    keep_memory: bool = True  # freed memory kept for the next call, as a policy does (selfcam_jax.working_memory)
 
 
 Step = Callable[[], dict[str, np.ndarray]]
@@ -89,6 +93,7 @@ class Contenders:
     flops: float
     compiler_options: dict[str, str | bool]
     matmul_convs: bool  # the folded nets compute their convolutions as matrix products
+    memory_kept: bool  # glibc keeps freed memory for the next call (selfcam_jax.working_memory)
 
 
 def _random_frame(size: int) -> np.ndarray:
@@ -139,17 +144,37 @@ def _jax_step(model: SaliencyAugmentedNet, variables: dict[str, Any], frame: jax
     return step
 
 
+def _compiler_options(settings: BenchSettings) -> dict[str, str | bool]:
+    return {**inference_compiler_options()} if settings.ynn else {}
+
+
+def _folded(
+    augmented: SaliencyAugmentedNet, variables: dict[str, Any], settings: BenchSettings
+) -> tuple[SaliencyAugmentedNet, dict[str, Any], bool]:
+    """The row's nets as a policy runs them: BatchNorm folded, and on a CPU
+    convolutions as matrix products. The last item: whether they are."""
+    matmul_convs = settings.matmul_convs and inference_matmul_convs()
+    folded, folded_variables = fold_model(augmented, variables, matmul_convs)
+    return folded, folded_variables, matmul_convs
+
+
+def policy_step(model: BenchModel, settings: BenchSettings) -> Step:
+    """The row's JAX step alone, as a policy runs it (no PyTorch twin)."""
+    folded, folded_variables, _ = _folded(*_flax_models(model, settings), settings)
+    return _jax_step(folded, folded_variables, jnp.asarray(_random_frame(settings.size)), _compiler_options(settings))
+
+
 def build_contenders(model: BenchModel, settings: BenchSettings) -> Contenders:
     """Every side of a row, each ready to run one frame."""
     import torch
 
+    memory_kept = settings.keep_memory and keep_freed_memory()
     augmented, variables = _flax_models(model, settings)
     twin = _torch_twin(model, settings, augmented, variables)
-    matmul_convs = settings.matmul_convs and inference_matmul_convs()
-    folded, folded_variables = fold_model(augmented, variables, matmul_convs)
+    folded, folded_variables, matmul_convs = _folded(augmented, variables, settings)
     frame = _random_frame(settings.size)
     jax_frame = jnp.asarray(frame)
-    options: dict[str, str | bool] = {**inference_compiler_options()} if settings.ynn else {}
+    options = _compiler_options(settings)
     lowered = jax.jit(folded.apply).lower(folded_variables, jax_frame)
     flops = float((lowered.cost_analysis() or {}).get("flops", float("nan")))
     torch_frame = torch.from_numpy(frame.transpose(0, 3, 1, 2).copy()).contiguous(memory_format=torch.channels_last)
@@ -170,6 +195,7 @@ def build_contenders(model: BenchModel, settings: BenchSettings) -> Contenders:
         flops,
         options,
         matmul_convs,
+        memory_kept,
     )
 
 
@@ -243,6 +269,7 @@ def benchmark_model(model: BenchModel, settings: BenchSettings) -> dict[str, Any
         "frames_timed": settings.frames * settings.rounds,
         "xla_options": contenders.compiler_options,
         "matmul_convs": contenders.matmul_convs,
+        "freed_memory_kept": contenders.memory_kept,
         "machine": machine.describe(with_torch=True),
         "load_avg_1min": round(os.getloadavg()[0], 2),
     }
@@ -265,6 +292,8 @@ def format_table(rows: list[dict[str, Any]]) -> str:
         "(medians per frame; JAX: BatchNorm folded into the convs, as a policy runs; unfolded: as trained;"
         f" ratio = JAX / PyTorch; load average during the rows: {loads})"
     )
+    if rows and not rows[0]["freed_memory_kept"]:
+        lines.append("(glibc's malloc left as it is: freed blocks over 32 MiB go back to the kernel)")
     if rows:
         lines.append(f"machine: {machine.summary(rows[0]['machine'])}")
     return "\n".join(lines)

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+import platform
 import sys
 
 import pytest
@@ -38,6 +39,8 @@ def test_json_rows_on_a_tiny_saliency_model(monkeypatch, capsys):
     assert row["params"] > 0 and row["gflops"] > 0
     assert "xla_cpu_experimental_ynn_fusion_type" in row["xla_options"]
     assert row["matmul_convs"] is True  # on a CPU the policy's route computes convolutions as products
+    if platform.libc_ver()[0] == "glibc":  # and keeps freed memory for the next call
+        assert row["freed_memory_kept"] is True
     # All sides ran the same weights, folded or not: the outputs agree.
     assert row["max_rel_diff"] < 1e-4 and row["unfolded_max_rel_diff"] < 1e-4
     # The machine the numbers belong to.
@@ -52,6 +55,16 @@ def test_xla_convs_times_the_folded_nets_with_xla_convolutions(monkeypatch, caps
     assert main(["bench", "inference", "--json", "--models", "tiny", "--xla-convs", *TINY]) == 0
     row = json.loads(capsys.readouterr().out)[0]
     assert row["matmul_convs"] is False and row["max_rel_diff"] < 1e-4
+
+
+def test_release_memory_leaves_malloc_as_it_is(monkeypatch, capsys):
+    monkeypatch.setitem(MODELS, "tiny", BenchModel("tiny", "mobilenet_v2"))
+    monkeypatch.setattr(bench_inference.BenchSettings, "warmup", 1)
+    kept = []
+    monkeypatch.setattr(bench_inference, "keep_freed_memory", lambda: kept.append(True) or True)
+    assert main(["bench", "inference", "--models", "tiny", "--release-memory", *TINY]) == 0
+    assert not kept
+    assert "glibc's malloc left as it is" in capsys.readouterr().out
 
 
 def test_the_table_names_its_machine():
@@ -69,6 +82,7 @@ def test_the_table_names_its_machine():
         "params": 1,
         "gflops": 0.1,
         "load_avg_1min": 0.5,
+        "freed_memory_kept": True,
         "machine": info,
     }
     table = bench_inference.format_table([row])

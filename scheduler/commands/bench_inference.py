@@ -22,8 +22,9 @@ HELP = """JAX vs PyTorch per-frame CPU latency of the networks (batch 1, warm).
 The JAX networks against the same architecture with the same (random) weights
 in PyTorch, timed in one run.
 Rows: saliency (PFA-ResNet-50) + ResNet-101, ResNet-101, ResNet-50, MobileNetV2
-at 224×224. JAX runs as a policy does, BatchNorm folded into the convolutions;
-the unfolded net (as trained) is timed beside it. ratio = JAX ms / PyTorch ms
+at 224×224. JAX runs as a policy does, BatchNorm folded into the convolutions
+and freed memory kept for the next call; the unfolded net (as trained) is
+timed beside it. ratio = JAX ms / PyTorch ms
 (below 1: JAX is faster). Needs torch (pip install -e '.[bench]').
 
 examples:
@@ -60,6 +61,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="run the folded nets' convolutions as XLA's own convolutions, not as matrix products",
     )
+    parser.add_argument(
+        "--release-memory",
+        action="store_true",
+        help="leave glibc's malloc as it is (it gives freed blocks over 32 MiB back to the kernel) instead of"
+        " keeping freed memory for the next call, as a policy does",
+    )
 
 
 def _settings(args: argparse.Namespace) -> tuple[list[str], BenchSettings]:
@@ -87,6 +94,7 @@ def _settings(args: argparse.Namespace) -> tuple[list[str], BenchSettings]:
         rounds=args.rounds,
         ynn=not args.plain_xla,
         matmul_convs=not args.xla_convs,
+        keep_memory=not args.release_memory,
     )
 
 
