@@ -25,8 +25,12 @@ glibc_only = pytest.mark.skipif(
 SECOND_USE_FAULTS = textwrap.dedent(
     """
     import ctypes, resource, sys
+    from selfcam_jax.policy import load_policy
     from selfcam_jax.working_memory import keep_freed_memory
-    print(keep_freed_memory() if sys.argv[1] == "keep" else False)
+    if sys.argv[1] == "policy":
+        print(type(load_policy()).__name__ == "LearnedPolicy")  # the shipped model, built on the CPU
+    else:
+        print(keep_freed_memory() if sys.argv[1] == "keep" else False)
     libc = ctypes.CDLL(None)
     libc.malloc.restype = ctypes.c_void_p
     size = 48 * 2**20
@@ -56,6 +60,13 @@ def test_a_freed_block_is_faulted_in_again_as_glibc_is_and_not_once_kept():
     assert not applied and as_is > 48 * MIB // 4096 // 2  # most of its 4 KiB pages again
     applied, kept = second_use_faults("keep")
     assert applied and kept < as_is // 20
+
+
+@glibc_only
+def test_the_learned_policy_keeps_freed_memory():
+    _, as_is = second_use_faults("as-is")
+    built, after_policy = second_use_faults("policy")
+    assert built and after_policy < as_is // 20
 
 
 def test_a_refused_rule_is_named(monkeypatch):
