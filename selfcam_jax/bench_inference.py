@@ -168,7 +168,8 @@ def build_contenders(model: BenchModel, settings: BenchSettings) -> Contenders:
     """Every side of a row, each ready to run one frame."""
     import torch
 
-    memory_kept = settings.keep_memory and keep_freed_memory()
+    # as the learned policy: XLA's working memory is the host's only on a CPU
+    memory_kept = settings.keep_memory and jax.default_backend() == "cpu" and keep_freed_memory()
     augmented, variables = _flax_models(model, settings)
     twin = _torch_twin(model, settings, augmented, variables)
     folded, folded_variables, matmul_convs = _folded(augmented, variables, settings)
