@@ -25,13 +25,14 @@ glibc_only = pytest.mark.skipif(
 SECOND_USE_FAULTS = textwrap.dedent(
     """
     import ctypes, resource, sys
+    libc = ctypes.CDLL(None)
+    libc.prctl(41, 1, 0, 0, 0)  # PR_SET_THP_DISABLE: no huge pages, so a fault is one 4 KiB page
     from selfcam_jax.policy import load_policy
     from selfcam_jax.working_memory import keep_freed_memory
     if sys.argv[1] == "policy":
         print(type(load_policy()).__name__ == "LearnedPolicy")  # the shipped model, built on the CPU
     else:
         print(keep_freed_memory() if sys.argv[1] == "keep" else False)
-    libc = ctypes.CDLL(None)
     libc.malloc.restype = ctypes.c_void_p
     size = 48 * 2**20
     def fill():
