@@ -17,7 +17,9 @@ def test_a_row_from_both_sides(capsys):
     out = capsys.readouterr().out
     row = next(line.split() for line in out.splitlines() if line.startswith("mobilenet_v2"))
     as_is_ms, kept_ms, ratio, as_is_faults, kept_faults = map(float, row[1:])
-    assert as_is_ms > 0 and kept_ms > 0 and ratio == pytest.approx(kept_ms / as_is_ms, abs=2e-3)
+    assert as_is_ms > 0 and kept_ms > 0
+    # the ratio is of the unrounded times; the printed ones are rounded to 0.05 ms either way
+    assert (kept_ms - 0.05) / (as_is_ms + 0.05) - 1e-3 <= ratio <= (kept_ms + 0.05) / max(as_is_ms - 0.05, 1e-3) + 1e-3
     assert as_is_faults >= 0 and kept_faults >= 0
     assert "machine: " in out
 
