@@ -36,10 +36,9 @@ import numpy as np
 
 from rig.files import atomic_write_text
 from selfcam_jax import machine
-from selfcam_jax.nets import inference_compiler_options
+from selfcam_jax.nets import inference_compiler_options, keep_inference_memory
 from selfcam_jax.nets.layers import torch_padding
 from selfcam_jax.nets.matmul_conv import FLAX_2D, conv_as_matmul
-from selfcam_jax.working_memory import keep_freed_memory
 
 REPEATS = 6
 
@@ -234,7 +233,7 @@ def main(argv: list[str] | None = None) -> int:
         print("bench.conv_shapes needs PyTorch: pip install -e '.[bench]'", file=sys.stderr)
         return 2
     torch.set_num_threads(machine.usable_cores())
-    keep_freed_memory()  # as a policy runs, for every route
+    keep_inference_memory()  # as a policy runs, for every route
     net, shapes = NETS[args.net]
     rows = []
     for shape in shapes:

@@ -25,9 +25,14 @@ import numpy as np
 from selfcam_jax import machine
 from selfcam_jax.bench_inference import BenchSettings, time_steps
 from selfcam_jax.fold import fold_variables
-from selfcam_jax.nets import build_saliency, inference_compiler_options, init_variables, matmul_conv
+from selfcam_jax.nets import (
+    build_saliency,
+    inference_compiler_options,
+    init_variables,
+    keep_inference_memory,
+    matmul_conv,
+)
 from selfcam_jax.nets.pfa import RESNETS
-from selfcam_jax.working_memory import keep_freed_memory
 
 
 def compiled_sides(backbone: str, size: int, width: float) -> tuple[Callable[[], np.ndarray], Callable[[], np.ndarray]]:
@@ -60,7 +65,7 @@ def main(argv: list[str] | None = None) -> int:
             "bench.shifted_products: --calls must be at least 1, --size at least 32, --width above 0", file=sys.stderr
         )
         return 2
-    keep_freed_memory()  # as a policy runs
+    keep_inference_memory()  # as a policy runs
     without, with_shifted = compiled_sides(args.backbone, args.size, args.width)
     a, b = without(), with_shifted()
     difference = float(np.abs(a - b).max() / max(float(np.abs(a).max()), 1e-12))

@@ -41,9 +41,9 @@ from selfcam_jax.nets import (
     inference_compiler_options,
     inference_matmul_convs,
     init_variables,
+    keep_inference_memory,
 )
 from selfcam_jax.pretrained import export_state_dict
-from selfcam_jax.working_memory import keep_freed_memory
 
 
 @dataclass(frozen=True)
@@ -168,8 +168,7 @@ def build_contenders(model: BenchModel, settings: BenchSettings) -> Contenders:
     """Every side of a row, each ready to run one frame."""
     import torch
 
-    # as the learned policy: XLA's working memory is the host's only on a CPU
-    memory_kept = settings.keep_memory and jax.default_backend() == "cpu" and keep_freed_memory()
+    memory_kept = settings.keep_memory and keep_inference_memory()  # as the learned policy
     augmented, variables = _flax_models(model, settings)
     twin = _torch_twin(model, settings, augmented, variables)
     folded, folded_variables, matmul_convs = _folded(augmented, variables, settings)

@@ -30,8 +30,7 @@ from selfcam_jax.action import Action, DeadBands
 from selfcam_jax.binning import BinSpec
 from selfcam_jax.checkpoint import load_for_inference, read_description
 from selfcam_jax.decode import SETTLE_BANDS, decide, with_mirrors
-from selfcam_jax.nets import SaliencyAugmentedNet, inference_compiler_options
-from selfcam_jax.working_memory import keep_freed_memory
+from selfcam_jax.nets import SaliencyAugmentedNet, inference_compiler_options, keep_inference_memory
 
 
 @dataclass(frozen=True)
@@ -87,8 +86,7 @@ class LearnedPolicy:
         self.source_width = description.get("source_width")  # width of the training images
         self.bins = BinSpec(**description.get("bins", {}))
         self._forward = jax.jit(self._outputs, compiler_options=inference_compiler_options())
-        if jax.default_backend() == "cpu":
-            keep_freed_memory()  # else each frame faults XLA:CPU's working memory in afresh
+        keep_inference_memory()  # else on a CPU each frame faults XLA's working memory in afresh
 
     @classmethod
     def from_checkpoint(cls, folder: str | Path, settle: DeadBands = SETTLE_BANDS) -> LearnedPolicy:

@@ -61,7 +61,7 @@ def test_release_memory_leaves_malloc_as_it_is(monkeypatch, capsys):
     monkeypatch.setitem(MODELS, "tiny", BenchModel("tiny", "mobilenet_v2"))
     monkeypatch.setattr(bench_inference.BenchSettings, "warmup", 1)
     kept = []
-    monkeypatch.setattr(bench_inference, "keep_freed_memory", lambda: kept.append(True) or True)
+    monkeypatch.setattr(bench_inference, "keep_inference_memory", lambda: kept.append(True) or True)
     assert main(["bench", "inference", "--models", "tiny", "--release-memory", *TINY]) == 0
     assert not kept
     assert "glibc's malloc left as it is" in capsys.readouterr().out

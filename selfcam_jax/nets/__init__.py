@@ -25,6 +25,7 @@ from selfcam_jax.nets.mobilenet import MobileNetV2
 from selfcam_jax.nets.pfa import PFA
 from selfcam_jax.nets.pipeline import SaliencyAugmentedNet, saliency_maps, threshold_saliency
 from selfcam_jax.nets.resnet import RESNETS, MultiHeadResNet
+from selfcam_jax.working_memory import keep_freed_memory
 
 ARCHITECTURES = (*RESNETS, "mobilenet_v2")
 SALIENCY_BACKBONES = ("vgg16", *RESNETS)
@@ -94,6 +95,13 @@ def inference_matmul_convs() -> bool:
     return jax.default_backend() == "cpu"
 
 
+def keep_inference_memory() -> bool:
+    """On XLA:CPU, keep the memory a forward pass frees for the next one
+    (``selfcam_jax.working_memory``); an accelerator's working memory is not
+    the host's, so elsewhere nothing changes. Returns whether it is kept."""
+    return jax.default_backend() == "cpu" and keep_freed_memory()
+
+
 # The initialiser runs once, so it is compiled without LLVM's optimisations:
 # its random-number code otherwise takes ~8× longer to compile (20 s for a
 # ResNet-18 on 2 cores) than it will ever take to run.
@@ -124,6 +132,7 @@ __all__ = [
     "decode_outputs",
     "inference_compiler_options",
     "inference_matmul_convs",
+    "keep_inference_memory",
     "init_variables",
     "saliency_maps",
     "threshold_saliency",

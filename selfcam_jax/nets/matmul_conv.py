@@ -44,7 +44,8 @@ MAX_COLUMNS = 2**21
 # 2**20 float32 values (4 MiB): with shifted products the PFA-ResNet-50
 # saliency net takes 0.92–0.97 of its time without (bench/shifted_products.py);
 # its decoder's 3×3 over 112×112×128 (1.6 M in, 7.5 M of products) took
-# 1.7–1.9× XLA's time as shifted products, so that one stays XLA's.
+# 1.7–1.9× XLA's time as shifted products, and with freed memory kept
+# (selfcam_jax.working_memory) the same time within 5 %, so it stays XLA's.
 MAX_SHIFTED = 2**20
 
 
