@@ -1,7 +1,8 @@
 """One night's run: for each enabled plant, move to its stored
 pan/tilt/zoom, then loop frame → policy → move until the policy says the plant
 is centred and framed (or asks for a move under one motor step, which the head
-cannot make) or the step limit is reached, and save the image.
+cannot make, or back to a view one motor step away that it has seen: the
+plant's centre lies between two steps) or the step limit is reached, and save the image.
 
 What can go wrong, and what a night does about it:
 
@@ -132,6 +133,20 @@ class NightContext:
     keep_frame: Callable[[Plant, Pose, np.ndarray, Policy], None] | None = None
 
 
+@dataclass(frozen=True)
+class SeenView:
+    """A view a policy run looked at, and how near done the policy judged it:
+    the smallest offset, a zoom step counting as a twentieth of the frame per level."""
+
+    step: int
+    pose: Pose
+    action: Action
+
+    @property
+    def score(self) -> float:
+        return math.hypot(self.action.dx, self.action.dy) + 0.05 * abs(self.action.dz)
+
+
 @dataclass
 class PolicyRun:
     """One policy's loop on one plant."""
@@ -144,15 +159,14 @@ class PolicyRun:
     action: Action | None = None
     steps: int = 0
     trace: list[dict] = field(default_factory=list)
-    best: tuple[float, int, Pose, Action] | None = None  # (score, step, pose, action) of the best view so far
+    best: SeenView | None = None  # the view the policy itself judged nearest done so far
     best_step: int | None = None  # the step whose view the run ended on, when not its last
+    seen: dict[tuple[float, float, int], SeenView] = field(default_factory=dict)  # by the pose in motor steps
 
-    def consider(self, step: int, pose: Pose, action: Action) -> None:
-        """Keep the view the policy itself judged nearest done: the smallest
-        offset, a zoom step counting as a twentieth of the frame per level."""
-        score = math.hypot(action.dx, action.dy) + 0.05 * abs(action.dz)
-        if self.best is None or score < self.best[0]:
-            self.best = (score, step, pose, action)
+    def consider(self, view: SeenView, steps: StepSize) -> None:
+        self.seen[stepped(steps, (view.pose.pan, view.pose.tilt, view.pose.zoom))] = view
+        if self.best is None or view.score < self.best.score:
+            self.best = view
 
 
 def centre_plant(
@@ -241,7 +255,8 @@ def drive(
             }
         )
         run.action, run.steps = action, step
-        run.consider(step, pose, action)
+        view = SeenView(step, pose, action)
+        run.consider(view, ctx.rig.gimbal.steps)
         if on_step:
             on_step(step, action)
         if action.converged:
@@ -262,6 +277,13 @@ def drive(
             # head is as near the asked-for view as it can step.
             run.outcome, run.trace[-1]["under_one_step"] = "converged", True
             return run
+        back_to = run.seen.get(stepped(ctx.rig.gimbal.steps, target))
+        if back_to is not None and adjacent(ctx.rig.gimbal.steps, pose, back_to.pose):
+            # The asked-for view lies between two motor steps, and the policy
+            # sends the head to and fro between them: it is as near as it can
+            # step, so the run ends on the one of the two it scored nearer done.
+            run.outcome, run.trace[-1]["between_steps"] = "converged", True
+            return run if view.score <= back_to.score else _back_to(ctx, run, back_to)
         pose = run.pose = rig.move_to(*target)
     return run
 
@@ -270,12 +292,17 @@ def _back_to_best(ctx: NightContext, run: PolicyRun) -> PolicyRun:
     """A run that did not converge ends on the view its policy scored best:
     the rig goes back there, so the saved image, its pose and (on the
     simulator) its truth all belong to that view."""
-    _, step, pose, action = run.best
-    if step == run.steps:
+    if run.best.step == run.steps:
         return run
-    run.pose = ctx.rig.move_to(pose.pan, pose.tilt, pose.zoom)
-    run.frame, run.action, run.best_step = ctx.rig.frame(), action, step
-    run.reason += f"; saved the best view it saw (move {step})"
+    run.best_step = run.best.step
+    run.reason += f"; saved the best view it saw (move {run.best.step})"
+    return _back_to(ctx, run, run.best)
+
+
+def _back_to(ctx: NightContext, run: PolicyRun, view: SeenView) -> PolicyRun:
+    """The run ends on an earlier view: the rig goes back to it and takes its frame again."""
+    run.pose = ctx.rig.move_to(view.pose.pan, view.pose.tilt, view.pose.zoom)
+    run.frame, run.action = ctx.rig.frame(), view.action
     return run
 
 
@@ -353,8 +380,21 @@ def next_pose(ctx: NightContext, frame: np.ndarray, pose: Pose, action: Action) 
 def stays_put(steps: StepSize, pose: Pose, target: tuple[float, float, int]) -> bool:
     """Whether the move to ``target`` rounds to no motor step on either axis
     and keeps the zoom: the gimbal would not move at all."""
-    pan, tilt, zoom = target
-    return zoom == pose.zoom and steps.quantise(pan, tilt) == steps.quantise(pose.pan, pose.tilt)
+    return stepped(steps, target) == stepped(steps, (pose.pan, pose.tilt, pose.zoom))
+
+
+def stepped(steps: StepSize, view: tuple[float, float, int]) -> tuple[float, float, int]:
+    """(pan, tilt, zoom) with pan and tilt rounded to the motor steps the head can reach."""
+    pan, tilt, zoom = view
+    return (*steps.quantise(pan, tilt), zoom)
+
+
+def adjacent(steps: StepSize, pose: Pose, other: Pose) -> bool:
+    """Whether two poses at one zoom level are at most one motor step apart on each axis."""
+    pan, tilt, zoom = stepped(steps, (pose.pan, pose.tilt, pose.zoom))
+    other_pan, other_tilt, other_zoom = stepped(steps, (other.pan, other.tilt, other.zoom))
+    near = abs(pan - other_pan) <= 1.5 * steps.pan and abs(tilt - other_tilt) <= 1.5 * steps.tilt
+    return zoom == other_zoom and near
 
 
 def _check_action(action: Action) -> None:
