@@ -164,6 +164,7 @@ class PolicyRun:
     seen: dict[tuple[float, float, int], SeenView] = field(default_factory=dict)  # by the pose in motor steps
 
     def consider(self, view: SeenView, steps: StepSize) -> None:
+        """Remember a view by its pose in motor steps, and whether it is the best so far."""
         self.seen[stepped(steps, (view.pose.pan, view.pose.tilt, view.pose.zoom))] = view
         if self.best is None or view.score < self.best.score:
             self.best = view
@@ -393,7 +394,8 @@ def adjacent(steps: StepSize, pose: Pose, other: Pose) -> bool:
     """Whether two poses at one zoom level are at most one motor step apart on each axis."""
     pan, tilt, zoom = stepped(steps, (pose.pan, pose.tilt, pose.zoom))
     other_pan, other_tilt, other_zoom = stepped(steps, (other.pan, other.tilt, other.zoom))
-    near = abs(pan - other_pan) <= 1.5 * steps.pan and abs(tilt - other_tilt) <= 1.5 * steps.tilt
+    # Both are whole steps: under 1.5 steps apart is at most one, whatever the rounding of the floats.
+    near = abs(pan - other_pan) < 1.5 * steps.pan and abs(tilt - other_tilt) < 1.5 * steps.tilt
     return zoom == other_zoom and near
 
 

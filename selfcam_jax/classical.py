@@ -385,7 +385,7 @@ def _points_at(region: np.ndarray, target: int, plants: np.ndarray, config: Clas
 
 def _ends(points: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
     """A region's two ends along its long axis: where each lies (the mean of its
-    last 15 %), and the unit direction it points (from the 15 % behind it)."""
+    last 15 %), and the unit direction it points (from the mean of the 25 % behind that)."""
     centre = points.mean(axis=0)
     axis = np.linalg.svd(points - centre, full_matrices=False)[2][0]
     ends = []
