@@ -163,9 +163,9 @@ class PolicyRun:
     best_step: int | None = None  # the step whose view the run ended on, when not its last
     seen: dict[tuple[float, float, int], SeenView] = field(default_factory=dict)  # by the pose in motor steps
 
-    def consider(self, view: SeenView, steps: StepSize) -> None:
-        """Remember a view by its pose in motor steps, and whether it is the best so far."""
-        self.seen[stepped(steps, (view.pose.pan, view.pose.tilt, view.pose.zoom))] = view
+    def consider(self, view: SeenView, where: tuple[float, float, int]) -> None:
+        """Remember a view by its pose in motor steps (``stepped``), and whether it is the best so far."""
+        self.seen[where] = view
         if self.best is None or view.score < self.best.score:
             self.best = view
 
@@ -235,7 +235,7 @@ def drive(
     """One policy's loop from the stored position. ``checked``: a misbehaving
     policy ends its run as "misbehaved" (else its ValueError fails the plant,
     and it may wander and oscillate until the step limit)."""
-    rig = ctx.rig
+    rig, steps = ctx.rig, ctx.rig.gimbal.steps
     pose = rig.move_to(plant.pan, plant.tilt, plant.zoom)
     run = PolicyRun(policy, outcome="not_converged", pose=pose)
     for step in range(ctx.settings.max_steps + 1):
@@ -256,8 +256,8 @@ def drive(
             }
         )
         run.action, run.steps = action, step
-        view = SeenView(step, pose, action)
-        run.consider(view, ctx.rig.gimbal.steps)
+        view, here = SeenView(step, pose, action), stepped(steps, (pose.pan, pose.tilt, pose.zoom))
+        run.consider(view, here)
         if on_step:
             on_step(step, action)
         if action.converged:
@@ -273,13 +273,15 @@ def drive(
         problem = wander(plant, target, ctx.settings.max_wander_deg) if checked else None
         if problem:
             return _misbehaved(run, f"at move {step}: {problem}")
-        if stays_put(ctx.rig.gimbal.steps, pose, target):
-            # Zoomed in, one motor step can be more than the dead-band: the
-            # head is as near the asked-for view as it can step.
+        aimed = stepped(steps, target)
+        if aimed == here:
+            # The move rounds to no motor step on either axis and keeps the zoom:
+            # zoomed in, one step can be more than the dead-band, and the head
+            # is as near the asked-for view as it can step.
             run.outcome, run.trace[-1]["under_one_step"] = "converged", True
             return run
-        back_to = run.seen.get(stepped(ctx.rig.gimbal.steps, target))
-        if back_to is not None and adjacent(ctx.rig.gimbal.steps, pose, back_to.pose):
+        back_to = run.seen.get(aimed)
+        if back_to is not None and one_step_apart(steps, here, aimed):
             # The asked-for view lies between two motor steps, and the policy
             # sends the head to and fro between them: it is as near as it can
             # step, so the run ends on the one of the two it scored nearer done.
@@ -378,22 +380,15 @@ def next_pose(ctx: NightContext, frame: np.ndarray, pose: Pose, action: Action) 
     return pan, tilt, clamp_level(pose.zoom + action.dz)
 
 
-def stays_put(steps: StepSize, pose: Pose, target: tuple[float, float, int]) -> bool:
-    """Whether the move to ``target`` rounds to no motor step on either axis
-    and keeps the zoom: the gimbal would not move at all."""
-    return stepped(steps, target) == stepped(steps, (pose.pan, pose.tilt, pose.zoom))
-
-
 def stepped(steps: StepSize, view: tuple[float, float, int]) -> tuple[float, float, int]:
     """(pan, tilt, zoom) with pan and tilt rounded to the motor steps the head can reach."""
     pan, tilt, zoom = view
     return (*steps.quantise(pan, tilt), zoom)
 
 
-def adjacent(steps: StepSize, pose: Pose, other: Pose) -> bool:
-    """Whether two poses at one zoom level are at most one motor step apart on each axis."""
-    pan, tilt, zoom = stepped(steps, (pose.pan, pose.tilt, pose.zoom))
-    other_pan, other_tilt, other_zoom = stepped(steps, (other.pan, other.tilt, other.zoom))
+def one_step_apart(steps: StepSize, here: tuple[float, float, int], there: tuple[float, float, int]) -> bool:
+    """Whether two views (``stepped``) are at one zoom level and at most one motor step apart on each axis."""
+    (pan, tilt, zoom), (other_pan, other_tilt, other_zoom) = here, there
     # Both are whole steps: under 1.5 steps apart is at most one, whatever the rounding of the floats.
     near = abs(pan - other_pan) < 1.5 * steps.pan and abs(tilt - other_tilt) < 1.5 * steps.tilt
     return zoom == other_zoom and near
