@@ -1,9 +1,9 @@
 """Soak test of the nightly run: many simulated nights, each with random faults
 (a camera or gimbal that drops out or is unplugged, a model that returns NaN,
 raises, oscillates, wanders off or never converges, a disk that fills up, a
-power cut at a random write), each night rerun until complete as the service
-would after a restart, then audited: no image lost, duplicated or corrupt,
-and every failure recorded.
+power cut at a random write), each night run again until complete, as the
+service after a restart or a person in the morning would, then audited: no
+image lost, duplicated or corrupt, and every failure recorded.
 
     python -m bench.soak --nights 30 --seed 1      # prints the summary as JSON
 """

@@ -6,7 +6,8 @@ the schedule started, a rerun after a crash that resumed it, a second run a
 person asked for. Events, each with ``event``, ``run`` and ``time`` (UTC):
 
     run        a run starts: origin ("schedule" or "manual"), scheduled_for, plants, policy, pid
-    resume     an unfinished run is taken up again (after a crash, a stop or a restart)
+    resume     a run is taken up again: an unfinished one (after a crash, a stop or
+               a restart), or a finished one whose failed plants are tried again
     recovered  what the crash left and was put right: removed, rows_restored, adopted
     retry      the camera or gimbal failed on a plant; it is tried again after a wait
     plant      a plant is done: status, image ("" when it failed), fallback, error, attempts
@@ -81,10 +82,17 @@ class Journal:
             _fold(runs, record)
         return list(runs.values())
 
-    def unfinished(self) -> Run | None:
-        """The latest run that did not finish, if it is the latest run at all."""
+    def to_take_up(self, failed_too: bool) -> Run | None:
+        """The latest run, if it did not finish (or, with ``failed_too``, if it
+        finished with plants failed): taking it up images only the plants it
+        has no image of. A person who runs the night again after a camera
+        dropped out on one plant wants that plant, not a second image of every
+        other one."""
         runs = self.runs()
-        return runs[-1] if runs and not runs[-1].finished else None
+        latest = runs[-1] if runs else None
+        if latest is None or (latest.finished and not (failed_too and latest.failed)):
+            return None
+        return latest
 
     def serving(self, fire_time: str) -> Run | None:
         """The run that serves this scheduled fire time: one started or resumed

@@ -1,11 +1,11 @@
 """A whole night for a site, as ``selfcam night`` and the service run it:
 take the rig lock, open the night's run in the journal (or take up the one a
-crash, a stop or a restart left unfinished), put right what a crash left,
-build the rig and the policies, image the plants that remain, close the run.
+crash, a stop or a restart left unfinished; run by hand, also one that
+finished with plants failed), put right what a crash left, build the rig and
+the policies, image the plants that remain, close the run.
 
-A rerun after a crash therefore completes the remaining plants: a plant whose
-image is on disk in this run is never imaged again, and one that failed is
-tried again.
+A rerun therefore completes the remaining plants: a plant whose image is on
+disk in this run is never imaged again, and one that failed is tried again.
 """
 
 from __future__ import annotations
@@ -183,10 +183,11 @@ def _open_run(journal: Journal, request: NightRequest, policy: Policy) -> NightO
             return NightOutcome(
                 request.night, None, skipped=f"already imaged for {request.scheduled_for} (run {served.id})"
             )
-    unfinished = None if request.fresh else journal.unfinished()
-    if unfinished is not None:
-        log.info("night %s: taking up run %s (%s)", request.night, unfinished.id, unfinished.state)
-        return NightOutcome(request.night, journal.resume(unfinished, request.scheduled_for), resumed=True)
+    # the schedule images a night in full; a person asking again wants what is missing
+    to_take_up = None if request.fresh else journal.to_take_up(failed_too=request.origin == "manual")
+    if to_take_up is not None:
+        log.info("night %s: taking up run %s (%s)", request.night, to_take_up.id, to_take_up.state)
+        return NightOutcome(request.night, journal.resume(to_take_up, request.scheduled_for), resumed=True)
     run = journal.start_run(request.origin, [p.id for p in request.roster.enabled], policy.name, request.scheduled_for)
     log.info("night %s: run %s started (%s)", request.night, run.id, request.origin)
     return NightOutcome(request.night, run)

@@ -135,6 +135,36 @@ def test_a_device_gone_longer_than_the_retries_skips_the_plant_with_its_reason(s
     SUMMARY["camera unplugged 20 s (> retries): plant skipped, reason in manifest, night goes on"] += 1
 
 
+def test_the_night_run_again_by_hand_images_only_the_plant_that_failed(small_site, capsys):
+    run(small_site, NightHooks(build_rig=faulty_rigs([Fault("unplug", at_call=1, seconds=20.0)], [], [])))
+    store, journal, _ = night_of(small_site)
+    assert journal.runs()[-1].finished and list(journal.runs()[-1].failed) == ["A1"]
+    code = main(["night", "--site", str(small_site), "--day", "7", "--quiet"])
+    assert code == 0 and "taking up run" in capsys.readouterr().out
+    runs = journal.runs()
+    assert len(runs) == 1 and runs[0].resumes == 1 and runs[0].failed == {}
+    assert [e["plant"] for e in journal.events() if e["event"] == "plant"] == ["A1", "A2", "B3", "A1"]
+    assert_consistent(small_site)
+    assert main(["night", "--site", str(small_site), "--day", "7", "--quiet"]) == 0  # all imaged: a new run
+    assert len(journal.runs()) == 2
+    SUMMARY["a finished night with a failed plant, run again by hand: only that plant imaged"] += 1
+
+
+def test_the_schedule_and_fresh_do_not_take_up_a_finished_night(small_site):
+    run(small_site, NightHooks(build_rig=faulty_rigs([Fault("unplug", at_call=1, seconds=20.0)], [], [])))
+    site = load_site(small_site)
+    roster = load_roster(site.roster_path, site.limits)
+    night = dt.date.fromisoformat(NIGHT)
+    later = (dt.datetime.now(dt.UTC) + dt.timedelta(hours=1)).isoformat()  # a test by hand, then the night
+    for request in (
+        NightRequest(site, roster, night, 7, origin="schedule", scheduled_for=later),
+        NightRequest(site, roster, night, 7, fresh=True),
+    ):
+        outcome = run_night(request)
+        assert not outcome.resumed and len(outcome.results) == 3
+    assert len(night_of(small_site)[1].runs()) == 3
+
+
 def test_a_dead_device_stops_the_night_and_a_rerun_completes_it(small_site, capsys):
     edit_site(small_site, stop_after_failed_plants=2)
     outcome = run(small_site, NightHooks(build_rig=faulty_rigs([], [Fault("unplug", 1, seconds=math.inf)], [])))

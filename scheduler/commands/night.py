@@ -55,7 +55,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--fresh",
         action="store_true",
-        help="start a new run of every plant even when an unfinished one could be taken up",
+        help="start a new run of every plant even when the night's last run could be taken up "
+        "(unfinished, or finished with plants failed)",
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
