@@ -17,7 +17,9 @@ of the nightly run when a learned model misbehaves:
 3. Nearby leaves are merged into plants (dilated together), and the subject
    is the plant nearest the image centre: the camera starts at the stored
    position, which points at the plant, so a bigger or greener neighbour is
-   not the subject.
+   not the subject. A smaller oblong region that points at the subject
+   across a gap is its leaf too: zoomed in, the mask loses a rosette's long
+   pale leaf stalks, and the leaves beyond them would be left out of its box.
 4. The offset of its bounding-box centre gives (dx, dy); its extent gives the
    zoom level that frames it (rig.zoom.framing_level, the same rule the
    simulator's truth uses). It zooms in only once the subject is near the
@@ -50,6 +52,9 @@ class ClassicalConfig:
     faint_contrast: float = 0.04  # ... and at least this much greener than the median around it
     min_area: float = 0.0005  # smaller regions (share of the frame) are specks of noise
     grow_fraction: float = 0.01  # leaves this close (share of the width) to the plant belong to it
+    leaf_elongation: float = 1.5  # a region this many times as long as it is wide points somewhere, as a leaf does
+    leaf_reach: float = 0.6  # ... and is the subject's leaf if it points at it within this share of its length
+    max_leaf_reach: float = 0.06  # ... and at most this share of the width, and is smaller than it
     body_share: float = 0.002  # a plant is as near the centre as this many of its pixels (share of the frame)
     zoom_gate: tuple[float, float] = (0.25, 0.5)  # zoom only when |dx|, |dy| are below these
     edge_zoom_out: int = 2  # levels out per step while the subject touches the frame's edge
@@ -77,7 +82,7 @@ class Subject:
 
 class ClassicalPolicy:
     name = "classical"
-    model_id = "classical-exg-v3"  # named in every sidecar: a new version whenever what it frames changes
+    model_id = "classical-exg-v4"  # named in every sidecar: a new version whenever what it frames changes
 
     # Framing is judged to a level either way: a one-level zoom step would
     # chase the segmentation's noise, so it is inside the dead-band.
@@ -339,7 +344,73 @@ def nearest_plant(mask: np.ndarray, config: ClassicalConfig = ClassicalConfig())
         mine = distance[owner == plant]
         k = min(body, max(1, mine.size // 4))  # a thin plant's body is a quarter of its pixels at most
         nearness[plant] = float(np.partition(mine, k - 1)[k - 1])
-    return (plants == min(nearness, key=lambda plant: nearness[plant])) & (mask > 0)
+    nearest = min(nearness, key=lambda plant: nearness[plant])
+    subject = (plants == nearest) & (mask > 0)
+    return subject | _leaves_pointing_at(nearest, subject, mask, plants, config)
+
+
+def _leaves_pointing_at(
+    nearest: int, subject: np.ndarray, mask: np.ndarray, plants: np.ndarray, config: ClassicalConfig
+) -> np.ndarray:
+    """The oblong regions apart from the subject, and smaller than it, that
+    point at it across a gap: its leaves whose stalks the mask lost (zoomed
+    in, a rosette's leaves sit on long pale stalks), or a blade cut by a stake.
+    A whole small plant points at its neighbour as well, which is why only the
+    subject gathers leaves, and only smaller ones."""
+    apart = ((mask > 0) & ~subject).astype(np.uint8)
+    _, found, stats, _ = cv2.connectedComponentsWithStats(apart, connectivity=8)
+    labels = np.asarray(found)
+    size = np.count_nonzero(subject)
+    leaves = np.zeros_like(subject)
+    for index in np.flatnonzero(stats[:, cv2.CC_STAT_AREA] >= config.min_area * mask.size)[1:]:
+        region = labels == index
+        if stats[index, cv2.CC_STAT_AREA] <= size and _points_at(region, nearest, plants, config):
+            leaves |= region
+    return leaves
+
+
+def _points_at(region: np.ndarray, target: int, plants: np.ndarray, config: ClassicalConfig) -> bool:
+    """Whether an oblong region, carried on from one of its ends the way that
+    end points, meets plant ``target`` before any other plant."""
+    ys, xs = np.nonzero(region)
+    points = np.column_stack([xs, ys]).astype(np.float32)
+    (_, _), (rw, rh), _ = cv2.minAreaRect(points)
+    length = max(rw, rh)
+    if length < config.leaf_elongation * max(min(rw, rh), 1.0):
+        return False
+    reach = min(config.leaf_reach * length, config.max_leaf_reach * region.shape[1])
+    own = int(plants[ys[0], xs[0]])
+    return any(_first_plant_met(plants, tip, direction, reach, own) == target for tip, direction in _ends(points))
+
+
+def _ends(points: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """A region's two ends along its long axis: where each lies (the mean of its
+    last 15 %), and the unit direction it points (from the mean of the 25 % behind that)."""
+    centre = points.mean(axis=0)
+    axis = np.linalg.svd(points - centre, full_matrices=False)[2][0]
+    ends = []
+    for position in ((points - centre) @ axis, (centre - points) @ axis):
+        tip_part = position >= np.quantile(position, 0.85)
+        behind = (position >= np.quantile(position, 0.6)) & ~tip_part
+        if not behind.any():
+            continue
+        tip = points[tip_part].mean(axis=0)
+        direction = tip - points[behind].mean(axis=0)
+        norm = float(np.hypot(*direction))
+        if norm > 1e-6:
+            ends.append((tip, direction / norm))
+    return ends
+
+
+def _first_plant_met(plants: np.ndarray, start: np.ndarray, direction: np.ndarray, reach: float, own: int) -> int:
+    """The first plant other than ``own`` on the ray from ``start``, within ``reach`` pixels; 0 for none."""
+    ray = start + np.outer(np.arange(1.0, reach), direction)
+    x, y = ray[:, 0].round().astype(int), ray[:, 1].round().astype(int)
+    height, width = plants.shape
+    inside = (x >= 0) & (x < width) & (y >= 0) & (y < height)
+    met = plants[y[inside], x[inside]]
+    met = met[(met != 0) & (met != own)]
+    return int(met[0]) if met.size else 0
 
 
 def normalise_exposure(image_bgr: np.ndarray, balance: bool = True) -> np.ndarray:

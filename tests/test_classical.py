@@ -9,7 +9,7 @@ import pytest
 from rig.sim.world import View, World, WorldConfig
 from selfcam_jax import load_policy
 from selfcam_jax.action import NEGATIVE, NONE, POSITIVE
-from selfcam_jax.classical import find_subject, plant_mask
+from selfcam_jax.classical import find_subject, nearest_plant, plant_mask
 
 
 def leafy_frame(centre: tuple[int, int], radius: int, size=(360, 640), background=(120, 130, 150)) -> np.ndarray:
@@ -93,6 +93,43 @@ def test_an_oblong_leaf_on_a_thin_stalk_is_not_cut_out_as_a_made_core():
     cv2.line(frame, (370, 180), (390, 180), (40, 160, 60), 2)  # on a thin stalk
     subject = find_subject(frame)
     assert subject.extent_w * 640 == pytest.approx(451 - 221, abs=8)  # the rosette's leaves are 17 px thick
+
+
+def rosette_mask(leaf_angle_deg: float, leaf_gap: int, leaf_axes=(12, 5)) -> np.ndarray:
+    """A working-size mask (320×180): a rosette's body at the centre, and one
+    leaf apart from it whose stalk the mask lost, ``leaf_gap`` px from the body
+    along the leaf's own axis, turned by ``leaf_angle_deg`` from pointing at it."""
+    mask = np.zeros((180, 320), np.uint8)
+    cv2.circle(mask, (160, 90), 20, 255, -1)
+    centre_x = 160 + 20 + leaf_gap + leaf_axes[0]
+    cv2.ellipse(mask, (centre_x, 90), leaf_axes, leaf_angle_deg, 0, 360, 255, -1)
+    return mask
+
+
+def test_a_leaf_that_points_at_the_subject_across_a_gap_is_its_leaf():
+    """Zoomed in, the mask loses a rosette's pale leaf stalks: a leaf 8 px off
+    (beyond the 3 px grow margin) that points at the body belongs to it."""
+    region = nearest_plant(rosette_mask(0, 8))
+    assert region[90, 160 + 20 + 8 + 12], "the leaf is part of the subject"
+
+
+def test_a_leaf_that_points_past_the_subject_is_not_its_leaf():
+    region = nearest_plant(rosette_mask(90, 8))
+    assert region[90, 160] and not region[90, 160 + 20 + 8 + 12]
+
+
+def test_a_leaf_too_far_for_its_length_is_not_the_subjects():
+    region = nearest_plant(rosette_mask(0, 20))  # 20 px: more than 0.6 of its 24 px length
+    assert not region[90, 160 + 20 + 20 + 12]
+
+
+def test_a_larger_neighbour_pointing_at_a_small_subject_is_not_joined_to_it():
+    """A whole plant is as oblong as a leaf, and may point at the one beside it."""
+    mask = np.zeros((180, 320), np.uint8)
+    cv2.circle(mask, (160, 90), 8, 255, -1)  # a seedling, the subject
+    cv2.ellipse(mask, (160 + 8 + 10 + 30, 90), (30, 12), 0, 0, 360, 255, -1)  # its larger neighbour
+    region = nearest_plant(mask)
+    assert region[90, 160] and not region[90, 208]
 
 
 def test_soil_on_a_red_bench_is_not_taken_for_a_plant():
