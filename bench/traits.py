@@ -100,6 +100,8 @@ def main() -> None:
     captures = args.captures or args.out
     size = tuple(args.size)
     if args.captures is None:
+        if any(captures.glob("*/*.png")):  # the soak would add its nights to those: every image twice
+            parser.exit(2, f"error: {captures} holds captures already; remove it, or measure them with --captures\n")
         imaged = soak(args.nights, args.seed, captures, plants=args.plants, size=size)
         print(f"imaged: {json.dumps(imaged['counts'])}", file=sys.stderr)
     site = site_for(captures, size, args.plants)
