@@ -82,7 +82,7 @@ class Journal:
             _fold(runs, record)
         return list(runs.values())
 
-    def to_take_up(self, failed_too: bool) -> Run | None:
+    def to_take_up(self, *, failed_too: bool) -> Run | None:
         """The latest run, if it did not finish (or, with ``failed_too``, if it
         finished with plants failed): taking it up images only the plants it
         has no image of. A person who runs the night again after a camera
