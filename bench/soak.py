@@ -330,6 +330,11 @@ def soak_site(site_path: Path, width: int = 320, height: int = 180, plants: int 
     return site, Roster(roster.path, roster.plants[:plants])
 
 
+class EarlierCaptures(Exception):
+    """The folder to image into holds captures already: the soak's nights
+    would join them, and every image would count twice."""
+
+
 def soak(
     nights: int = 30,
     seed: int = 1,
@@ -338,6 +343,8 @@ def soak(
     plants: int = 3,
     size: tuple[int, int] = (320, 180),
 ) -> dict:
+    if out is not None and any(Path(out).glob("*/*.png")):
+        raise EarlierCaptures(f"{out} holds captures already")
     site, roster = soak_site(site_path, *size, plants=plants)
     with tempfile.TemporaryDirectory(prefix="selfcam-soak-") as scratch:
         out = Path(out or scratch)
@@ -358,7 +365,10 @@ def main() -> None:
         "--size", type=int, nargs=2, default=(320, 180), metavar=("WIDTH", "HEIGHT"), help="frame size (320 180)"
     )
     args = parser.parse_args()
-    summary = soak(args.nights, args.seed, args.out, plants=args.plants, size=tuple(args.size))
+    try:
+        summary = soak(args.nights, args.seed, args.out, plants=args.plants, size=tuple(args.size))
+    except EarlierCaptures as error:
+        parser.exit(2, f"error: {error}; remove it, or choose another --out\n")
     print(json.dumps(summary, indent=2))
 
 

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import cv2
 
-from bench.soak import EXAMPLE_SITE, soak
+from bench.soak import EXAMPLE_SITE, EarlierCaptures, soak
 from scheduler.traits import nightly
 from selfcam_jax.machine import describe, summary
 
@@ -100,9 +100,10 @@ def main() -> None:
     captures = args.captures or args.out
     size = tuple(args.size)
     if args.captures is None:
-        if any(captures.glob("*/*.png")):  # the soak would add its nights to those: every image twice
-            parser.exit(2, f"error: {captures} holds captures already; remove it, or measure them with --captures\n")
-        imaged = soak(args.nights, args.seed, captures, plants=args.plants, size=size)
+        try:
+            imaged = soak(args.nights, args.seed, captures, plants=args.plants, size=size)
+        except EarlierCaptures as error:
+            parser.exit(2, f"error: {error}; remove it, or measure them with --captures\n")
         print(f"imaged: {json.dumps(imaged['counts'])}", file=sys.stderr)
     site = site_for(captures, size, args.plants)
     out = captures / "traits.csv"

@@ -22,7 +22,7 @@ import cv2
 import pytest
 
 from bench.faults import Fault, FaultPlan
-from bench.soak import DiskGauge, MisbehavingPolicy, faulty_rigs, soak
+from bench.soak import DiskGauge, EarlierCaptures, MisbehavingPolicy, faulty_rigs, soak
 from rig.cameras import CameraError
 from scheduler.captures import CaptureStore
 from scheduler.cli import main
@@ -416,6 +416,14 @@ def test_a_night_killed_at_exact_write_steps_recovers_from_each(small_site, poin
 
 
 # -- soak -----------------------------------------------------------------------------------------
+
+
+def test_the_soak_refuses_a_folder_that_holds_captures(tmp_path):
+    (tmp_path / "2026-12-01").mkdir()
+    (tmp_path / "2026-12-01" / "A1_2026-12-01-22-00-00.png").write_bytes(b"")  # an earlier soak's image
+    with pytest.raises(EarlierCaptures, match=str(tmp_path)):
+        soak(nights=1, out=tmp_path)
+    assert not (tmp_path / "journal").exists()  # no night was begun
 
 
 def test_soak_30_nights_with_random_faults_loses_and_duplicates_nothing(tmp_path):
