@@ -122,9 +122,14 @@ def test_a_device_that_drops_out_briefly_is_retried_with_backoff(small_site, dev
     SUMMARY[f"{kind}: retried, plant imaged, retries in the journal"] += 1
 
 
+def a_night_whose_camera_outlasts_the_retries_on_the_first_plant(site_path: Path) -> NightOutcome:
+    """The camera is unplugged for 20 s at the first frame: longer than A1's
+    retries (2 + 4 + 8 s), back for the others."""
+    return run(site_path, NightHooks(build_rig=faulty_rigs([Fault("unplug", at_call=1, seconds=20.0)], [], [])))
+
+
 def test_a_device_gone_longer_than_the_retries_skips_the_plant_with_its_reason(small_site):
-    plans: list[FaultPlan] = []
-    outcome = run(small_site, NightHooks(build_rig=faulty_rigs([Fault("unplug", at_call=1, seconds=20.0)], [], plans)))
+    outcome = a_night_whose_camera_outlasts_the_retries_on_the_first_plant(small_site)
     store, journal, rows = night_of(small_site)
     first = rows[0]
     assert first["plant_id"] == "A1" and first["status"] == "failed" and first["image"] == ""
@@ -136,8 +141,8 @@ def test_a_device_gone_longer_than_the_retries_skips_the_plant_with_its_reason(s
 
 
 def test_the_night_run_again_by_hand_images_only_the_plant_that_failed(small_site, capsys):
-    run(small_site, NightHooks(build_rig=faulty_rigs([Fault("unplug", at_call=1, seconds=20.0)], [], [])))
-    store, journal, _ = night_of(small_site)
+    a_night_whose_camera_outlasts_the_retries_on_the_first_plant(small_site)
+    _, journal, _ = night_of(small_site)
     assert journal.runs()[-1].finished and list(journal.runs()[-1].failed) == ["A1"]
     code = main(["night", "--site", str(small_site), "--day", "7", "--quiet"])
     assert code == 0 and "taking up run" in capsys.readouterr().out
@@ -151,7 +156,7 @@ def test_the_night_run_again_by_hand_images_only_the_plant_that_failed(small_sit
 
 
 def test_the_schedule_and_fresh_do_not_take_up_a_finished_night(small_site):
-    run(small_site, NightHooks(build_rig=faulty_rigs([Fault("unplug", at_call=1, seconds=20.0)], [], [])))
+    a_night_whose_camera_outlasts_the_retries_on_the_first_plant(small_site)
     site = load_site(small_site)
     roster = load_roster(site.roster_path, site.limits)
     night = dt.date.fromisoformat(NIGHT)
