@@ -89,10 +89,10 @@ class Journal:
         dropped out on one plant wants that plant, not a second image of every
         other one."""
         runs = self.runs()
-        latest = runs[-1] if runs else None
-        if latest is None or (latest.finished and not (failed_too and latest.failed)):
+        if not runs:
             return None
-        return latest
+        latest = runs[-1]
+        return latest if not latest.finished or (failed_too and bool(latest.failed)) else None
 
     def serving(self, fire_time: str) -> Run | None:
         """The run that serves this scheduled fire time: one started or resumed
