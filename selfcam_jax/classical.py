@@ -329,7 +329,8 @@ def nearest_plant(mask: np.ndarray, config: ClassicalConfig = ClassicalConfig())
     grow margin of each other are one plant, and a plant's nearness is that of
     its ``body_share`` nearest pixels (of the frame; a quarter of a thin plant's),
     so the tip of a neighbour's leaf reaching the centre does not make the
-    neighbour nearest."""
+    neighbour nearest. The leaves that point at it across a gap are its own
+    (``_leaves_pointing_at``)."""
     plants = _plants(mask, config)
     ys, xs = np.nonzero(mask)
     if ys.size == 0:
