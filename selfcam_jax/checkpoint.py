@@ -63,9 +63,10 @@ def read_description(folder: Path) -> dict[str, Any]:
 
 def model_from_description(description: dict[str, Any]) -> SaliencyAugmentedNet:
     bins = BinSpec(**description.get("bins", {}))
-    saliency_cfg = description.get("saliency")
+    saliency_cfg = description.get("saliency") or {}
+    vegetation = saliency_cfg.get("source") == "vegetation"  # models trained before the setting had nets
     saliency = None
-    if saliency_cfg:
+    if saliency_cfg and not vegetation:
         saliency = build_saliency(saliency_cfg["backbone"], float(saliency_cfg["width"]))
     network = build_frame_to_action(
         description["arch"],
@@ -75,7 +76,7 @@ def model_from_description(description: dict[str, Any]) -> SaliencyAugmentedNet:
         bins,
         pool=description.get("pool", "average"),  # models trained before the setting existed average
     )
-    return SaliencyAugmentedNet(network, saliency)
+    return SaliencyAugmentedNet(network, saliency, vegetation=vegetation)
 
 
 def load_for_inference(folder: Path, description: dict[str, Any]) -> tuple[SaliencyAugmentedNet, dict]:

@@ -5,7 +5,7 @@ problem names the file, line, ``[section] key = value`` and what is allowed
 
     [data]      labels, val_fraction, image_size, batch_size, oversample_plants, workers, seed
     [augment]   flip, brightness, contrast, saturation, hue, zoom_crop, zoom_gate_x, zoom_gate_y
-    [saliency]  enabled, backbone, width, epochs, lr, momentum, batch_size, pretrained, from_run
+    [saliency]  enabled, source, backbone, width, epochs, lr, momentum, batch_size, pretrained, from_run
     [network]   arch, width, head_kind, pretrained, pool
     [train]     epochs, lr, momentum, decay_at, decay, seed, dtype, max_class_weight
 
@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from selfcam_jax.data import AugmentConfig
-from selfcam_jax.nets import ARCHITECTURES, HEAD_KINDS, POOLS, SALIENCY_BACKBONES
+from selfcam_jax.nets import ARCHITECTURES, HEAD_KINDS, POOLS, SALIENCY_BACKBONES, SALIENCY_SOURCES
 from validation.problems import ProblemList, bad_input
 from validation.toml import (
     Field,
@@ -51,6 +51,7 @@ class DataSection:
 @dataclass(frozen=True)
 class SaliencySection:
     enabled: bool = True
+    source: str = "net"  # the fourth channel: a PFA saliency net's map, or "vegetation" (no net, no stage)
     backbone: str = "resnet50"
     width: float = 1.0
     epochs: int = 10
@@ -108,6 +109,7 @@ SECTIONS = {
     "train": TrainSection,
 }
 CHOICES = {
+    ("saliency", "source"): SALIENCY_SOURCES,
     ("saliency", "backbone"): SALIENCY_BACKBONES,
     ("network", "arch"): ARCHITECTURES,
     ("network", "head_kind"): HEAD_KINDS,

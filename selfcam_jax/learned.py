@@ -97,7 +97,7 @@ class LearnedPolicy:
     def _outputs(self, variables: dict, frames: jax.Array):
         x, produced = self.model.inputs(variables, frames)
         outputs = self.model.network.apply(variables["network"], x, train=False)
-        saliency = x[..., 3] if self.model.saliency is not None else jnp.zeros(x.shape[:3])
+        saliency = x[..., 3] if self.model.in_channels == 4 else jnp.zeros(x.shape[:3])
         return outputs, produced, saliency
 
     def predict_batch(self, frames: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
@@ -126,7 +126,7 @@ class LearnedPolicy:
     def analyse(self, frame_bgr: np.ndarray, zoom_level: int | None = None) -> Analysis:
         """The action for one frame; ``zoom_level`` (the rig's) when known."""
         (action,), _, produced, saliency = self.decide_batch([frame_bgr], [zoom_level])
-        return Analysis(action, saliency[0] if self.model.saliency is not None else None, bool(produced[0]))
+        return Analysis(action, saliency[0] if self.model.in_channels == 4 else None, bool(produced[0]))
 
     def __call__(self, frame_bgr: np.ndarray, zoom_level: int | None = None) -> Action:
         # The network infers the zoom step from the frame alone (thesis 3.1.1);

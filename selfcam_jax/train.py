@@ -109,15 +109,20 @@ def compute_dtype(config: TrainConfig):
     return jnp.bfloat16 if config.train.dtype == "bfloat16" else jnp.float32
 
 
+def uses_vegetation(config: TrainConfig) -> bool:
+    """Whether the preset's fourth channel is the vegetation map (no saliency net)."""
+    return config.saliency.enabled and config.saliency.source == "vegetation"
+
+
 def build_models(config: TrainConfig, bins: BinSpec = BinSpec()) -> tuple[nn.Module | None, nn.Module]:
     """(saliency net or None, frame-to-action net) of a preset."""
     dtype = compute_dtype(config)
     saliency = None
-    if config.saliency.enabled:
+    if config.saliency.enabled and not uses_vegetation(config):
         saliency = build_saliency(config.saliency.backbone, config.saliency.width, dtype)
     network = build_frame_to_action(
         config.network.arch,
-        4 if saliency else 3,
+        4 if config.saliency.enabled else 3,
         config.network.head_kind,
         config.network.width,
         bins,
@@ -385,7 +390,7 @@ def train(
         )
         if saliency_vars is None:  # stopped early
             return {}
-    model = SaliencyAugmentedNet(network, saliency)
+    model = SaliencyAugmentedNet(network, saliency, vegetation=uses_vegetation(config))
     state, history, finished = train_action(
         config,
         model,

@@ -20,7 +20,7 @@ from selfcam_jax.nets import (
     threshold_saliency,
 )
 from selfcam_jax.nets.layers import resize_to
-from selfcam_jax.nets.pipeline import rgb_input
+from selfcam_jax.nets.pipeline import rgb_input, vegetation_maps
 
 KEY = jax.random.key(0)
 TINY = 1 / 16  # width multiplier that keeps every test net small
@@ -156,6 +156,36 @@ def test_threshold_zeroes_maps_below_one_percent():
     assert produced.tolist() == [False, True, True]
     assert float(jnp.abs(kept[0]).max()) == 0.0
     np.testing.assert_array_equal(kept[1:], maps[1:])
+
+
+def test_the_vegetation_map_is_the_excess_green_index_thresholded():
+    pixels = np.array(
+        [
+            [[40, 200, 50], [120, 140, 120], [128, 128, 128]],  # leaf green, pale tray green, grey
+            [[5, 20, 5], [200, 80, 60], [40, 60, 200]],  # dark green, blue, red
+        ],
+        np.uint8,
+    )
+    maps, produced = vegetation_maps(jnp.asarray(pixels[None]))
+    values = np.asarray(maps)[0, ..., 0]
+    assert values[0, 0] > 0.99  # excess green 0.52
+    assert values[0, 1] < 0.25 and values[0, 2] < 0.01  # 0.11, a soft edge below the threshold; 0
+    assert values[1, 0] == 0.0  # too dark to judge
+    assert values[1, 1] < 0.01 and values[1, 2] < 0.01  # less green than grey
+    assert bool(produced[0])
+    _, grey = vegetation_maps(jnp.full((1, 8, 8, 3), 128.0))
+    assert not bool(grey[0])  # no green at all: no map, as a saliency net's empty map
+
+
+def test_the_fourth_channel_is_a_saliency_map_or_the_vegetation_map_not_both():
+    net = build_frame_to_action("resnet18", in_channels=4, width=TINY)
+    model = SaliencyAugmentedNet(net, vegetation=True)
+    assert model.in_channels == 4
+    batch = frames()
+    x, produced = jax.jit(model.inputs)({}, batch)
+    np.testing.assert_array_equal(x[..., 3:], vegetation_maps(batch)[0])
+    with pytest.raises(ValueError, match="not both"):
+        SaliencyAugmentedNet(net, build_saliency("resnet18", width=TINY), vegetation=True)
 
 
 @pytest.fixture(scope="module")

@@ -11,6 +11,7 @@ import sys
 import textwrap
 from pathlib import Path
 
+import cv2
 import jax
 import numpy as np
 import pytest
@@ -77,6 +78,26 @@ def test_two_stage_run_writes_the_run_folder_and_loads_as_a_policy(tmp_path, lab
     assert policy.analyse(np.zeros((9, 13, 3), np.uint8)).saliency.shape == (32, 32)
 
 
+def test_a_vegetation_run_trains_no_saliency_net_and_its_policy_sees_the_vegetation_map(tmp_path, labels):
+    from selfcam_jax.checkpoint import load_variables
+    from selfcam_jax.learned import LearnedPolicy
+    from selfcam_jax.nets.pipeline import vegetation_maps
+
+    config = tiny_config(tmp_path, labels, epochs=1).with_changes(saliency={"enabled": True, "source": "vegetation"})
+    run = tmp_path / "run"
+    description = train(config, run, RunOptions(quiet=True))
+    assert [r["stage"] for r in json.loads((run / "metrics.json").read_text())] == ["action"]
+    assert description["in_channels"] == 4 and description["saliency"]["source"] == "vegetation"
+    assert set(load_variables(run / "model")) == {"network"}
+    policy = LearnedPolicy.from_checkpoint(run)
+    frame = np.full((40, 60, 3), 90, np.uint8)
+    frame[10:30, 20:40] = (40, 200, 50)  # a green leaf on grey
+    seen = policy.analyse(frame).saliency
+    expected, produced = vegetation_maps(np.asarray([cv2.resize(frame, (32, 32), interpolation=cv2.INTER_AREA)]))
+    assert bool(produced[0])
+    np.testing.assert_allclose(seen, np.asarray(expected)[0, ..., 0], atol=1e-6)
+
+
 def shrunk(preset: Path, labels: Path):
     """A preset with its architecture, heads and saliency choice kept and
     everything else made tiny: 32 px, 1/16 width, one epoch per stage, its own
@@ -90,12 +111,13 @@ def shrunk(preset: Path, labels: Path):
 
 
 def distinct_presets() -> list[Path]:
-    """One preset per distinct shrunk model (arch, heads, saliency or not,
-    pooling; the PFA backbones have tests of their own in test_nets)."""
+    """One preset per distinct shrunk model (arch, heads, no saliency or its
+    source, pooling; the PFA backbones have tests of their own in test_nets)."""
     seen: dict[tuple, Path] = {}
     for preset in PRESETS:
         config = load_config(preset)
-        key = (config.network.arch, config.network.head_kind, config.saliency.enabled, config.network.pool)
+        saliency = config.saliency.enabled and config.saliency.source
+        key = (config.network.arch, config.network.head_kind, saliency, config.network.pool)
         seen.setdefault(key, preset)
     return list(seen.values())
 

@@ -29,6 +29,7 @@ from selfcam_jax.working_memory import keep_freed_memory
 
 ARCHITECTURES = (*RESNETS, "mobilenet_v2")
 SALIENCY_BACKBONES = ("vgg16", *RESNETS)
+SALIENCY_SOURCES = ("net", "vegetation")  # the fourth channel: a PFA net's map, or the vegetation map
 HEAD_KINDS = ("classification", "regression")
 INPUT_SIZE = 224  # thesis 4.1
 
@@ -118,6 +119,7 @@ def init_variables(model: nn.Module, key: jax.Array, in_channels: int, image_siz
 __all__ = [
     "ARCHITECTURES",
     "SALIENCY_BACKBONES",
+    "SALIENCY_SOURCES",
     "HEAD_KINDS",
     "POOLS",
     "INPUT_SIZE",

@@ -3,7 +3,10 @@
 The frozen saliency net runs in evaluation mode on Caffe-mean-centred BGR
 pixels; its map is zeroed when its total intensity is below 1 % of the most it
 could be (H·W), and is concatenated to the ImageNet-normalised RGB frame as a
-fourth channel for the frame-to-action net.
+fourth channel for the frame-to-action net. In place of a saliency net, the
+fourth channel can be the frame's vegetation map: its excess-green index,
+the plant cue of the classical policy, which needs no training and reads the
+same on every species.
 """
 
 from __future__ import annotations
@@ -22,6 +25,13 @@ CAFFE_BGR_MEAN = (103.939, 116.779, 123.68)
 IMAGENET_RGB_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_RGB_STD = (0.229, 0.224, 0.225)
 SALIENCY_THRESHOLD = 0.01
+# The vegetation map: pixels greener than the classical policy's vegetation
+# threshold (excess green 0.15: pale trays and walls sit near 0.1) read as
+# plant, with a soft edge so that faint leaves read as partly plant; pixels
+# too dark to judge colour (R + G + B < 40) read as none.
+VEGETATION_EXG = 0.15
+VEGETATION_SOFTNESS = 0.03
+VEGETATION_DARK = 40.0
 
 Variables = Any  # a Flax variable dict {"params": ..., "batch_stats": ...}
 
@@ -56,9 +66,20 @@ def saliency_maps(
     return threshold_saliency(jax.lax.stop_gradient(jax.nn.sigmoid(logits)), fraction)
 
 
+def vegetation_maps(frames_bgr: jax.Array, fraction: float = SALIENCY_THRESHOLD) -> tuple[jax.Array, jax.Array]:
+    """Thresholded vegetation maps (N, H, W, 1) of BGR frames 0..255: the
+    excess-green index (2G − R − B) / (R + G + B), soft-thresholded."""
+    blue, green, red = jnp.moveaxis(jnp.asarray(frames_bgr, jnp.float32), -1, 0)
+    total = blue + green + red
+    exg = (2 * green - red - blue) / (total + 1e-6)
+    maps = jax.nn.sigmoid((exg - VEGETATION_EXG) / VEGETATION_SOFTNESS) * (total >= VEGETATION_DARK)
+    return threshold_saliency(maps[..., None], fraction)
+
+
 @dataclass(frozen=True)
 class SaliencyAugmentedNet:
-    """A frame-to-action net, optionally fed a saliency channel.
+    """A frame-to-action net, optionally fed a saliency channel: the map of a
+    saliency net, or with ``vegetation`` the frame's vegetation map.
 
     ``variables`` for ``inputs``/``apply`` is ``{"saliency": ..., "network": ...}``
     ("saliency" absent when ``saliency`` is None). Training code calls
@@ -69,18 +90,26 @@ class SaliencyAugmentedNet:
     network: nn.Module
     saliency: nn.Module | None = None
     threshold: float = SALIENCY_THRESHOLD
+    vegetation: bool = False
+
+    def __post_init__(self):
+        if self.vegetation and self.saliency is not None:
+            raise ValueError("the fourth channel is a saliency net's map or the vegetation map, not both")
 
     @property
     def in_channels(self) -> int:
-        return 3 if self.saliency is None else 4
+        return 4 if self.saliency is not None or self.vegetation else 3
 
     def inputs(self, variables: dict[str, Variables], frames_bgr: jax.Array) -> tuple[jax.Array, jax.Array]:
         """Network input (N, H, W, 3 or 4) and per-frame "saliency produced"
         (all True without a saliency net)."""
         rgb = rgb_input(frames_bgr)
-        if self.saliency is None:
+        if self.vegetation:
+            maps, produced = vegetation_maps(frames_bgr, self.threshold)
+        elif self.saliency is not None:
+            maps, produced = saliency_maps(self.saliency, variables["saliency"], frames_bgr, self.threshold)
+        else:
             return rgb, jnp.ones(rgb.shape[0], bool)
-        maps, produced = saliency_maps(self.saliency, variables["saliency"], frames_bgr, self.threshold)
         return jnp.concatenate([rgb, maps], axis=-1), produced
 
     def apply(self, variables: dict[str, Variables], frames_bgr: jax.Array) -> tuple[dict[str, jax.Array], jax.Array]:
