@@ -156,6 +156,11 @@ def load_saliency_model(parser: argparse.ArgumentParser, folder: Path) -> Learne
         model = LearnedPolicy.from_checkpoint(folder)
     except (FileNotFoundError, BadInput) as error:
         parser.error(f"--model {folder}: {error}")
+    if model.model.vegetation:
+        parser.error(
+            f"--model {folder}: this model's fourth channel is the vegetation map, not a saliency net's "
+            '(the "vegetation index" row judges the classical policy\'s own)'
+        )
     if model.model.saliency is None:
         parser.error(f'--model {folder}: this model has no saliency net ({folder / "model.json"}: "saliency": null)')
     return model

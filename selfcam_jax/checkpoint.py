@@ -64,7 +64,7 @@ def read_description(folder: Path) -> dict[str, Any]:
 def model_from_description(description: dict[str, Any]) -> SaliencyAugmentedNet:
     bins = BinSpec(**description.get("bins", {}))
     saliency_cfg = description.get("saliency") or {}
-    vegetation = saliency_cfg.get("source") == "vegetation"  # models trained before the setting had nets
+    vegetation = saliency_cfg.get("source") == "vegetation"  # absent: trained before the setting, with a net
     saliency = None
     if saliency_cfg and not vegetation:
         saliency = build_saliency(saliency_cfg["backbone"], float(saliency_cfg["width"]))

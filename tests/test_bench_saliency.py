@@ -8,11 +8,14 @@ import sys
 from pathlib import Path
 
 import cv2
+import jax
 import numpy as np
 import pytest
 from tiny_dataset import make_dataset, tiny_config
 
 from bench.saliency import MapScores, at_size, iou
+from selfcam_jax.checkpoint import MODEL_FORMAT, write_model
+from selfcam_jax.nets import build_frame_to_action, init_variables
 from selfcam_jax.train import RunOptions, train
 
 REPO = Path(__file__).resolve().parents[1]
@@ -65,9 +68,31 @@ def test_the_bench_runs_on_the_procedural_bench_and_writes_its_sheet(tmp_path):
     assert image is not None and image.shape[0] == 3 * 32  # frame, saliency map, classical subject
 
 
+def vegetation_model(folder: Path) -> Path:
+    """A model folder whose fourth channel is the vegetation map (untrained: only its kind matters here)."""
+    net = build_frame_to_action("resnet18", in_channels=4, width=1 / 16)
+    description = {
+        "format": MODEL_FORMAT,
+        "model_id": "vegetation-untrained",
+        "arch": "resnet18",
+        "width": 1 / 16,
+        "head_kind": "classification",
+        "in_channels": 4,
+        "image_size": 32,
+        "saliency": {"enabled": True, "source": "vegetation", "backbone": "resnet50", "width": 1.0},
+    }
+    write_model(folder, {"network": init_variables(net, jax.random.key(0), 4, 32)}, description)
+    return folder
+
+
 def test_a_folder_without_a_saliency_model_is_refused_with_exit_2(tmp_path):
     (tmp_path / "empty").mkdir()
-    for folder, said in ((tmp_path / "empty", "no model.json"), (REPO / "selfcam_jax" / "shipped", "no saliency net")):
+    refused = (
+        (tmp_path / "empty", "no model.json"),
+        (REPO / "selfcam_jax" / "shipped", "no saliency net"),
+        (vegetation_model(tmp_path / "vegetation"), "the vegetation map"),
+    )
+    for folder, said in refused:
         command = [sys.executable, "-m", "bench.saliency", "--model", str(folder)]
         result = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=120)
         assert result.returncode == 2 and said in result.stderr, result.stderr
