@@ -78,6 +78,7 @@ def test_two_stage_run_writes_the_run_folder_and_loads_as_a_policy(tmp_path, lab
     assert policy.analyse(np.zeros((9, 13, 3), np.uint8)).saliency.shape == (32, 32)
 
 
+@pytest.mark.slow
 def test_a_vegetation_run_trains_no_saliency_net_and_its_policy_sees_the_vegetation_map(tmp_path, labels):
     from selfcam_jax.checkpoint import load_variables
     from selfcam_jax.learned import LearnedPolicy
