@@ -177,6 +177,21 @@ def test_the_vegetation_map_is_the_excess_green_index_thresholded():
     assert not bool(grey[0])  # no green at all: no map, as a saliency net's empty map
 
 
+def test_the_vegetation_map_is_plant_where_the_classical_policy_finds_green_enough():
+    """The map is the classical policy's excess-green index computed in the
+    graph (selfcam_jax.classical.excess_green, with its dark cut-off), halfway
+    up its soft edge at the classical vegetation threshold: the two must not drift apart."""
+    from selfcam_jax.classical import ClassicalConfig, excess_green
+
+    frame = np.random.default_rng(3).integers(0, 256, (64, 64, 3), dtype=np.uint8)
+    frame[:8] //= 8  # some pixels too dark to judge colour
+    exg = excess_green(frame)
+    clear = np.abs(exg - ClassicalConfig().min_exg) > 1e-3  # away from the threshold itself
+    maps, _ = vegetation_maps(jnp.asarray(frame[None]), fraction=0.0)
+    plant = np.asarray(maps)[0, ..., 0] > 0.5
+    np.testing.assert_array_equal(plant[clear], (exg > ClassicalConfig().min_exg)[clear])
+
+
 def test_the_fourth_channel_is_a_saliency_map_or_the_vegetation_map_not_both():
     net = build_frame_to_action("resnet18", in_channels=4, width=TINY)
     model = SaliencyAugmentedNet(net, vegetation=True)
