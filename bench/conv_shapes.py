@@ -2,10 +2,12 @@
 convolution shape of a ResNet-50 at batch 1 on a 224×224 frame (or, with
 ``--net pfa-decoder``, of the PFA saliency decoder on a ResNet-50's taps),
 computed as XLA's convolution (through YNNPACK, as
-``nets.inference_compiler_options`` asks), as a matrix product
-(``nets.matmul_conv``, as the inference nets run it on a CPU: gathered, or
-shifted products past the gathering limit, or XLA's where neither pays), and
-by PyTorch's oneDNN, each followed by its bias and ReLU.
+``nets.inference_compiler_options`` asks), by the inference nets' route on a
+CPU ("product": a 3×3 stride-1 one by Winograd's F(2×2, 3×3) from a kernel
+transformed once, ``nets.winograd``; any other as a matrix product,
+``nets.matmul_conv``: gathered, or shifted products past the gathering limit,
+or XLA's where neither pays), and by PyTorch's oneDNN, each followed by its
+bias and ReLU.
 
     .venv/bin/python -m bench.conv_shapes             # needs the bench extra (torch)
     .venv/bin/python -m bench.conv_shapes --net pfa-decoder
@@ -38,7 +40,8 @@ from rig.files import atomic_write_text
 from selfcam_jax import machine
 from selfcam_jax.nets import inference_compiler_options, keep_inference_memory
 from selfcam_jax.nets.layers import torch_padding
-from selfcam_jax.nets.matmul_conv import FLAX_2D, conv_as_matmul
+from selfcam_jax.nets.matmul_conv import FLAX_2D, Padding, conv_as_matmul
+from selfcam_jax.nets.winograd import takes_winograd, winograd_conv, winograd_kernel
 
 REPEATS = 6
 
@@ -128,8 +131,24 @@ def _inputs(shape: Shape) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return x, w, rng.normal(size=shape.features).astype(np.float32) * 0.1
 
 
-def _jax_route(shape: Shape, convolve: Callable, frames: int) -> tuple[Timing, np.ndarray]:
-    x, w, b = (jnp.asarray(a) for a in _inputs(shape))
+def _winograd(v: jax.Array, w: jax.Array, strides: tuple[int, int], padding: Padding, **_: object) -> jax.Array:
+    return winograd_conv(v, w, padding)
+
+
+def _inference_route(shape: Shape) -> tuple[Callable, Callable[[np.ndarray], np.ndarray]]:
+    """(convolution, kernel form) as the inference nets run this shape on a
+    CPU: by Winograd's F(2×2, 3×3) from a kernel transformed once where that
+    applies, else as a product."""
+    if takes_winograd(shape.kernel_hw, shape.stride, shape.dilation, 1):
+        return _winograd, winograd_kernel
+    return conv_as_matmul, np.asarray
+
+
+def _jax_route(
+    shape: Shape, convolve: Callable, frames: int, kernel_form: Callable[[np.ndarray], np.ndarray] = np.asarray
+) -> tuple[Timing, np.ndarray]:
+    x, w, b = _inputs(shape)
+    x, w, b = jnp.asarray(x), jnp.asarray(kernel_form(w)), jnp.asarray(b)
     strides, dilation = (shape.stride, shape.stride), (shape.dilation, shape.dilation)
     padding = torch_padding(shape.kernel_hw, shape.dilation)
 
@@ -176,7 +195,8 @@ def _torch_route(shape: Shape, frames: int) -> tuple[Timing, np.ndarray]:
 
 def measure(shape: Shape, frames: int) -> dict:
     xla, xla_out = _jax_route(shape, jax.lax.conv_general_dilated, frames)
-    product, product_out = _jax_route(shape, conv_as_matmul, frames)
+    convolve, kernel_form = _inference_route(shape)
+    product, product_out = _jax_route(shape, convolve, frames, kernel_form)
     torch_timing, torch_out = _torch_route(shape, frames)
     scale = float(np.abs(torch_out).max())
     difference = max(float(np.abs(out - torch_out).max()) for out in (xla_out, product_out)) / scale

@@ -24,7 +24,7 @@ import numpy as np
 
 from selfcam_jax import machine
 from selfcam_jax.bench_inference import BenchSettings, time_steps
-from selfcam_jax.fold import fold_variables
+from selfcam_jax.fold import fold_net
 from selfcam_jax.nets import (
     build_saliency,
     inference_compiler_options,
@@ -39,7 +39,7 @@ def compiled_sides(backbone: str, size: int, width: float) -> tuple[Callable[[],
     """(without, with) shifted products: each runs the folded net on one frame."""
     net = build_saliency(backbone, width)
     variables = init_variables(net, jax.random.key(1), 3, size)
-    folded, folded_variables = net.clone(folded=True, matmul_convs=True), fold_variables(variables)
+    folded, folded_variables = fold_net(net, variables, 3, matmul_convs=True)
     frame = jnp.asarray(np.random.default_rng(0).normal(size=(1, size, size, 3)), jnp.float32)
     sides = []
     limit = matmul_conv.MAX_SHIFTED

@@ -10,7 +10,8 @@ Each row times the whole step a policy runs on a BGR frame: preprocessing,
 (saliency net, sigmoid, 1 % threshold, concatenation), frame-to-action net and
 its six heads. The JAX side is timed twice: as a policy runs it, BatchNorm
 folded into the convolutions (``selfcam_jax.fold``) and, on a CPU, the
-convolutions computed as matrix products (``nets.matmul_conv``), and unfolded, as
+convolutions computed as matrix products (``nets.matmul_conv``; the 3×3
+stride-1 ones by Winograd's F(2×2, 3×3), ``nets.winograd``), and unfolded, as
 trained. The three are timed in alternating blocks with a pause between (so
 neither framework's spinning worker threads steal the other's cores), and the
 medians over all timed frames are compared. Before timing, each JAX route's

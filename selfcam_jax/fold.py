@@ -22,11 +22,14 @@ import dataclasses
 from collections.abc import Mapping
 from typing import Any
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
-from selfcam_jax.nets import SaliencyAugmentedNet
+from selfcam_jax.nets import INPUT_SIZE, SaliencyAugmentedNet
 from selfcam_jax.nets.layers import BATCH_NORM_EPSILON
 from selfcam_jax.nets.pfa import CPFE_RATES
+from selfcam_jax.nets.winograd import winograd_params
 
 Tree = Mapping[str, Any]
 
@@ -91,8 +94,27 @@ def fold_model(
     """A saliency-augmented model and its variables (``{"network", "saliency"}``)
     -> the folded model and variables, computing the same outputs (to float32
     rounding). ``matmul_convs``: the folded nets compute their convolutions
-    as matrix products (``selfcam_jax.nets.matmul_conv``; the same variables)."""
-    inference = {"folded": True, "matmul_convs": matmul_convs}
-    saliency = None if model.saliency is None else model.saliency.clone(**inference)
-    folded = dataclasses.replace(model, network=model.network.clone(**inference), saliency=saliency)
-    return folded, {name: fold_variables(tree) for name, tree in variables.items()}
+    as matrix products (``selfcam_jax.nets.matmul_conv``), their 3×3 stride-1
+    ones by Winograd's F(2×2, 3×3), whose kernels are transformed here
+    (``selfcam_jax.nets.winograd``)."""
+    saliency = None
+    folded_variables = {}
+    if model.saliency is not None:
+        saliency, folded_variables["saliency"] = fold_net(model.saliency, variables["saliency"], 3, matmul_convs)
+    network, folded_variables["network"] = fold_net(
+        model.network, variables["network"], model.in_channels, matmul_convs
+    )
+    return dataclasses.replace(model, network=network, saliency=saliency), folded_variables
+
+
+def fold_net(net: Any, variables: Tree, in_channels: int, matmul_convs: bool = False) -> tuple[Any, dict[str, Any]]:
+    """One net (``folded`` and ``matmul_convs`` fields) and its evaluation-mode
+    variables -> the folded net and its ``{"params"}``, with the kernels of
+    its Winograd convolutions transformed where ``matmul_convs``."""
+    folded = net.clone(folded=True, matmul_convs=matmul_convs)
+    params = fold_variables(variables)["params"]
+    if matmul_convs:
+        frame = jax.ShapeDtypeStruct((1, INPUT_SIZE, INPUT_SIZE, in_channels), jnp.float32)
+        shapes = jax.eval_shape(lambda x: folded.init(jax.random.key(0), x, train=False), frame)["params"]
+        params = winograd_params(params, shapes)
+    return folded, {"params": params}

@@ -59,7 +59,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--xla-convs",
         action="store_true",
-        help="run the folded nets' convolutions as XLA's own convolutions, not as matrix products",
+        help="run the folded nets' convolutions as XLA's own convolutions, not as matrix products or by Winograd",
     )
     parser.add_argument(
         "--release-memory",

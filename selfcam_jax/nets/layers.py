@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 
 from selfcam_jax.nets.matmul_conv import conv_as_matmul
+from selfcam_jax.nets.winograd import WinogradConv, takes_winograd
 
 ModuleDef = Any
 Dtype = Any
@@ -40,12 +41,40 @@ def torch_padding(kernel: int | tuple[int, int], dilation: int = 1) -> tuple[tup
 def make_conv(dtype: Dtype, folded: bool = False, matmul_convs: bool = False) -> ModuleDef:
     """A convolution in the compute dtype: bias-free where a BatchNorm follows
     it, with a bias where that BatchNorm has been folded into it;
-    ``matmul_convs``: computed as a matrix product where that is faster on
-    XLA:CPU (``selfcam_jax.nets.matmul_conv``), with the same variables."""
+    ``matmul_convs``: computed as matrix products where that is faster on
+    XLA:CPU: a 3×3 stride-1 one by Winograd's F(2×2, 3×3)
+    (``selfcam_jax.nets.winograd``, its kernel held transformed), any other
+    as one product (``selfcam_jax.nets.matmul_conv``, the same variables)."""
     lowering = conv_as_matmul if matmul_convs else jax.lax.conv_general_dilated
-    return functools.partial(
+    conv = functools.partial(
         nn.Conv, use_bias=folded, dtype=dtype, kernel_init=conv_init, conv_general_dilated=lowering
     )
+    if not matmul_convs:
+        return conv
+    winograd = functools.partial(WinogradConv, use_bias=folded, dtype=dtype, kernel_init=conv_init)
+    return functools.partial(_inference_conv, conv, winograd)
+
+
+def _inference_conv(
+    conv: ModuleDef,
+    winograd: ModuleDef,
+    features: int,
+    kernel_size: tuple[int, int],
+    strides: int | tuple[int, int] = 1,
+    *,
+    padding: Any = "SAME",
+    kernel_dilation: int | tuple[int, int] = 1,
+    feature_group_count: int = 1,
+    name: str | None = None,
+) -> nn.Module:
+    """``nn.Conv``'s arguments -> a ``WinogradConv`` where F(2×2, 3×3) computes
+    the convolution, else the product-lowered ``nn.Conv``."""
+    if takes_winograd(kernel_size, strides, kernel_dilation, feature_group_count) and not isinstance(padding, str):
+        return winograd(features, padding=padding, name=name)
+    return conv(
+        features, kernel_size, strides, padding=padding, kernel_dilation=kernel_dilation,
+        feature_group_count=feature_group_count, name=name,
+    )  # fmt: skip
 
 
 # PyTorch's BatchNorm2d default, which the imported weights were trained with.

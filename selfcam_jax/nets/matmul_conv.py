@@ -22,6 +22,11 @@ computed as shifted products when its input holds at most ``MAX_SHIFTED``
 values, or its products do; else it stays XLA's, and so do grouped
 convolutions, input dilation and layouts other than Flax's (NHWC, HWIO).
 Measured in docs/networks.md, "Inference speed on CPU".
+
+The inference nets compute their 3×3 stride-1 convolutions by Winograd's
+F(2×2, 3×3) instead (``nets.winograd``, faster still); what reaches this
+module there is the rest: 1×1 and strided convolutions, the ResNet stem,
+the atrous ones and the spatial attention's 1×9 and 9×1.
 """
 
 from __future__ import annotations
@@ -39,7 +44,8 @@ FLAX_2D = jax.lax.ConvDimensionNumbers(lhs_spec=(0, 3, 1, 2), rhs_spec=(3, 2, 0,
 
 # 2**21 float32 values (8 MiB) of gathered pixels: a ResNet's 3×3 convolutions
 # on 56×56×64 maps (1.8 M) and its 7×7 stem on a 224×224 frame (1.8 M) are
-# lowered; the saliency decoder's 3×3 convolutions on 112×112×64 maps (7.2 M) are not.
+# lowered; the saliency decoder's 3×3 convolutions on 112×112×64 maps (7.2 M)
+# are not. (Set when the 3×3 stride-1 ones came here; they are Winograd's now.)
 MAX_COLUMNS = 2**21
 # 2**20 float32 values (4 MiB): with shifted products the PFA-ResNet-50
 # saliency net takes 0.92–0.97 of its time without (bench/shifted_products.py);
