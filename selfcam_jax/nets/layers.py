@@ -68,7 +68,8 @@ def _inference_conv(
     name: str | None = None,
 ) -> nn.Module:
     """``nn.Conv``'s arguments -> a ``WinogradConv`` where F(2×2, 3×3) computes
-    the convolution, else the product-lowered ``nn.Conv``."""
+    the convolution (with explicit padding, as the nets give it), else the
+    product-lowered ``nn.Conv``."""
     if takes_winograd(kernel_size, strides, kernel_dilation, feature_group_count) and not isinstance(padding, str):
         return winograd(features, padding=padding, name=name)
     return conv(

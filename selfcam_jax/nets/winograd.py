@@ -12,13 +12,13 @@ sums and differences only), multiplied element by element, and carried back
 The kernel's transform is done once, when a model is loaded for inference
 (``winograd_params``): a ``WinogradConv`` holds its kernel in that form,
 (4, 4, C, O), where ``nn.Conv`` holds (3, 3, C, O). Done on every call it
-would cost more than the products save (ResNet-101 holds 21 M kernel values
-in 3×3 convolutions).
+would cost more than the products save (ResNet-101 holds 18 M kernel values
+in 3×3 stride-1 convolutions).
 
 Outputs agree with the convolution to float32 rounding (relative 2e-6 on
 random ResNet-sized layers). F(4×4, 3×3), which needs 36 products per 6×6
-block for 16 outputs, was no faster on this project's 2-core development
-machine and rounds ten times worse. Measured in docs/networks.md,
+block for 16 outputs, was faster on some layers and slower on others on
+this project's 2-core development machine, and rounds ten times worse. Measured in docs/networks.md,
 "Inference speed on CPU".
 """
 
@@ -40,6 +40,7 @@ TILE = 4  # input pixels per block side
 OUTPUTS = 2  # output pixels per block side
 KERNEL = (3, 3)
 TRANSFORMED = (TILE, TILE)
+KERNEL_EINSUM = "ai,ijco,bj->abco"  # G g Gᵀ over an HWIO kernel
 
 
 def takes_winograd(
@@ -60,7 +61,7 @@ def winograd_kernel(kernel: np.ndarray) -> np.ndarray:
     kernel = np.asarray(kernel, np.float64)
     if kernel.shape[:2] != KERNEL:
         raise ValueError(f"a Winograd F(2×2, 3×3) kernel is 3×3, got shape {kernel.shape}")
-    transformed = np.einsum("ai,ijco,bj->abco", KERNEL_TRANSFORM, kernel, KERNEL_TRANSFORM)
+    transformed = np.einsum(KERNEL_EINSUM, KERNEL_TRANSFORM, kernel, KERNEL_TRANSFORM)
     return transformed.astype(np.float32)
 
 
@@ -113,7 +114,7 @@ def _transformed_init(init: Callable[..., jax.Array]) -> Callable[..., jax.Array
 
     def transformed(key: jax.Array, shape: Sequence[int], dtype: Any = jnp.float32) -> jax.Array:
         kernel = init(key, (*KERNEL, *shape[2:]), dtype)
-        return jnp.einsum("ai,ijco,bj->abco", KERNEL_TRANSFORM, kernel, KERNEL_TRANSFORM).astype(dtype)
+        return jnp.einsum(KERNEL_EINSUM, KERNEL_TRANSFORM, kernel, KERNEL_TRANSFORM).astype(dtype)
 
     return transformed
 
