@@ -23,6 +23,9 @@ from selfcam_jax.nets.winograd import (
 )
 from tests.test_fold import tiny_model
 
+# Lavin & Gray's kernel transform, restated here so that a change to the module's fails the tests
+G = np.array([[1, 0, 0], [0.5, 0.5, 0.5], [0.5, -0.5, 0.5], [0, 0, 1]])
+
 
 def _convolution(x: np.ndarray, kernel: np.ndarray, padding) -> np.ndarray:
     return np.asarray(jax.lax.conv_general_dilated(x, kernel, (1, 1), padding, dimension_numbers=FLAX_2D))
@@ -54,8 +57,7 @@ def test_the_kernel_transform_is_g_g_gt_in_float64():
     kernel = np.zeros((3, 3, 1, 1), np.float32)
     kernel[:, :, 0, 0] = [[1, 2, 3], [4, 5, 6], [7, 8, 9]]
     transformed = winograd_kernel(kernel)[:, :, 0, 0]
-    g = np.array([[1, 0, 0], [0.5, 0.5, 0.5], [0.5, -0.5, 0.5], [0, 0, 1]])
-    np.testing.assert_array_equal(transformed, (g @ kernel[:, :, 0, 0] @ g.T).astype(np.float32))
+    np.testing.assert_array_equal(transformed, (G @ kernel[:, :, 0, 0] @ G.T).astype(np.float32))
     assert transformed.dtype == np.float32
     with pytest.raises(ValueError, match=r"3×3, got shape \(1, 1, 1, 1\)"):
         winograd_kernel(np.zeros((1, 1, 1, 1)))
@@ -79,21 +81,26 @@ def test_only_3x3_stride_1_convolutions_take_winograd(kernel, strides, dilation,
 
 def test_the_inference_conv_picks_winograd_or_the_product_and_both_compute_the_convolution():
     conv = make_conv(jnp.float32, folded=True, matmul_convs=True)
-    x = jnp.asarray(np.random.default_rng(3).normal(size=(1, 10, 10, 4)), jnp.float32)
-    for strides, kind in ((1, WinogradConv), (2, None)):
-        module = conv(8, (3, 3), strides, padding=((1, 1), (1, 1)))
-        assert (type(module) is kind) if kind else not isinstance(module, WinogradConv)
-        variables = module.init(jax.random.key(0), x)
-        kernel = variables["params"]["kernel"]
-        assert kernel.shape == ((4, 4, 4, 8) if kind else (3, 3, 4, 8))
-        assert set(variables["params"]) == {"kernel", "bias"}
+    x = np.random.default_rng(3).normal(size=(1, 10, 10, 4)).astype(np.float32)
+    kernel = np.random.default_rng(4).normal(size=(3, 3, 4, 8)).astype(np.float32)
+    bias = np.zeros(8, np.float32)
+    padding = ((1, 1), (1, 1))
+    for strides, winograd in ((1, True), (2, False)):
+        module = conv(8, (3, 3), strides, padding=padding)
+        assert isinstance(module, WinogradConv) is winograd
+        initialised = module.init(jax.random.key(0), jnp.asarray(x))["params"]
+        assert set(initialised) == {"kernel", "bias"}
+        held = winograd_kernel(kernel) if winograd else kernel
+        assert initialised["kernel"].shape == held.shape
+        got = np.asarray(module.apply({"params": {"kernel": held, "bias": bias}}, jnp.asarray(x)))
+        expected = jax.lax.conv_general_dilated(x, kernel, (strides,) * 2, padding, dimension_numbers=FLAX_2D)
+        np.testing.assert_allclose(got, np.asarray(expected), rtol=1e-5, atol=1e-5)
 
 
 def test_a_fresh_winograd_conv_holds_the_transform_of_a_3x3_kernel_drawn_by_its_initialiser():
     x = jnp.zeros((1, 6, 6, 8), jnp.float32)
     held = WinogradConv(40, ((1, 1), (1, 1)), kernel_init=conv_init).init(jax.random.key(7), x)["params"]["kernel"]
-    g = np.array([[1, 0, 0], [0.5, 0.5, 0.5], [0.5, -0.5, 0.5], [0, 0, 1]])
-    recovered = np.einsum("ia,abco,jb->ijco", np.linalg.pinv(g), np.asarray(held, np.float64), np.linalg.pinv(g))
+    recovered = np.einsum("ia,abco,jb->ijco", np.linalg.pinv(G), np.asarray(held, np.float64), np.linalg.pinv(G))
     np.testing.assert_allclose(winograd_kernel(recovered), held, rtol=1e-5, atol=1e-6)  # in the transform's image
     # He-normal over fan-out (3·3·40 = 360), as nn.Conv's kernels in these nets
     assert 0.8 < recovered.std() / np.sqrt(2 / 360) < 1.2

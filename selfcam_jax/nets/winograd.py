@@ -18,8 +18,8 @@ in 3×3 stride-1 convolutions).
 Outputs agree with the convolution to float32 rounding (relative 2e-6 on
 random ResNet-sized layers). F(4×4, 3×3), which needs 36 products per 6×6
 block for 16 outputs, was faster on some layers and slower on others on
-this project's 2-core development machine, and rounds ten times worse. Measured in docs/networks.md,
-"Inference speed on CPU".
+this project's 2-core development machine, and rounds ten times worse.
+Measured in docs/networks.md, "Inference speed on CPU".
 """
 
 from __future__ import annotations
