@@ -51,7 +51,8 @@ from scheduler.rigs import sim_world
 from scheduler.roster import Roster, load_roster
 from scheduler.site import Site, load_site
 from selfcam_jax.action import DeadBands
-from selfcam_jax.policy import load_policy
+from selfcam_jax.classical import ClassicalPolicy, subject_pixels
+from selfcam_jax.policy import Policy, load_policy
 
 CENTRED_WITHIN = 0.05
 MARGIN = 0.03
@@ -135,7 +136,8 @@ def closed_loop(
     site: Site, roster: Roster, policy, days: list[int], max_steps: int, pictures: Path | None = None
 ) -> list[Outcome]:
     """Every plant of every night, judged; with ``pictures``, each failure's
-    final frame is written there with the plant's true box drawn in red."""
+    final frame is written there with the plant's true box drawn in red (and,
+    for the classical policy, what it saw in that frame: ``policy_view``)."""
     world = sim_world(site, roster)
     width, height = site.camera.width, site.camera.height
     outcomes = []
@@ -145,13 +147,17 @@ def closed_loop(
             outcome = dataclasses.replace(judge_result(world, result, day, width, height), run=run)
             outcomes.append(outcome)
             if pictures and result.pose and not outcome.within_4:
-                _picture(world, result, day, (width, height), pictures / f"{run}.jpg")
+                _picture(world, result, day, (width, height), pictures / f"{run}.jpg", policy)
     return outcomes
 
 
-def _picture(world: World, result: PlantResult, day: int, size: tuple[int, int], path: Path) -> None:
+def _picture(
+    world: World, result: PlantResult, day: int, size: tuple[int, int], path: Path, policy: Policy | None = None
+) -> None:
     view = View(result.pose.pan, result.pose.tilt, result.pose.zoom, *size)
     frame = world.render(view, day)
+    if isinstance(policy, ClassicalPolicy):
+        frame = policy_view(frame, policy)
     x0, y0, x1, y1 = (int(round(v)) for v in world.truth(view, day, result.plant.id).bbox_px)
     cv2.rectangle(frame, (x0, y0), (x1, y1), (0, 0, 255), 2)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -160,6 +166,23 @@ def _picture(world: World, result: PlantResult, day: int, size: tuple[int, int],
         cv2.resize(frame, (size[0] // 2, size[1] // 2), interpolation=cv2.INTER_AREA),
         [cv2.IMWRITE_JPEG_QUALITY, 80],
     )
+
+
+def policy_view(frame: np.ndarray, policy: ClassicalPolicy) -> np.ndarray:
+    """A copy of the frame with what the classical policy makes of it: the
+    outline of its plant mask in yellow and its subject's box in green. Beside
+    the true box it tells a mask that missed leaves from a wrong choice of plant."""
+    pixels = subject_pixels(frame, policy.config)
+    scale = frame.shape[1] / pixels.mask.shape[1]
+    drawn = frame.copy()
+    outlines, _ = cv2.findContours(pixels.mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    cv2.drawContours(drawn, [(outline * scale).astype(np.int32) for outline in outlines], -1, (0, 255, 255), 1)
+    if pixels.region is not None:
+        ys, xs = np.nonzero(pixels.region)
+        corners = np.array([[xs.min(), ys.min()], [xs.max() + 1, ys.max() + 1]]) * scale
+        (x0, y0), (x1, y1) = corners.round().astype(int)
+        cv2.rectangle(drawn, (int(x0), int(y0)), (int(x1), int(y1)), (0, 255, 0), 2)
+    return drawn
 
 
 def judge_result(world: World, result: PlantResult, day: int, width: int, height: int) -> Outcome:
@@ -268,7 +291,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--size", type=camera_size, default="1280x720", help="camera width x height, e.g. 1280x720")
     parser.add_argument("--views", type=int, default=6, help="single-frame views per plant and seed (0: none)")
     parser.add_argument("--max-steps", type=int, default=8)
-    parser.add_argument("--pictures", type=Path, help="write each failure's final frame here")
+    parser.add_argument(
+        "--pictures",
+        type=Path,
+        help="write each failure's final frame here: the true box in red; for the classical "
+        "policy also its plant mask's outline (yellow) and its subject's box (green)",
+    )
     parser.add_argument("--outcomes", type=Path, help="write each plant's outcome to this CSV file (bench.outcomes)")
     parser.add_argument(
         "--against", type=Path, help="an older --outcomes file: list the runs whose outcome changed since"

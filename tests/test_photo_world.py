@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from bench.photo_loop import fits_at_zero, is_framed, is_wrong_subject, touches_edge
+from bench.photo_loop import fits_at_zero, is_framed, is_wrong_subject, policy_view, touches_edge
 from rig.sim import photo_plants
 from rig.sim.photo_plants import ASSETS, PhotoPlant, plant_assets, plant_series
 from rig.sim.props import Prop
@@ -182,3 +182,16 @@ def test_photo_prints_come_from_the_background_assets():
     assert len(photo_plants.background_photos()) >= 3
     sprite, size = photo_plants.PhotoPrint.random(np.random.default_rng(0)).sprite()
     assert sprite.shape[2] == 4 and size[0] > 0
+
+
+def test_a_failure_picture_shows_the_classical_policys_mask_and_subject_box():
+    frame = np.full((360, 640, 3), (120, 130, 150), np.uint8)
+    cv2.ellipse(frame, (400, 200), (60, 40), 0, 0, 360, (40, 160, 60), -1)  # a plant, mask and box known
+    cv2.line(frame, (400, 200), (400, 100), (40, 160, 60), 9)  # its upright leaf, so it is not a lime
+    drawn = policy_view(frame, ClassicalPolicy())
+    green = np.all(drawn == (0, 255, 0), axis=2)
+    ys, xs = np.nonzero(green)
+    assert abs(xs.min() - 340) <= 3 and abs(xs.max() - 460) <= 3  # the subject's box, at the frame's size
+    assert abs(ys.min() - 96) <= 4 and abs(ys.max() - 240) <= 3
+    assert np.all(drawn == (0, 255, 255), axis=2).any()  # the mask's outline
+    assert not np.all(frame == (0, 255, 0), axis=2).any()  # the frame itself is left as it was
