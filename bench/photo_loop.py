@@ -51,7 +51,7 @@ from scheduler.rigs import sim_world
 from scheduler.roster import Roster, load_roster
 from scheduler.site import Site, load_site
 from selfcam_jax.action import DeadBands
-from selfcam_jax.classical import ClassicalPolicy, subject_pixels
+from selfcam_jax.classical import ClassicalPolicy, region_box, subject_pixels
 from selfcam_jax.policy import Policy, load_policy
 
 CENTRED_WITHIN = 0.05
@@ -178,10 +178,8 @@ def policy_view(frame: np.ndarray, policy: ClassicalPolicy) -> np.ndarray:
     outlines, _ = cv2.findContours(pixels.mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
     cv2.drawContours(drawn, [(outline * scale).astype(np.int32) for outline in outlines], -1, (0, 255, 255), 1)
     if pixels.region is not None:
-        ys, xs = np.nonzero(pixels.region)
-        corners = np.array([[xs.min(), ys.min()], [xs.max() + 1, ys.max() + 1]]) * scale
-        (x0, y0), (x1, y1) = corners.round().astype(int)
-        cv2.rectangle(drawn, (int(x0), int(y0)), (int(x1), int(y1)), (0, 255, 0), 2)
+        x0, y0, x1, y1 = (round(v * scale) for v in region_box(pixels.region))
+        cv2.rectangle(drawn, (x0, y0), (x1, y1), (0, 255, 0), 2)
     return drawn
 
 

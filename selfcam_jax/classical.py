@@ -135,8 +135,7 @@ def find_subject(frame_bgr: np.ndarray, config: ClassicalConfig = ClassicalConfi
     if region is None:
         return None
     height, width = region.shape
-    ys, xs = np.nonzero(region)
-    x0, x1, y0, y1 = xs.min(), xs.max() + 1, ys.min(), ys.max() + 1
+    x0, y0, x1, y1 = region_box(region)
     cut = bool(x0 <= 0 or y0 <= 0 or x1 >= width or y1 >= height)
     return Subject(
         dx=((x0 + x1) / 2 - width / 2) / (width / 2),
@@ -146,6 +145,13 @@ def find_subject(frame_bgr: np.ndarray, config: ClassicalConfig = ClassicalConfi
         cut_off=cut,
         source=source,
     )
+
+
+def region_box(region: np.ndarray) -> tuple[int, int, int, int]:
+    """The bounding box (x0, y0, x1, y1) of a non-empty boolean region, in its
+    pixels, x1 and y1 one past its last column and row."""
+    ys, xs = np.nonzero(region)
+    return int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1
 
 
 def excess_green(image_bgr: np.ndarray) -> np.ndarray:
