@@ -11,13 +11,23 @@ frame), and how its final frame measured up. ``--against`` then lists every
 run whose outcome differs from the older file's, so a change of a few points
 can be traced to the plants it framed and lost, and their pictures looked at.
 The file opens as it is in pandas (``pd.read_csv``): the flags are True/False.
+
+A plant placed in one world is much the same plant on every night, so its
+nights are not independent trials: the intervals here resample whole
+placements (``<world seed>-<plant>``), not runs. With the default benchmark's
+24 placements a share's 95 % interval is about ±20 points wide, and a change
+of one placement (three nights) is 4 points: within the noise.
 """
 
 from __future__ import annotations
 
 import csv
 import io
+from collections import defaultdict
+from collections.abc import Iterable
 from pathlib import Path
+
+import numpy as np
 
 FIELDS = (
     "policy",
@@ -34,6 +44,7 @@ FIELDS = (
 COMPARED = FIELDS[2:]
 
 Key = tuple[str, str]  # (policy, run)
+DRAWS = 4000  # bootstrap resamples: the interval's ends move by under a point between seeds
 
 
 class OutcomesFileError(ValueError):
@@ -89,3 +100,47 @@ def changes(before: dict[Key, dict[str, str]], after: dict[Key, dict[str, str]])
     if only_old:
         lines.append(f"{only_old} run(s) of the older file not run this time")
     return lines
+
+
+def placement(run: str) -> str:
+    """The plant placement a run belongs to: ``"<world seed>-d<day>-<plant>"``
+    → ``"<world seed>-<plant>"`` (one world places a plant once, for every night)."""
+    seed, _, rest = run.partition("-d")
+    _, _, plant = rest.partition("-")
+    return f"{seed}-{plant}"
+
+
+def interval(runs: Iterable[tuple[str, float]], confidence: float = 0.95) -> tuple[float, float]:
+    """A bootstrap interval for the mean of per-run values ``(run, value)``,
+    resampling placements with replacement (each keeps all its nights): a flag
+    gives a share, a new-minus-old difference of flags a change in it."""
+    sums: dict[str, float] = defaultdict(float)
+    counts: dict[str, int] = defaultdict(int)
+    for run, value in runs:
+        sums[placement(run)] += value
+        counts[placement(run)] += 1
+    if not counts:
+        return (float("nan"), float("nan"))
+    total, number = np.array(list(sums.values())), np.array([counts[key] for key in sums])
+    picks = np.random.default_rng(0).integers(0, len(total), size=(DRAWS, len(total)))
+    means = total[picks].sum(axis=1) / number[picks].sum(axis=1)
+    tail = (1 - confidence) / 2 * 100
+    return float(np.percentile(means, tail)), float(np.percentile(means, 100 - tail))
+
+
+def change_in(name: str, before: dict[Key, dict[str, str]], after: dict[Key, dict[str, str]], policy: str) -> str:
+    """The change in one flag's share (e.g. ``within_4``) from the older file
+    to the newer over the runs of ``policy`` both hold, with its 95 % interval
+    paired by placement: ``"+4 points (95 % interval -3 to +11; 72 runs, 24 placements)"``."""
+    runs = [
+        (run, float(after[(who, run)][name] == "True") - float(old[name] == "True"))
+        for (who, run), old in before.items()
+        if who == policy and (who, run) in after
+    ]
+    low, high = interval(runs)
+    mean = sum(value for _, value in runs) / max(len(runs), 1)
+    places = len({placement(run) for run, _ in runs})
+    return (
+        f"{mean * 100:+.0f} points (95 % interval {low * 100:+.0f} to {high * 100:+.0f}; "
+        f"{len(runs)} runs, {places} placements)"
+    )

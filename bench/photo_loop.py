@@ -254,6 +254,17 @@ def loop_row(label: str, outcomes: list[Outcome]) -> str:
     )
 
 
+def spread_line(name: str, outcomes: list[Outcome]) -> str:
+    """The within-4-moves share with its 95 % interval over plant placements
+    (``bench.outcomes.interval``): how far the row could move by chance."""
+    low, high = outcome_files.interval((o.run, float(o.within_4)) for o in outcomes)
+    places = len({outcome_files.placement(o.run) for o in outcomes})
+    return (
+        f"- {name}: both within 4 moves {share(outcomes, lambda o: o.within_4):.0%}, "
+        f"95 % interval {low:.0%}–{high:.0%} over {places} plant placements"
+    )
+
+
 def frame_row(label: str, right: np.ndarray) -> str:
     pan, tilt = right
     return f"| {label} | {pan.size} | {np.mean(pan | tilt):.0%} | {np.mean(pan):.0%} | {np.mean(tilt):.0%} |"
@@ -309,7 +320,7 @@ def main(argv: list[str] | None = None) -> None:
     roster = load_roster(site.roster_path, site.limits)
     size = args.size
     world = args.world if args.world == "procedural" else f"photo ({args.plants} plants)"
-    loops, frames, rows = [], [], []
+    loops, frames, rows, spreads = [], [], [], []
     for name in args.policies:
         policy = load_policy(None if name == "learned" else name)
         outcomes, right, started = [], [], time.perf_counter()
@@ -322,10 +333,13 @@ def main(argv: list[str] | None = None) -> None:
         rows += [outcome_row(name, outcome) for outcome in outcomes]
         label = f"{name} / {world}, {size[0]}x{size[1]}"
         loops.append(loop_row(label, outcomes) + f" <!-- {time.perf_counter() - started:.0f} s -->")
+        spreads.append(spread_line(name, outcomes))
         if right:
             frames.append(frame_row(label, np.concatenate(right, axis=1)))
         print(loops[-1], flush=True)
     print("\n" + LOOP_HEADER + "\n" + "\n".join(loops))
+    print("\nThe nights of one plant placement are not independent; the intervals resample placements:")
+    print("\n".join(spreads))
     if frames:
         print("\n" + FRAME_HEADER + "\n" + "\n".join(frames))
     if args.outcomes:
@@ -335,6 +349,9 @@ def main(argv: list[str] | None = None) -> None:
         changed = outcome_files.changes(before, after)
         print(f"\nRuns whose outcome changed against {args.against}:")
         print("\n".join(f"- {line}" for line in changed) if changed else "- none")
+        print("\nBoth within 4 moves, this run against the older file:")
+        for name in args.policies:
+            print(f"- {name}: {outcome_files.change_in('within_4', before, after, name)}")
 
 
 if __name__ == "__main__":

@@ -62,6 +62,33 @@ def test_the_changes_name_each_run_and_what_moved(tmp_path: Path):
     assert outcomes.changes(before, before) == []
 
 
+def test_a_run_belongs_to_its_world_seeds_placement_of_the_plant_on_every_night():
+    assert outcomes.placement("101-d14-A1") == outcomes.placement("101-d0-A1") == "101-A1"
+    assert outcomes.placement("101-d0-A1") != outcomes.placement("102-d0-A1")
+
+
+def test_the_interval_resamples_placements_not_nights():
+    # Two placements, three nights each: one always framed, one never. As six
+    # independent runs the share would look pinned near 50 %; as two plants it
+    # could as well be 0 % or 100 %.
+    runs = [(f"101-d{day}-A1", 1.0) for day in (0, 7, 14)] + [(f"101-d{day}-A2", 0.0) for day in (0, 7, 14)]
+    assert outcomes.interval(runs) == (0.0, 1.0)
+    many = [(f"{seed}-d0-A1", float(seed % 2)) for seed in range(100, 300)]
+    low, high = outcomes.interval(many)
+    assert 0.41 < low < 0.5 < high < 0.59  # about ±7 points for 200 placements at 50 %
+    assert outcomes.interval([("101-d0-A1", 1.0)] * 3) == (1.0, 1.0)
+
+
+def test_the_change_between_two_files_is_paired_by_run(tmp_path: Path):
+    runs = [f"{seed}-d0-A1" for seed in range(101, 121)]
+    before = outcomes.read_outcomes(written(tmp_path, "a.csv", [row(run) for run in runs]))
+    lost_two = [row(run, centred=index >= 2) for index, run in enumerate(runs)]
+    after = outcomes.read_outcomes(written(tmp_path, "b.csv", lost_two))
+    text = outcomes.change_in("within_4", before, after, "classical")
+    assert text.startswith("-10 points (95 % interval -25 to +0; 20 runs, 20 placements)")
+    assert outcomes.change_in("within_4", before, before, "classical").startswith("+0 points (95 % interval +0 to +0")
+
+
 def test_a_file_without_a_column_or_with_a_run_twice_is_refused_by_name(tmp_path: Path):
     bad = tmp_path / "old.csv"
     bad.write_text("policy,run,centred\nclassical,101-d0-A1,True\n")
@@ -81,7 +108,10 @@ def test_the_benchmark_writes_its_outcomes_and_finds_no_change_on_the_same_run(t
     assert {r["centred"] for r in rows} <= {"True", "False"} and all(r["moves"].isdigit() for r in rows)
     capsys.readouterr()
     main([*SHORT_RUN, "--outcomes", str(second), "--against", str(first)])
-    assert capsys.readouterr().out.endswith(f"Runs whose outcome changed against {first}:\n- none\n")
+    out = capsys.readouterr().out
+    assert f"Runs whose outcome changed against {first}:\n- none\n" in out
+    assert "- classical: +0 points (95 % interval +0 to +0; 8 runs, 8 placements)" in out
+    assert "over 8 plant placements" in out
     assert second.read_text() == first.read_text()  # the benchmark is deterministic
 
 
