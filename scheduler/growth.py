@@ -47,6 +47,7 @@ LIT = 20  # pixels whose brightest channel is below this are padding or shadow, 
 CENTRE_SIGMA = 0.35  # in half-widths: the plant is near the centre of a centred image
 JOIN_MARGIN = 0.03  # share of the width: leaves this close to the plant are part of it
 RIM_HOLE_SHARE = 0.1  # holes in the plant's mask smaller than this share of it are gaps between leaves
+SPECK_HOLE_SHARE = 0.005  # a hole this small (share of the plant's mask) is noise, in a rim or a leaf, not soil
 JOIN_MIN_SHARE = 0.005  # smaller regions (share of the plant's largest) are specks, not leaves that appear apart
 NEIGHBOUR_SHARE = 0.1  # a green region this share of the plant's area or more may be a plant
 
@@ -210,7 +211,7 @@ def _inside_its_rim(plant: np.ndarray) -> np.ndarray:
     leaves reach the rim); when what lies outside those holes' convex hull
     closes round it, that is the rim, and only what lies inside is plant. A
     rosette's leaf tips beyond the gaps between its leaves close round nothing."""
-    holes = _holes(plant)
+    holes = _soil_holes(plant)
     if np.count_nonzero(holes) < RIM_HOLE_SHARE * np.count_nonzero(plant):
         return plant
     inside = np.zeros_like(plant)
@@ -220,6 +221,16 @@ def _inside_its_rim(plant: np.ndarray) -> np.ndarray:
     if enclosed < 0.9 * np.count_nonzero(inside):
         return plant
     return cv2.bitwise_and(plant, inside)
+
+
+def _soil_holes(plant: np.ndarray) -> np.ndarray:
+    """The plant mask's holes less its specks: the sensor's noise leaves
+    pixel-sized holes inside a green rim too, and the convex hull round them
+    would reach into the rim and keep half of it as leaf."""
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(_holes(plant).astype(np.uint8), connectivity=4)
+    large = stats[:, cv2.CC_STAT_AREA] >= SPECK_HOLE_SHARE * np.count_nonzero(plant)
+    large[0] = False  # label 0 is everything that is not a hole
+    return large[labels]
 
 
 def _holes(mask: np.ndarray) -> np.ndarray:

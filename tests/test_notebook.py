@@ -121,6 +121,30 @@ def test_the_plant_area_is_the_green_disc_and_not_a_green_pot_rim(rim):
     assert at_zoom0 == pytest.approx(pixels * 0.25)  # level 10 shows half the width and height
 
 
+def test_a_green_rim_the_leaves_have_grown_onto_is_cut_away_even_with_noise_holes_in_it():
+    """A rosette whose leaves reach the pot's green rim, the rim speckled by
+    the sensor's noise with pixel-sized holes: only the leaves are plant, not
+    the half of the rim that a hull round those holes would take in."""
+    image = np.zeros((360, 640, 3), np.uint8)
+    image[:] = (30, 60, 25)  # a dark green bench, too dark to pass for leaves
+    cv2.ellipse(image, (320, 180), (230, 110), 0, 0, 360, (90, 190, 100), -1)  # the light green rim ...
+    cv2.ellipse(image, (320, 180), (200, 90), 0, 0, 360, (40, 60, 90), -1)  # ... round the brown soil
+    leaves = np.zeros(image.shape[:2], np.uint8)
+    for angle in (0, 72, 144, 216, 288):  # five leaves, the first reaching the rim
+        tip = (int(320 + 205 * np.cos(np.radians(angle))), int(180 + 70 * np.sin(np.radians(angle))))
+        cv2.line(leaves, (320, 180), tip, 255, 36)
+    image[leaves > 0] = (40, 170, 60)
+    rng = np.random.default_rng(3)
+    rim_band = np.zeros_like(leaves)
+    cv2.ellipse(rim_band, (320, 180), (215, 100), 0, 0, 360, 255, 12)
+    specks = (rim_band > 0) & (leaves == 0) & (rng.random(leaves.shape) < 0.01)
+    image[specks] = (40, 60, 90)  # noise: rim pixels that fail the vegetation test
+    mask = plant_mask(image) > 0
+    leaf_pixels = np.count_nonzero(leaves)
+    assert np.count_nonzero(mask) == pytest.approx(leaf_pixels, rel=0.06)
+    assert np.count_nonzero(mask & (leaves == 0)) < 0.05 * leaf_pixels
+
+
 def test_a_frame_without_vegetation_has_no_plant():
     grey = np.full((120, 160, 3), 128, np.uint8)
     assert np.count_nonzero(plant_mask(grey)) == 0
