@@ -12,8 +12,9 @@ of the nightly run when a learned model misbehaves:
    Zhang (2007) instead.
 2. Green regions that are not plants are dropped by their shape, texture and
    colour: a box-like region that fills its rotated rectangle (a tray, a mat,
-   a colour card's patch) and a smooth, convex blob (a lime, a green ball, a
-   plastic lid) are not leaves.
+   a colour card's patch), a smooth, convex blob (a lime, a green ball, a
+   plastic lid) and a large region flat on most of its pixels (a green sheet
+   or backdrop) are not leaves.
 3. Nearby leaves are merged into plants (dilated together), and the subject
    is the plant nearest the image centre: the camera starts at the stored
    position, which points at the plant, so a bigger or greener neighbour is
@@ -37,7 +38,11 @@ import numpy as np
 from rig.zoom import clamp_level, framing_level
 from selfcam_jax.action import Action, DeadBands
 
-WORK_WIDTH = 320  # the analysis runs on a downscaled copy: faster, and noise-robust
+# The analysis runs on a downscaled copy: faster, and noise-robust. 640 px and
+# not less: a grass blade 3–4 px wide in a 1280-px frame blends into the
+# bench at 320 px, and the box then misses the plant's outer leaves.
+WORK_WIDTH = 640
+SURFACE_BLUR_PX = 1.5  # flatness is judged at this scale: above a camera's noise, below a leaf's veins
 
 
 @dataclass(frozen=True)
@@ -66,6 +71,8 @@ class ClassicalConfig:
     max_solidity: float = 0.93  # ... nor their convex hull, unless textured like a leaf
     min_texture: float = 0.05  # leaf-like texture: mean gradient over mean brightness
     max_hollowness: float = 2.0  # a region whose outline holds this many times its area is a ring
+    surface_area: float = 0.05  # a region this large (share of the frame) ...
+    surface_flatness: float = 0.03  # ... flat on most of its pixels (median gradient over brightness) is a sheet
 
 
 @dataclass(frozen=True)
@@ -82,7 +89,7 @@ class Subject:
 
 class ClassicalPolicy:
     name = "classical"
-    model_id = "classical-exg-v4"  # named in every sidecar: a new version whenever what it frames changes
+    model_id = "classical-exg-v5"  # named in every sidecar: a new version whenever what it frames changes
 
     # Framing is judged to a level either way: a one-level zoom step would
     # chase the segmentation's noise, so it is inside the dead-band.
@@ -276,19 +283,27 @@ def _drop_non_plants(mask: np.ndarray, image_bgr: np.ndarray, config: ClassicalC
     keep = areas >= config.min_area * mask.size
     keep[0] = False
     gray = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2GRAY).astype(np.float32)
-    gradient = np.abs(cv2.Sobel(gray, cv2.CV_32F, 1, 0)) + np.abs(cv2.Sobel(gray, cv2.CV_32F, 0, 1))
+    gradient = _gradient(gray)
     inner = cv2.erode(mask, np.ones((3, 3), np.uint8)) > 0  # the outline's own gradient is not texture
+    flat = _gradient(cv2.GaussianBlur(gray, (0, 0), SURFACE_BLUR_PX))
     solid: list[int] = []
     for index in np.flatnonzero(keep & (areas >= config.shape_area * mask.size)):
         x, y, w, h = stats[index, :4]
         window = (slice(y, y + h), slice(x, x + w))
-        kind = _made_kind(labels[window] == index, gray[window], gradient[window], inner[window], config)
+        region = labels[window] == index
+        kind = _made_kind(region, gray[window], gradient[window], inner[window], config)
+        if kind is None and areas[index] >= config.surface_area * mask.size:
+            kind = "surface" if _is_surface(region & inner[window], gray[window], flat[window], config) else None
         keep[index] = kind is None
         if kind in ("box", "smooth"):
             solid.append(int(index))
     if solid:
         keep[_leaves_among(labels, keep, solid, config)] = True
     return keep[labels].astype(np.uint8) * 255
+
+
+def _gradient(gray: np.ndarray) -> np.ndarray:
+    return np.abs(cv2.Sobel(gray, cv2.CV_32F, 1, 0)) + np.abs(cv2.Sobel(gray, cv2.CV_32F, 0, 1))
 
 
 def _leaves_among(labels: np.ndarray, leafy: np.ndarray, solid: list[int], config: ClassicalConfig) -> list[int]:
@@ -328,6 +343,19 @@ def _made_kind(
         return None
     texture = float(gradient[inside].mean()) / (float(gray[inside].mean()) + 1.0)
     return "smooth" if texture < config.min_texture else None
+
+
+def _is_surface(inside: np.ndarray, gray: np.ndarray, smooth_gradient: np.ndarray, config: ClassicalConfig) -> bool:
+    """Whether a large region is a flat made surface (a green sheet or
+    backdrop, cut by the pots and labels on it, whatever its outline): flat
+    on most of its ``inside`` pixels. Leaves have veins, edges and shading
+    nearly everywhere. The gradient is taken on a blurred copy, so a camera's
+    noise does not pass for texture; a median, not a mean, so a plant lying
+    on the sheet and joined to it does not make the sheet leafy."""
+    if not inside.any():
+        return False
+    flatness = float(np.median(smooth_gradient[inside])) / (float(gray[inside].mean()) + 1.0)
+    return flatness < config.surface_flatness
 
 
 def nearest_plant(mask: np.ndarray, config: ClassicalConfig = ClassicalConfig()) -> np.ndarray | None:

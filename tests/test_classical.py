@@ -13,12 +13,18 @@ from selfcam_jax.classical import find_subject, nearest_plant, plant_mask
 
 
 def leafy_frame(centre: tuple[int, int], radius: int, size=(360, 640), background=(120, 130, 150)) -> np.ndarray:
-    """A grey-brown frame with a green rosette of ``radius`` px at ``centre`` (x, y)."""
-    frame = np.zeros(size + (3,), np.uint8)
-    frame[:] = background
+    """A grey-brown frame with a green rosette of ``radius`` px at ``centre``
+    (x, y), its leaves textured as a leaf's veins and cells are: a large
+    leaf in flat paint is a made surface to the policy."""
+    leaves = np.zeros(size, np.uint8)
     for angle in np.linspace(0, 2 * np.pi, 8, endpoint=False):
         tip = (int(centre[0] + radius * np.cos(angle)), int(centre[1] + radius * np.sin(angle)))
-        cv2.line(frame, centre, tip, (40, 160, 60), max(3, radius // 4))
+        cv2.line(leaves, centre, tip, 255, max(3, radius // 4))
+    texture = np.random.default_rng(0).integers(-25, 26, size + (1,))
+    leaf = np.clip(np.array([40, 160, 60]) + texture, 0, 255)
+    frame = np.zeros(size + (3,), np.uint8)
+    frame[:] = background
+    frame[leaves > 0] = leaf[leaves > 0]
     return frame
 
 
@@ -63,6 +69,43 @@ def test_a_green_surface_cut_by_the_edge_loses_to_the_plant():
     frame[:60, :] = (60, 170, 80)  # a green tray along the top edge
     subject = find_subject(frame)
     assert subject.dx == pytest.approx((300 - 320) / 320, abs=0.05)
+
+
+def test_a_green_sheet_under_the_centre_is_not_the_subject():
+    """A flat green sheet or backdrop covering the centre, cut by a tan bench
+    and a pot (so neither box-like nor convex): a made surface, dropped; the
+    plant in the pot beside the centre is the subject. The camera's noise on
+    the sheet does not pass for a leaf's texture."""
+    frame = np.zeros((360, 640, 3), np.uint8)
+    frame[:] = (60, 170, 80)  # the sheet, flat green
+    cv2.fillPoly(frame, [np.array([[0, 300], [640, 120], [640, 200], [0, 360]])], (110, 170, 200))  # tan bench
+    cv2.circle(frame, (470, 150), 60, (70, 70, 70), -1)  # a grey pot on the sheet
+    rosette = leafy_frame((470, 150), 40)
+    in_pot = np.zeros(frame.shape[:2], np.uint8)
+    cv2.circle(in_pot, (470, 150), 45, 255, -1)
+    leafy = (in_pot > 0) & (rosette[..., 1] > 140)
+    frame[leafy] = rosette[leafy]
+    noise = np.random.default_rng(1).normal(0, 3, frame.shape)
+    frame = np.clip(frame + noise, 0, 255).astype(np.uint8)
+    subject = find_subject(frame)
+    assert subject.dx == pytest.approx((470 - 320) / 320, abs=0.03)
+    assert subject.dy == pytest.approx(-(150 - 180) / 180, abs=0.05)
+
+
+def test_a_grass_plants_thin_blades_are_part_of_its_box_in_a_1280_px_frame():
+    """Pale grey-green blades 3 px wide in a 1280×720 frame: the analysis size
+    keeps them (at 320 px across they blend into the bench), so the box spans
+    the blades and not only the tuft they grow from."""
+    frame = np.zeros((720, 1280, 3), np.uint8)
+    frame[:] = (120, 130, 150)
+    texture = np.random.default_rng(2).integers(-20, 21, frame.shape[:2] + (1,))
+    tuft = np.zeros(frame.shape[:2], np.uint8)
+    cv2.ellipse(tuft, (640, 420), (40, 60), 0, 0, 360, 255, -1)
+    for tip_x in (420, 860):  # two long blades arching out to either side
+        cv2.line(tuft, (640, 400), (tip_x, 300), 255, 3)
+    frame[tuft > 0] = np.clip(np.array([80, 140, 100]) + texture, 0, 255)[tuft > 0]
+    subject = find_subject(frame)
+    assert subject.extent_w * 1280 == pytest.approx(860 - 420, abs=24)
 
 
 def flat_leaf(frame: np.ndarray, centre: tuple[int, int], axes: tuple[int, int], colour=(40, 160, 60)) -> None:
@@ -140,7 +183,8 @@ def test_soil_on_a_red_bench_is_not_taken_for_a_plant():
     cv2.ellipse(soil, (320, 180), (150, 80), 0, 0, 360, 255, -1)
     leaves = frame.copy()
     frame[soil > 0] = (28, 58, 84)  # brown soil, as the photo world's pots hold it
-    frame[(soil > 0) & (leaves[..., 1] == 160)] = (40, 160, 60)  # the rosette on it
+    on_soil = (soil > 0) & (leaves[..., 1] > 110)  # the rosette on it (the bench's green is 60)
+    frame[on_soil] = leaves[on_soil]
     subject = find_subject(frame)
     assert subject.extent_w * 640 == pytest.approx(2 * 24 + 6, abs=8)
 

@@ -185,13 +185,14 @@ def test_photo_prints_come_from_the_background_assets():
 
 
 def test_a_failure_picture_shows_the_classical_policys_mask_and_subject_box():
-    frame = np.full((360, 640, 3), (120, 130, 150), np.uint8)
-    cv2.ellipse(frame, (400, 200), (60, 40), 0, 0, 360, (40, 160, 60), -1)  # a plant, mask and box known
-    cv2.line(frame, (400, 200), (400, 100), (40, 160, 60), 9)  # its upright leaf, so it is not a lime
+    # 1280 px across: the policy analyses a half-size copy, so the box must be scaled back
+    frame = np.full((720, 1280, 3), (120, 130, 150), np.uint8)
+    cv2.ellipse(frame, (800, 400), (120, 80), 0, 0, 360, (40, 160, 60), -1)  # a plant, mask and box known
+    cv2.line(frame, (800, 400), (800, 200), (40, 160, 60), 18)  # its upright leaf, so it is not a lime
     drawn = policy_view(frame, ClassicalPolicy())
     green = np.all(drawn == (0, 255, 0), axis=2)
     ys, xs = np.nonzero(green)
-    assert abs(xs.min() - 340) <= 3 and abs(xs.max() - 460) <= 3  # the subject's box, at the frame's size
-    assert abs(ys.min() - 96) <= 4 and abs(ys.max() - 240) <= 3
+    assert abs(xs.min() - 680) <= 5 and abs(xs.max() - 920) <= 5  # the subject's box, at the frame's size
+    assert abs(ys.min() - 191) <= 7 and abs(ys.max() - 480) <= 5
     assert np.all(drawn == (0, 255, 255), axis=2).any()  # the mask's outline
     assert not np.all(frame == (0, 255, 0), axis=2).any()  # the frame itself is left as it was
