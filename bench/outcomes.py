@@ -15,7 +15,7 @@ The file opens as it is in pandas (``pd.read_csv``): the flags are True/False.
 A plant placed in one world is much the same plant on every night, so its
 nights are not independent trials: the intervals here resample whole
 placements (``<world seed>-<plant>``), not runs. With the default benchmark's
-24 placements a share's 95 % interval is about ±20 points wide, and a change
+24 placements a share's 95 % interval is about ±17 points wide, and a change
 of one placement (three nights) is 4 points: within the noise.
 """
 

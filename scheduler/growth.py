@@ -227,7 +227,7 @@ def _soil_holes(plant: np.ndarray) -> np.ndarray:
     """The plant mask's holes less its specks: the sensor's noise leaves
     pixel-sized holes inside a green rim too, and the convex hull round them
     would reach into the rim and keep half of it as leaf."""
-    count, labels, stats, _ = cv2.connectedComponentsWithStats(_holes(plant).astype(np.uint8), connectivity=4)
+    _, labels, stats, _ = cv2.connectedComponentsWithStats(_holes(plant).astype(np.uint8), connectivity=4)
     large = stats[:, cv2.CC_STAT_AREA] >= SPECK_HOLE_SHARE * np.count_nonzero(plant)
     large[0] = False  # label 0 is everything that is not a hole
     return large[labels]
