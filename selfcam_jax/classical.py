@@ -6,8 +6,9 @@ of the nightly run when a learned model misbehaves:
 1. Saliency from the excess-green vegetation index (2g − r − b on chromatic
    coordinates) on green, saturated pixels (green with the frame's white
    balance and without it, so a tinted bench does not turn green), grown by
-   hysteresis into fainter green pixels that touch them, so thin leaves and
-   leaf edges stay whole;
+   hysteresis into fainter green pixels that touch them, with the balance or
+   without it, so thin leaves, leaf edges and pale leaves that the balance
+   washes to white stay whole;
    where nothing green is found, the spectral-residual saliency of Hou &
    Zhang (2007) instead.
 2. Green regions that are not plants are dropped by their shape, texture and
@@ -55,6 +56,7 @@ class ClassicalConfig:
     faint_exg: float = 0.06  # hysteresis: fainter green joined to a plant (thin leaves, blended edges)
     faint_saturation: int = 25
     faint_contrast: float = 0.04  # ... and at least this much greener than the median around it
+    washed_value: int = 100  # faint green as the light came joins only this bright (HSV value)
     min_area: float = 0.0005  # smaller regions (share of the frame) are specks of noise
     grow_fraction: float = 0.01  # leaves this close (share of the width) to the plant belong to it
     leaf_elongation: float = 1.5  # a region this many times as long as it is wide points somewhere, as a leaf does
@@ -89,7 +91,7 @@ class Subject:
 
 class ClassicalPolicy:
     name = "classical"
-    model_id = "classical-exg-v5"  # named in every sidecar: a new version whenever what it frames changes
+    model_id = "classical-exg-v6"  # named in every sidecar: a new version whenever what it frames changes
 
     # Framing is judged to a level either way: a one-level zoom step would
     # chase the segmentation's noise, so it is inside the dead-band.
@@ -211,29 +213,44 @@ def plant_mask(
     same frame without the white balance. A pixel then anchors the mask only
     where it is green in both: a grey-world balance turns the soil green on a
     red bench, and a green light turns a grey bench green, but a leaf is green
-    either way."""
+    either way. Faint green joins from either frame: before a dark wall, over
+    a yellow bench, the balance turns a grass's pale outer leaves cyan-white,
+    green only as the light came. From that frame only bright pixels join:
+    darker, their faint green is the sensor's noise (along a brown pot rim's
+    inner edge, a chain of such specks joined the leaves). A faint pixel must
+    stand out from what is around it, so a bench tinted green by the light
+    does not join."""
     hsv = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2HSV)
     exg = excess_green(image_bgr)
     strong = _vegetation(hsv, exg, config)
     if unbalanced is not None:  # green under the light as it came, too
         strong &= vegetation_mask(unbalanced, config)
-    hue_low, hue_high = config.green_hues
-    # Faint green must also stand out from its surroundings: a thin leaf does,
-    # a pale green bench or wall (as faint, but everywhere) does not.
-    exg_u8 = np.clip(exg * 255, 0, 255).astype(np.uint8)
-    local = cv2.medianBlur(exg_u8, 2 * max(1, image_bgr.shape[1] // 40) + 1).astype(np.float32) / 255
-    faint = (
-        (hsv[..., 0] >= hue_low)
-        & (hsv[..., 0] <= hue_high)
-        & (hsv[..., 1] >= config.faint_saturation)
-        & (exg > config.faint_exg)
-        & (exg > local + config.faint_contrast)
-    ) | (strong > 0)
+    faint = _faint(hsv, exg, config) | (strong > 0)
+    if unbalanced is not None:  # a pale leaf that the balance washes to white is faint green as the light came
+        hsv_as_it_came = cv2.cvtColor(unbalanced, cv2.COLOR_BGR2HSV)
+        bright = hsv_as_it_came[..., 2] >= config.washed_value  # a darker pixel's faint colour is the noise's
+        faint |= _faint(hsv_as_it_came, excess_green(unbalanced), config) & bright
     count, labels = cv2.connectedComponents(faint.astype(np.uint8), connectivity=8)
     anchored = np.zeros(count, bool)
     anchored[np.unique(labels[strong > 0])] = True
     anchored[0] = False
     return _drop_made_cores(_drop_non_plants(anchored[labels].astype(np.uint8) * 255, image_bgr, config), config)
+
+
+def _faint(hsv: np.ndarray, exg: np.ndarray, config: ClassicalConfig) -> np.ndarray:
+    """Boolean: faint green that stands out from its surroundings. A thin leaf
+    does; a pale green bench or wall (as faint, but everywhere) does not."""
+    hue_low, hue_high = config.green_hues
+    exg_u8 = np.clip(exg * 255, 0, 255).astype(np.uint8)
+    local = cv2.medianBlur(exg_u8, 2 * max(1, hsv.shape[1] // 40) + 1).astype(np.float32) / 255
+    return (
+        (hsv[..., 0] >= hue_low)
+        & (hsv[..., 0] <= hue_high)
+        & (hsv[..., 1] >= config.faint_saturation)
+        & (hsv[..., 2] >= config.min_value)  # darker, the sensor's noise alone makes a pixel's colour
+        & (exg > config.faint_exg)
+        & (exg > local + config.faint_contrast)
+    )
 
 
 def _drop_made_cores(mask: np.ndarray, config: ClassicalConfig) -> np.ndarray:

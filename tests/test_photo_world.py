@@ -5,18 +5,23 @@ photo plants, and the real-photo benchmark's scoring. Needs no ../shared."""
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
-from bench.photo_loop import fits_at_zero, is_framed, is_wrong_subject, policy_view, touches_edge
+from bench.photo_loop import bench_site, fits_at_zero, is_framed, is_wrong_subject, policy_view, touches_edge
 from rig.sim import photo_plants
 from rig.sim.photo_plants import ASSETS, PhotoPlant, plant_assets, plant_series
 from rig.sim.props import Prop
 from rig.sim.world import Lighting, Placed, View, World, WorldConfig
-from selfcam_jax.classical import ClassicalPolicy
+from scheduler.rigs import sim_world
+from scheduler.roster import load_roster
+from scheduler.site import load_site
+from selfcam_jax.classical import ClassicalPolicy, find_subject
 
+SITE = Path(__file__).resolve().parents[1] / "configs" / "site.example.toml"
 TEST_ONLY = {"phenome2020-arabidopsis-rosettes", "pcv4paper-rice-sideview", "pcvworkshop-shoots-mixed"}
 
 
@@ -154,6 +159,19 @@ def test_the_classical_policy_frames_a_training_photo_plant_among_neighbours():
     assert abs(truth.dx) <= 0.05 and abs(truth.dy) <= 0.05
     assert view.zoom > 0 and is_framed(truth.bbox_px, 640, 360, view.zoom)
     assert not touches_edge(world.saliency_mask(view, 5, ["M"]))
+
+
+def test_a_grass_whose_outer_leaves_the_balance_washes_pale_is_boxed_whole():
+    """A training grass plant before a dark wall, over a yellow bench (the
+    benchmark's world seed 118, A1, where its run ended, at zoom 10): the
+    grey-world balance turns its pale outer leaves cyan-white, and only the
+    green they have as the light came keeps them in the subject's box."""
+    site = load_site(SITE)
+    world = sim_world(bench_site(site, "photo", "train", (1280, 720), 118), load_roster(site.roster_path, site.limits))
+    view = View(-19.688, -38.475, 10, 1280, 720)
+    subject = find_subject(world.render(view, 0, np.random.default_rng(0)))
+    x0, _, x1, _ = world.truth(view, 0, "A1").bbox_px
+    assert subject is not None and subject.extent_w >= 0.85 * (x1 - x0) / 1280
 
 
 def test_framed_needs_the_margin_and_the_fill_or_the_end_of_the_zoom_range():
