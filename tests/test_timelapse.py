@@ -177,16 +177,18 @@ def test_registration_recovers_a_known_shift_and_turn(bench):
 
 
 def test_a_night_that_does_not_register_keeps_its_pose_alignment_and_the_chain_goes_on(captures_copy, caplog):
+    # The fourth night is the stranger: the fifth then registers to the third, two nights of growth
+    # and two zoom levels (14 and 12) apart, past the stranger it cannot register to.
     series = timelapse.plant_series(captures_copy, "A1")
     stranger = np.random.default_rng(1).integers(0, 256, (180, 320, 3), dtype=np.uint8)
     cv2.circle(stranger, (160, 90), 25, (40, 170, 60), -1)  # a "plant" on a scene like no other night's
-    cv2.imwrite(str(series[2].image), stranger)
+    cv2.imwrite(str(series[3].image), stranger)
     with caplog.at_level(logging.WARNING, logger="scheduler.timelapse"):
         frames = timelapse.aligned_frames(series)
-    assert [f.alignment for f in frames] == ["reference", "registered", "pose", "registered", "registered"]
-    assert f"{series[2].image}: ECC" in caplog.text and "keeps its pose-only alignment" in caplog.text
+    assert [f.alignment for f in frames] == ["reference", "registered", "registered", "pose", "registered"]
+    assert f"{series[3].image}: ECC" in caplog.text and "keeps its pose-only alignment" in caplog.text
     centre = (timelapse.FRAME_SIZE - 1) / 2
-    moments = cv2.moments(plant_mask(frames[2].image), binaryImage=True)
+    moments = cv2.moments(plant_mask(frames[3].image), binaryImage=True)
     assert np.allclose(np.array([moments["m10"], moments["m01"]]) / moments["m00"], centre, atol=1.0)
 
 
