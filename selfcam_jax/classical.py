@@ -223,14 +223,16 @@ def plant_mask(
     hsv = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2HSV)
     exg = excess_green(image_bgr)
     strong = _vegetation(hsv, exg, config)
-    if unbalanced is not None:  # green under the light as it came, too
-        strong &= vegetation_mask(unbalanced, config)
-    faint = _faint(hsv, exg, config) | (strong > 0)
-    if unbalanced is not None:  # a pale leaf that the balance washes to white is faint green as the light came
-        hsv_as_it_came = cv2.cvtColor(unbalanced, cv2.COLOR_BGR2HSV)
+    faint = _faint(hsv, exg, config)
+    if unbalanced is not None:
+        hsv_as_it_came, exg_as_it_came = cv2.cvtColor(unbalanced, cv2.COLOR_BGR2HSV), excess_green(unbalanced)
+        strong &= _vegetation(hsv_as_it_came, exg_as_it_came, config)  # green under the light as it came, too
+        # a pale leaf that the balance washes to white is faint green as the light came
         bright = hsv_as_it_came[..., 2] >= config.washed_value  # a darker pixel's faint colour is the noise's
-        faint |= _faint(hsv_as_it_came, excess_green(unbalanced), config) & bright
-    count, labels = cv2.connectedComponents(faint.astype(np.uint8), connectivity=8)
+        faint |= _faint(hsv_as_it_came, exg_as_it_came, config) & bright
+    faint |= strong > 0
+    count, found = cv2.connectedComponents(faint.astype(np.uint8), connectivity=8)
+    labels = np.asarray(found, np.int32)
     anchored = np.zeros(count, bool)
     anchored[np.unique(labels[strong > 0])] = True
     anchored[0] = False
@@ -302,14 +304,16 @@ def _drop_non_plants(mask: np.ndarray, image_bgr: np.ndarray, config: ClassicalC
     gray = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2GRAY).astype(np.float32)
     gradient = _gradient(gray)
     inner = cv2.erode(mask, np.ones((3, 3), np.uint8)) > 0  # the outline's own gradient is not texture
-    flat = _gradient(cv2.GaussianBlur(gray, (0, 0), SURFACE_BLUR_PX))
+    large = keep & (areas >= config.surface_area * mask.size)
+    # the blurred gradient only where a region is large enough to be a sheet: most frames have none
+    flat = _gradient(cv2.GaussianBlur(gray, (0, 0), SURFACE_BLUR_PX)) if large.any() else None
     solid: list[int] = []
     for index in np.flatnonzero(keep & (areas >= config.shape_area * mask.size)):
         x, y, w, h = stats[index, :4]
         window = (slice(y, y + h), slice(x, x + w))
         region = labels[window] == index
         kind = _made_kind(region, gray[window], gradient[window], inner[window], config)
-        if kind is None and areas[index] >= config.surface_area * mask.size:
+        if kind is None and flat is not None and large[index]:
             kind = "surface" if _is_surface(region & inner[window], gray[window], flat[window], config) else None
         keep[index] = kind is None
         if kind in ("box", "smooth"):
