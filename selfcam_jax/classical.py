@@ -185,11 +185,16 @@ def vegetation_mask(
 
 
 def _vegetation(hsv: np.ndarray, exg: np.ndarray, config: ClassicalConfig) -> np.ndarray:
-    hue_low, hue_high = config.green_hues
-    hue_ok = (hsv[..., 0] >= hue_low) & (hsv[..., 0] <= hue_high)
-    vivid = (hsv[..., 1] >= config.min_saturation) & (hsv[..., 2] >= config.min_value)
-    mask = (hue_ok & vivid & (exg > config.min_exg)).astype(np.uint8) * 255
+    mask = (_green_hsv(hsv, config.min_saturation, config) & (exg > config.min_exg)).astype(np.uint8) * 255
     return cv2.morphologyEx(mask, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+
+
+def _green_hsv(hsv: np.ndarray, min_saturation: int, config: ClassicalConfig) -> np.ndarray:
+    """Boolean: a green hue, at least ``min_saturation`` saturated and
+    ``min_value`` bright (darker, the sensor's noise alone makes a pixel's colour)."""
+    hue_low, hue_high = config.green_hues
+    hue = hsv[..., 0]
+    return (hue >= hue_low) & (hue <= hue_high) & (hsv[..., 1] >= min_saturation) & (hsv[..., 2] >= config.min_value)
 
 
 def spectral_residual_mask(image_bgr: np.ndarray) -> np.ndarray:
@@ -242,14 +247,10 @@ def plant_mask(
 def _faint(hsv: np.ndarray, exg: np.ndarray, config: ClassicalConfig) -> np.ndarray:
     """Boolean: faint green that stands out from its surroundings. A thin leaf
     does; a pale green bench or wall (as faint, but everywhere) does not."""
-    hue_low, hue_high = config.green_hues
     exg_u8 = np.clip(exg * 255, 0, 255).astype(np.uint8)
     local = cv2.medianBlur(exg_u8, 2 * max(1, hsv.shape[1] // 40) + 1).astype(np.float32) / 255
     return (
-        (hsv[..., 0] >= hue_low)
-        & (hsv[..., 0] <= hue_high)
-        & (hsv[..., 1] >= config.faint_saturation)
-        & (hsv[..., 2] >= config.min_value)  # darker, the sensor's noise alone makes a pixel's colour
+        _green_hsv(hsv, config.faint_saturation, config)
         & (exg > config.faint_exg)
         & (exg > local + config.faint_contrast)
     )
