@@ -153,7 +153,8 @@ def test_the_per_convolution_bench_times_every_route_on_the_same_sums():
     assert row["max_rel_diff"] < 1e-5
     for route in ("xla", "product", "torch"):
         assert row[route]["ms"] > 0 and row[route]["cores"] > 0
-    assert row["product_ratio"] == pytest.approx(row["product"]["ms"] / row["torch"]["ms"], rel=0.01)
+    # the row keeps the ratio to 3 decimals: a relative tolerance fails when PyTorch is slowed by other work
+    assert row["product_ratio"] == round(row["product"]["ms"] / row["torch"]["ms"], 3)
     table = conv_shapes.format_table([row], machine.describe(with_torch=True))
     assert table.splitlines()[2].split()[:3] == ["tiny", "3×3", "2"]
     assert table.splitlines()[-1].startswith("machine: ")
