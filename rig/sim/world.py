@@ -14,6 +14,7 @@ from __future__ import annotations
 import functools
 import math
 import zlib
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Protocol
 
@@ -314,11 +315,19 @@ class World:
 
     def saliency_mask(self, view: View, day: int, subject_ids: list[str] | None = None) -> np.ndarray:
         """uint8 mask (0/255) of the subjects' visible pixels; ``None`` = all subjects."""
+        return self.visible_mask(view, day, lambda p: p.is_subject and (subject_ids is None or p.id in subject_ids))
+
+    def plants_mask(self, view: View, day: int) -> np.ndarray:
+        """uint8 mask (0/255) of every plant's visible pixels, subjects or not."""
+        return self.visible_mask(view, day, lambda placed: placed.is_plant)
+
+    def visible_mask(self, view: View, day: int, wanted: Callable[[Placed], bool]) -> np.ndarray:
+        """uint8 mask (0/255) of the visible pixels of the things ``wanted``
+        picks: the others are drawn too, so what they hide is not counted."""
         K = self.camera_matrix(view)
         coverage = np.zeros((view.height, view.width), np.float32)
         for placed in self.things:
-            wanted = placed.is_subject and (subject_ids is None or placed.id in subject_ids)
-            _paint(None, coverage, placed, view, K, self.centre, day, value=1.0 if wanted else 0.0)
+            _paint(None, coverage, placed, view, K, self.centre, day, value=1.0 if wanted(placed) else 0.0)
         return (coverage > 0.5).astype(np.uint8) * 255
 
     def _background(self, view: View, K: np.ndarray) -> np.ndarray:
