@@ -122,7 +122,13 @@ def score(results: list[PlantResult]) -> LoopScore:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--site", default="configs/site.example.toml")
-    parser.add_argument("--policies", nargs="+", default=["classical"])
+    parser.add_argument(
+        "--policies",
+        nargs="+",
+        default=["classical"],
+        help='"classical", "classical-pixels" (the same, finding plant pixels with the fitted classifier), '
+        '"learned" or a checkpoint folder',
+    )
     parser.add_argument("--days", nargs="+", type=int, default=[0, 7, 14])
     parser.add_argument("--seeds", nargs="+", type=int, default=[7, 1234])
     parser.add_argument("--max-steps", type=int, default=8)

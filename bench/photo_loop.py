@@ -157,7 +157,7 @@ def _picture(
     view = View(result.pose.pan, result.pose.tilt, result.pose.zoom, *size)
     frame = world.render(view, day)
     if isinstance(policy, ClassicalPolicy):
-        frame = policy_view(frame, policy)
+        frame = policy_view(frame, policy, view.zoom)
     x0, y0, x1, y1 = (int(round(v)) for v in world.truth(view, day, result.plant.id).bbox_px)
     cv2.rectangle(frame, (x0, y0), (x1, y1), (0, 0, 255), 2)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -168,11 +168,11 @@ def _picture(
     )
 
 
-def policy_view(frame: np.ndarray, policy: ClassicalPolicy) -> np.ndarray:
+def policy_view(frame: np.ndarray, policy: ClassicalPolicy, zoom_level: int = 0) -> np.ndarray:
     """A copy of the frame with what the classical policy makes of it: the
     outline of its plant mask in yellow and its subject's box in green. Beside
     the true box it tells a mask that missed leaves from a wrong choice of plant."""
-    pixels = subject_pixels(frame, policy.config)
+    pixels = subject_pixels(frame, policy.config, policy.pixels, zoom_level)
     scale = frame.shape[1] / pixels.mask.shape[1]
     drawn = frame.copy()
     outlines, _ = cv2.findContours(pixels.mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
@@ -294,7 +294,13 @@ def main(argv: list[str] | None = None) -> None:
         default="test",
         help="the photo world's plant sources: the test-only ones (default) or the training ones",
     )
-    parser.add_argument("--policies", nargs="+", default=["classical", "learned"])
+    parser.add_argument(
+        "--policies",
+        nargs="+",
+        default=["classical", "learned"],
+        help='"classical", "classical-pixels" (the same, finding plant pixels with the fitted classifier), '
+        '"learned" or a checkpoint folder',
+    )
     parser.add_argument("--seeds", nargs="+", type=int, default=[101, 102, 103])
     parser.add_argument("--days", nargs="+", type=int, default=[0, 7, 14])
     parser.add_argument("--size", type=camera_size, default="1280x720", help="camera width x height, e.g. 1280x720")

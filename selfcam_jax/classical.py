@@ -3,14 +3,15 @@
 It is the baseline the thesis asked for in its future work, and the fallback
 of the nightly run when a learned model misbehaves:
 
-1. Saliency from the excess-green vegetation index (2g − r − b on chromatic
-   coordinates) on green, saturated pixels (green with the frame's white
-   balance and without it, so a tinted bench does not turn green), grown by
-   hysteresis into fainter green pixels that touch them, with the balance or
-   without it, so thin leaves, leaf edges and pale leaves that the balance
-   washes to white stay whole;
-   where nothing green is found, the spectral-residual saliency of Hou &
-   Zhang (2007) instead.
+1. Plant pixels: the excess-green vegetation index (2g − r − b on
+   chromatic coordinates) on green, saturated pixels (green with the
+   frame's white balance and without it, so a tinted bench does not turn
+   green), grown by hysteresis into fainter green pixels that touch them,
+   with the balance or without it, so thin leaves, leaf edges and pale
+   leaves that the balance washes to white stay whole. Given a fitted
+   plant-pixel classifier instead (``pixels``, ``selfcam_jax.plant_pixels``),
+   the pixels it is sure of are grown into those it finds likely. Where
+   nothing is found, the spectral-residual saliency of Hou & Zhang (2007).
 2. Green regions that are not plants are dropped by their shape, texture and
    colour: a box-like region that fills its rotated rectangle (a tray, a mat,
    a colour card's patch), a smooth, convex blob (a lime, a green ball, a
@@ -32,12 +33,16 @@ of the nightly run when a learned model misbehaves:
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
 from rig.zoom import clamp_level, framing_level
 from selfcam_jax.action import Action, DeadBands
+
+if TYPE_CHECKING:  # plant_pixels builds on this module's excess-green index
+    from selfcam_jax.plant_pixels import PlantPixels
 
 # The analysis runs on a downscaled copy: faster, and noise-robust. 640 px and
 # not less: a grass blade 3–4 px wide in a 1280-px frame blends into the
@@ -90,18 +95,29 @@ class Subject:
 
 
 class ClassicalPolicy:
+    """``pixels``: a fitted plant-pixel classifier that finds the plant's
+    pixels (``selfcam_jax.plant_pixels``); None, the default: the colour
+    thresholds of ``config``."""
+
     name = "classical"
-    model_id = "classical-exg-v6"  # named in every sidecar: a new version whenever what it frames changes
 
     # Framing is judged to a level either way: a one-level zoom step would
     # chase the segmentation's noise, so it is inside the dead-band.
-    def __init__(self, config: ClassicalConfig = ClassicalConfig(), bands: DeadBands = DeadBands(zoom=1)):
+    def __init__(
+        self,
+        config: ClassicalConfig = ClassicalConfig(),
+        bands: DeadBands = DeadBands(zoom=1),
+        pixels: PlantPixels | None = None,
+    ):
         self.config = config
         self.bands = bands
+        self.pixels = pixels
+        # named in every sidecar: a new version whenever what it frames changes
+        self.model_id = f"classical-{pixels.model_id}" if pixels is not None else "classical-exg-v6"
 
     def __call__(self, frame_bgr: np.ndarray, zoom_level: int | None = None) -> Action:
         level = 0 if zoom_level is None else zoom_level
-        subject = find_subject(frame_bgr, self.config)
+        subject = find_subject(frame_bgr, self.config, self.pixels, level)
         if subject is None:
             return Action.from_offsets(0.0, 0.0, 0, self.bands, saliency_found=False)
         dz = self._zoom_step(subject, level)
@@ -128,19 +144,29 @@ class SubjectPixels:
     source: str  # "vegetation" or "spectral-residual"
 
 
-def subject_pixels(frame_bgr: np.ndarray, config: ClassicalConfig = ClassicalConfig()) -> SubjectPixels:
-    """The plant mask of a frame and, within it, the plant nearest the centre."""
-    downscaled = _downscale(frame_bgr)
-    small = normalise_exposure(downscaled)
-    mask, source = plant_mask(small, config, normalise_exposure(downscaled, balance=False)), "vegetation"
+def subject_pixels(
+    frame_bgr: np.ndarray,
+    config: ClassicalConfig = ClassicalConfig(),
+    pixels: PlantPixels | None = None,
+    zoom_level: int = 0,
+) -> SubjectPixels:
+    """The plant mask of a frame and, within it, the plant nearest the centre.
+    ``pixels`` and ``zoom_level``: as for ``plant_mask``."""
+    small, as_it_came = working_copies(frame_bgr)
+    mask, source = plant_mask(small, config, as_it_came, pixels, zoom_level), "vegetation"
     if np.count_nonzero(mask) < config.min_green_share * mask.size:
         mask, source = spectral_residual_mask(small), "spectral-residual"
     return SubjectPixels(mask, nearest_plant(mask, config), source)
 
 
-def find_subject(frame_bgr: np.ndarray, config: ClassicalConfig = ClassicalConfig()) -> Subject | None:
-    pixels = subject_pixels(frame_bgr, config)
-    region, source = pixels.region, pixels.source
+def find_subject(
+    frame_bgr: np.ndarray,
+    config: ClassicalConfig = ClassicalConfig(),
+    pixels: PlantPixels | None = None,
+    zoom_level: int = 0,
+) -> Subject | None:
+    found = subject_pixels(frame_bgr, config, pixels, zoom_level)
+    region, source = found.region, found.source
     if region is None:
         return None
     height, width = region.shape
@@ -211,10 +237,21 @@ def spectral_residual_mask(image_bgr: np.ndarray) -> np.ndarray:
 
 
 def plant_mask(
-    image_bgr: np.ndarray, config: ClassicalConfig = ClassicalConfig(), unbalanced: np.ndarray | None = None
+    image_bgr: np.ndarray,
+    config: ClassicalConfig = ClassicalConfig(),
+    unbalanced: np.ndarray | None = None,
+    pixels: PlantPixels | None = None,
+    zoom_level: int = 0,
 ) -> np.ndarray:
     """The vegetation mask grown by hysteresis into faint green that touches it,
-    with the green regions that are not plants removed. ``unbalanced``: the
+    with the green regions that are not plants removed.
+
+    ``pixels``: a fitted plant-pixel classifier, which then picks the anchors
+    and the pixels that join them, from both copies of the frame (``unbalanced``
+    is then required) at the rig's ``zoom_level``; the colour thresholds below
+    are for ``pixels`` None. The shape checks that follow are the same.
+
+    ``unbalanced``: the
     same frame without the white balance. A pixel then anchors the mask only
     where it is green in both: a grey-world balance turns the soil green on a
     red bench, and a green light turns a grey bench green, but a leaf is green
@@ -225,6 +262,11 @@ def plant_mask(
     inner edge, a chain of such specks joined the leaves). A faint pixel must
     stand out from what is around it, so a bench tinted green by the light
     does not join."""
+    if pixels is not None:
+        if unbalanced is None:
+            raise ValueError("plant_mask: the plant-pixel classifier needs the frame without its white balance too")
+        strong, faint = pixels.candidates(image_bgr, unbalanced, zoom_level)
+        return _plants_kept(strong, faint, image_bgr, config)
     hsv = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2HSV)
     exg = excess_green(image_bgr)
     strong = _vegetation(hsv, exg, config)
@@ -235,11 +277,16 @@ def plant_mask(
         # a pale leaf that the balance washes to white is faint green as the light came
         bright = hsv_as_it_came[..., 2] >= config.washed_value  # a darker pixel's faint colour is the noise's
         faint |= _faint(hsv_as_it_came, exg_as_it_came, config) & bright
-    faint |= strong > 0
-    count, found = cv2.connectedComponents(faint.astype(np.uint8), connectivity=8)
+    return _plants_kept(strong > 0, faint, image_bgr, config)
+
+
+def _plants_kept(strong: np.ndarray, faint: np.ndarray, image_bgr: np.ndarray, config: ClassicalConfig) -> np.ndarray:
+    """The faint pixels connected to a strong one (hysteresis), less the
+    regions whose shape says they are made objects."""
+    count, found = cv2.connectedComponents((faint | strong).astype(np.uint8), connectivity=8)
     labels = np.asarray(found, np.int32)
     anchored = np.zeros(count, bool)
-    anchored[np.unique(labels[strong > 0])] = True
+    anchored[np.unique(labels[strong])] = True
     anchored[0] = False
     return _drop_made_cores(_drop_non_plants(anchored[labels].astype(np.uint8) * 255, image_bgr, config), config)
 
@@ -483,6 +530,13 @@ def normalise_exposure(image_bgr: np.ndarray, balance: bool = True) -> np.ndarra
     rank = int(0.98 * (brightest.size - 1))
     bright = float(np.partition(brightest, rank)[rank]) + 1e-3  # the 98th percentile, without a full sort
     return np.clip(pixels * (230.0 / bright), 0, 255).astype(np.uint8)
+
+
+def working_copies(frame_bgr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The frame as the policy analyses it: downscaled to ``WORK_WIDTH`` and
+    exposure-normalised, with the white balance and without it."""
+    downscaled = _downscale(frame_bgr)
+    return normalise_exposure(downscaled), normalise_exposure(downscaled, balance=False)
 
 
 def _downscale(frame_bgr: np.ndarray) -> np.ndarray:
