@@ -11,7 +11,9 @@ pan, ±2° tilt, zoom 0–16) is rendered with sensor noise, cut to the policy's
 working size, and its pixels are labelled from the world's exact truth
 (plant or not, any plant, subject or neighbour). Each view gives a fixed
 sample of plant pixels, of greenish pixels that are not plants (the hard
-ones: pots, props, a tinted bench) and of everything else.
+ones: pots, props, a tinted bench) and of everything else; photo prints
+lying on the bench (real photographs of seedling trays) are sampled
+neither way.
 
 The fit: a perceptron with two hidden layers (Flax, Adam with a cosine
 schedule, binary cross-entropy). The last ``--held-out`` photo seeds and the

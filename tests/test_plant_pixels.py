@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
+from bench import classical_step
 from rig.sim.photo_plants import PhotoPrint
 from rig.sim.world import View, World, WorldConfig
 from scripts import fit_plant_pixels
@@ -111,3 +112,15 @@ def test_the_recipe_refuses_to_hold_out_every_seed(capsys):
     assert stop.value.code == 2
     error = capsys.readouterr().err
     assert "--held-out 2" in error and "--epochs 0" in error
+
+
+def test_the_step_bench_times_both_policies_on_the_same_frames(capsys):
+    classical_step.main(["--frames", "2", "--rounds", "1", "--size", "320x180"])
+    printed = capsys.readouterr().out
+    rows = [line for line in printed.splitlines() if line.startswith("| classical")]
+    assert [row.split("|")[1].strip() for row in rows] == ["classical", "classical-pixels"]
+    assert all(row.split("|")[2].strip() == "2" for row in rows)
+    ratio = float(printed.rsplit(":", 1)[1])
+    plain, fitted = (float(row.split("|")[3]) for row in rows)
+    # each printed to 0.1 ms and the ratio to 0.01: the ratio of the medians within those roundings
+    assert (fitted - 0.05) / (plain + 0.05) - 0.005 <= ratio <= (fitted + 0.05) / (plain - 0.05) + 0.005
