@@ -294,13 +294,17 @@ def _plants_kept(strong: np.ndarray, faint: np.ndarray, image_bgr: np.ndarray, c
 def _faint(hsv: np.ndarray, exg: np.ndarray, config: ClassicalConfig) -> np.ndarray:
     """Boolean: faint green that stands out from its surroundings. A thin leaf
     does; a pale green bench or wall (as faint, but everywhere) does not."""
-    exg_u8 = np.clip(exg * 255, 0, 255).astype(np.uint8)
-    local = cv2.medianBlur(exg_u8, 2 * max(1, hsv.shape[1] // 40) + 1).astype(np.float32) / 255
     return (
         _green_hsv(hsv, config.faint_saturation, config)
         & (exg > config.faint_exg)
-        & (exg > local + config.faint_contrast)
+        & (exg > local_median(exg) + config.faint_contrast)
     )
+
+
+def local_median(exg: np.ndarray) -> np.ndarray:
+    """The median excess green around each pixel, over 1/40 of the width."""
+    exg_u8 = np.clip(exg * 255, 0, 255).astype(np.uint8)
+    return cv2.medianBlur(exg_u8, 2 * max(1, exg.shape[1] // 40) + 1).astype(np.float32) / 255
 
 
 def _drop_made_cores(mask: np.ndarray, config: ClassicalConfig) -> np.ndarray:
@@ -350,11 +354,11 @@ def _drop_non_plants(mask: np.ndarray, image_bgr: np.ndarray, config: ClassicalC
     keep = areas >= config.min_area * mask.size
     keep[0] = False
     gray = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2GRAY).astype(np.float32)
-    gradient = _gradient(gray)
+    gradient = sobel_gradient(gray)
     inner = cv2.erode(mask, np.ones((3, 3), np.uint8)) > 0  # the outline's own gradient is not texture
     large = keep & (areas >= config.surface_area * mask.size)
     # the blurred gradient only where a region is large enough to be a sheet: most frames have none
-    flat = _gradient(cv2.GaussianBlur(gray, (0, 0), SURFACE_BLUR_PX)) if large.any() else None
+    flat = sobel_gradient(cv2.GaussianBlur(gray, (0, 0), SURFACE_BLUR_PX)) if large.any() else None
     solid: list[int] = []
     for index in np.flatnonzero(keep & (areas >= config.shape_area * mask.size)):
         x, y, w, h = stats[index, :4]
@@ -371,7 +375,8 @@ def _drop_non_plants(mask: np.ndarray, image_bgr: np.ndarray, config: ClassicalC
     return keep[labels].astype(np.uint8) * 255
 
 
-def _gradient(gray: np.ndarray) -> np.ndarray:
+def sobel_gradient(gray: np.ndarray) -> np.ndarray:
+    """The absolute Sobel gradient, x plus y."""
     return np.abs(cv2.Sobel(gray, cv2.CV_32F, 1, 0)) + np.abs(cv2.Sobel(gray, cv2.CV_32F, 0, 1))
 
 

@@ -24,7 +24,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from selfcam_jax.classical import excess_green
+from selfcam_jax.classical import SURFACE_BLUR_PX, excess_green, local_median, sobel_gradient
 
 SHIPPED_PIXELS = Path(__file__).parent / "plant-pixels"  # beside shipped/, which ship_model.py swaps whole
 TOP_ZOOM_LEVEL = 16  # the zoom feature is the level over this: 0 to 1 across the lens's range
@@ -110,8 +110,8 @@ def pixel_features(balanced: np.ndarray, as_it_came: np.ndarray, zoom_level: int
     lab = cv2.cvtColor(balanced, cv2.COLOR_BGR2LAB).astype(np.float32)
     gray = cv2.cvtColor(balanced, cv2.COLOR_BGR2GRAY).astype(np.float32)
     brightness = gray + 1.0
-    grain = _gradient(gray) / brightness
-    flatness = _gradient(cv2.GaussianBlur(gray, (0, 0), 1.5)) / brightness
+    grain = sobel_gradient(gray) / brightness
+    flatness = sobel_gradient(cv2.GaussianBlur(gray, (0, 0), SURFACE_BLUR_PX)) / brightness
     value = hsv[..., 2].astype(np.float32) / 255
     planes = [
         exg,
@@ -124,8 +124,8 @@ def pixel_features(balanced: np.ndarray, as_it_came: np.ndarray, zoom_level: int
         hsv_raw[..., 2].astype(np.float32) / 255,
         (lab[..., 1] - 128) / 128,
         (lab[..., 2] - 128) / 128,
-        exg - _local_median(exg, width),
-        exg_raw - _local_median(exg_raw, width),
+        exg - local_median(exg),
+        exg_raw - local_median(exg_raw),
         exg - cv2.GaussianBlur(exg, (0, 0), 2.0),
         exg_raw - cv2.GaussianBlur(exg_raw, (0, 0), 2.0),
         cv2.dilate(exg, np.ones((3, 3), np.uint8)),
@@ -148,10 +148,6 @@ def _hue_circle(hsv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.cos(angle), np.sin(angle)
 
 
-def _gradient(gray: np.ndarray) -> np.ndarray:
-    return np.abs(cv2.Sobel(gray, cv2.CV_32F, 1, 0)) + np.abs(cv2.Sobel(gray, cv2.CV_32F, 0, 1))
-
-
 def _side(pixels_at_reference: int, width: int) -> int:
     return 2 * max(1, round(pixels_at_reference * width / _REFERENCE_WIDTH) // 2) + 1
 
@@ -159,12 +155,6 @@ def _side(pixels_at_reference: int, width: int) -> int:
 def _box_mean(plane: np.ndarray, pixels_at_reference: int, width: int) -> np.ndarray:
     side = _side(pixels_at_reference, width)
     return cv2.blur(plane, (side, side), borderType=cv2.BORDER_REFLECT)
-
-
-def _local_median(exg: np.ndarray, width: int) -> np.ndarray:
-    """The median excess green around each pixel, over 1/40 of the width."""
-    exg_u8 = np.clip(exg * 255, 0, 255).astype(np.uint8)
-    return cv2.medianBlur(exg_u8, 2 * max(1, width // 40) + 1).astype(np.float32) / 255
 
 
 # -- the shipped file -------------------------------------------------------------------
