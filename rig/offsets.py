@@ -30,6 +30,7 @@ import cv2
 import numpy as np
 
 METHODS = ("homography", "mean")
+FOREST_SEED = 0  # the k-d forest of the descriptor matcher (match_features)
 
 
 @dataclass(frozen=True)
@@ -176,6 +177,10 @@ def match_features(centred: Features, offset: Features, settings: OffsetSettings
         return matched([], [])
     # A k-d forest finds the two nearest descriptors about 5× faster than brute
     # force at these sizes and keeps almost every match that passes the ratio test.
+    # Its trees split at random, drawn from OpenCV's generator: seeded here, the
+    # same two frames always give the same matches, so a night labelled again
+    # gives the same labels.
+    cv2.setRNGSeed(FOREST_SEED)
     matcher = cv2.FlannBasedMatcher({"algorithm": 1, "trees": 4}, {"checks": 64})
     pairs = matcher.knnMatch(centred.descriptors, offset.descriptors, k=2)
     good = [pair[0] for pair in pairs if len(pair) == 2 and pair[0].distance < settings.ratio * pair[1].distance]

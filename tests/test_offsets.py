@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from bench import rotation_pairs as rp
-from rig.offsets import OffsetSettings, estimate_offset, local_distortion
+from rig.offsets import OffsetSettings, detect_features, estimate_offset, local_distortion, match_features
 
 RIG_720 = rp.rig_view(1280, 720)  # f = 3200 px
 RIG_360 = rp.rig_view(640, 360)  # f = 1600 px: quicker, for the refusals
@@ -177,3 +177,16 @@ def test_images_that_are_not_images_are_refused():
         estimate_offset(np.zeros((720, 1280, 3), np.float32), np.zeros((720, 1280, 3), np.uint8))
     with pytest.raises(ValueError, match="unknown offset method"):
         estimate_offset(np.zeros((32, 32, 3), np.uint8), np.zeros((32, 32, 3), np.uint8), method="median")
+
+
+def test_the_same_pair_gives_the_same_matches_whatever_drew_from_opencvs_generator(library):
+    """The matcher's k-d forest splits at random: a night labelled again must
+    give the same labels, whatever else used OpenCV's generator in between."""
+    pair = pair_at(library, 3.0, -2.0)
+    centred, offset = detect_features(pair.centred), detect_features(pair.offset)
+    first = match_features(centred, offset)
+    cv2.randu(np.empty((1000,), np.float32), 0.0, 1.0)  # another user of the generator
+    again = match_features(centred, offset)
+    assert len(first.centred) > 100
+    np.testing.assert_array_equal(first.centred, again.centred)
+    np.testing.assert_array_equal(first.offset, again.offset)
