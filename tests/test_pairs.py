@@ -40,12 +40,18 @@ from tests.night_sites import SIX_PLANTS, SOWN, small_frames
 DAY = 7
 NIGHT = SOWN + dt.timedelta(days=DAY)
 PAIRS_WIDTH = 256  # below the 320-pixel frames, so that keeping downsizes
+# A world in which most of the six pots take moves to converge, with
+# ../shared's real plant texture or without it (in seed 7's, two pots gave
+# every pair, and one of them is drawn from that texture).
+WORLD_SEED = 3
 
 
 def _site(folder: Path, roster: str, keep: bool):
     folder.mkdir(parents=True, exist_ok=True)
     flywheel = f"\n[flywheel]\nkeep_pairs = {'true' if keep else 'false'}\npairs_width = {PAIRS_WIDTH}\n"
-    (folder / "site.toml").write_text(small_frames(SITE_TEMPLATE) + flywheel)
+    site_text = small_frames(SITE_TEMPLATE).replace("seed = 7", f"seed = {WORLD_SEED}")
+    assert f"seed = {WORLD_SEED}" in site_text, "the test site's [sim] seed line has changed"
+    (folder / "site.toml").write_text(site_text + flywheel)
     (folder / "roster.toml").write_text(roster)
     site = load_site(folder / "site.toml")
     return site, load_roster(site.roster_path, site.limits)
@@ -132,7 +138,7 @@ def test_the_labels_read_back_with_their_partners_zoom_and_provenance(nights):
     provenance = list(csv.DictReader(open(folder / PROVENANCE_CSV)))
     assert [p["image"] for p in provenance] == [r.image for r in rows]
     summary = read_summary(kept_out, NIGHT)
-    assert summary["pairs"] >= 2 and summary["rows"] == len(rows)  # the six pots converge in few moves
+    assert summary["pairs"] >= 5 and summary["rows"] == len(rows)  # most of the six pots take moves
     for row, origin in zip(rows, provenance):
         assert (folder / row.image).is_file()
         assert row.object_id == origin["plant_id"] and row.scene_id == NIGHT.isoformat()
@@ -152,12 +158,12 @@ def test_the_labels_read_back_with_their_partners_zoom_and_provenance(nights):
 def test_the_sift_labels_agree_with_the_simulators_truth(nights):
     """The truth is computed from the two poses through the ideal pinhole;
     the labels are measured by SIFT on what the simulator rendered, so their
-    agreement checks both. Measured on this night: median 0.40 px, max 0.57 px
-    (2 pairs at 256×144; the classical policy converges in fewer moves than it
-    did, so the six pots give fewer pairs)."""
+    agreement checks both. Measured on this night: median 0.22 px, max 0.45 px
+    over 10 pairs at 256×144 (0.25 and 0.49 px without ../shared's plant
+    texture, which changes the world's plants)."""
     kept_out, _, _, _ = nights
     error = read_summary(kept_out, NIGHT)["label_error_px"]
-    assert error["count"] >= 2, error
+    assert error["count"] >= 5, error
     assert error["median"] <= 0.5 and error["max"] <= 1.5, error
     rows = [r for r in read_labels(night_folder(kept_out, NIGHT) / LABELS_CSV) if r.centred_image]
     pixels = [np.hypot((r.dx - r.true_dx) * r.width / 2, (r.dy - r.true_dy) * r.height / 2) for r in rows]
@@ -222,8 +228,9 @@ class WanderThenStop:
 
     def __call__(self, frame_bgr, zoom_level=None) -> Action:
         self.calls += 1
-        dx = 0.0 if self.calls % 2 == 0 else 0.35  # every plant: one move right, then "converged"
-        return Action.from_offsets(dx, 0.0, 0, DeadBands(zoom=1))
+        # every plant: one move up, off the row of pots to the bench behind, then "converged"
+        dy = 0.0 if self.calls % 2 == 0 else 0.6
+        return Action.from_offsets(0.0, dy, 0, DeadBands(zoom=1))
 
 
 def test_a_model_that_converged_off_the_plant_gives_no_pairs(tmp_path):
