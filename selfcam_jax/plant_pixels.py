@@ -24,6 +24,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from rig.files import atomic_open, atomic_write_text
 from selfcam_jax.classical import SURFACE_BLUR_PX, excess_green, local_median, sobel_gradient
 
 SHIPPED_PIXELS = Path(__file__).parent / "plant-pixels"  # beside shipped/, which ship_model.py swaps whole
@@ -163,18 +164,13 @@ def _box_mean(plane: np.ndarray, pixels_at_reference: int, width: int) -> np.nda
 def save_plant_pixels(folder: Path, pixels: PlantPixels, recipe: dict[str, object]) -> None:
     """Write ``weights.npz`` and ``recipe.json`` (how it was fitted, and its
     scores) into ``folder``, each through a temporary file and a rename."""
-    folder.mkdir(parents=True, exist_ok=True)
     arrays = {"mean": pixels.mean, "scale": pixels.scale}
     arrays |= {f"weight{index}": weight for index, weight in enumerate(pixels.weights)}
     arrays |= {f"bias{index}": bias for index, bias in enumerate(pixels.biases)}
-    partial = folder / "weights.partial.npz"
-    np.savez(partial, **arrays)
-    partial.replace(folder / "weights.npz")
+    with atomic_open(folder / "weights.npz", "wb") as handle:
+        np.savez(handle, **arrays)
     card = {"model_id": pixels.model_id, "strong": pixels.strong, "faint": pixels.faint, "features": FEATURES}
-    text = json.dumps(card | {"recipe": recipe}, indent=2) + "\n"
-    partial_json = folder / "recipe.partial.json"
-    partial_json.write_text(text)
-    partial_json.replace(folder / "recipe.json")
+    atomic_write_text(folder / "recipe.json", json.dumps(card | {"recipe": recipe}, indent=2) + "\n")
 
 
 class PlantPixelsError(ValueError):

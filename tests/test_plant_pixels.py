@@ -103,7 +103,8 @@ def test_the_recipe_fits_a_classifier_that_loads_and_scores_its_held_out_world(t
     assert recipe["photo seeds fitted"] == [1001, 1001] and recipe["photo seeds held out"] == [1002, 1002]
     assert recipe["procedural seeds held out"] == []
     assert 0 < recipe["held-out sampled-pixel scores"]["faint recall"] <= 1
-    assert pixels.weights[0].shape == (len(FEATURES), 64) and not list(out.glob("*.partial.*"))
+    assert pixels.weights[0].shape == (len(FEATURES), 64)
+    assert sorted(path.name for path in out.iterdir()) == ["recipe.json", "weights.npz"]  # no temporary file left
 
 
 def test_the_recipe_refuses_to_hold_out_every_seed(capsys):
