@@ -19,9 +19,11 @@ and judges where each policy left the camera against the world's exact truth:
 - wrong subject: the frame ended off this plant's centre and nearer another's;
 - moves: the policy's moves for that plant.
 
-It also prints single-frame direction accuracy (model = pan or tilt direction
-right, X = pan, Y = tilt, against the truth through the dead-bands) on random
-views around each plant. Output: Markdown tables (docs/real-plants.md).
+The same table follows by kind of plant (a photo plant's source and view, a
+procedural plant's species): where a policy fails. It also prints
+single-frame direction accuracy (model = pan or tilt direction right, X =
+pan, Y = tilt, against the truth through the dead-bands) on random views
+around each plant. Output: Markdown tables (docs/real-plants.md).
 ``--outcomes`` also writes each plant's outcome to a CSV file, and
 ``--against`` an older one lists the runs whose outcome changed
 (``bench.outcomes``): what a change to a policy won and lost, plant by plant.
@@ -45,7 +47,8 @@ from bench import outcomes as outcome_files
 from bench.closed_loop import run_nights, with_seed
 from rig import zoom
 from rig.files import atomic_write_text
-from rig.sim.world import View, World
+from rig.sim.photo_plants import PhotoPlant
+from rig.sim.world import Placed, View, World
 from scheduler.night import PlantResult
 from scheduler.rigs import sim_world
 from scheduler.roster import Roster, load_roster
@@ -71,6 +74,7 @@ class Outcome:
     wrong_subject: bool
     moves: int
     run: str = ""  # which: "<world seed>-d<day>-<plant>", as its picture is named
+    kind: str = ""  # what the plant is (``plant_kind``)
 
     @property
     def success(self) -> bool:
@@ -118,6 +122,15 @@ def is_wrong_subject(offsets: dict[str, tuple[float, float]], plant_id: str) -> 
     )
 
 
+def plant_kind(placed: Placed) -> str:
+    """What a plant is, for the rows by kind: a photo plant's source and
+    view, or a procedural plant's species ("photo": an Arabidopsis photo of
+    its growth stage, not a drawing)."""
+    if isinstance(placed.thing, PhotoPlant):
+        return f"{placed.thing.asset.source} ({placed.thing.view})"
+    return f"procedural {placed.thing.species}"
+
+
 def judge(world: World, view: View, day: int, plant_id: str, moves: int) -> Outcome:
     truth = world.truth(view, day, plant_id)
     plants = [p.id for p in world.subjects() if p.is_plant]
@@ -140,11 +153,13 @@ def closed_loop(
     for the classical policy, what it saw in that frame: ``policy_view``)."""
     world = sim_world(site, roster)
     width, height = site.camera.width, site.camera.height
+    kinds = {placed.id: plant_kind(placed) for placed in world.subjects() if placed.is_plant}
     outcomes = []
     for day in days:
         for result in run_nights(site, roster, policy, [day], max_steps):
             run = f"{site.sim.seed}-d{day}-{result.plant.id}"
-            outcome = dataclasses.replace(judge_result(world, result, day, width, height), run=run)
+            judged = judge_result(world, result, day, width, height)
+            outcome = dataclasses.replace(judged, run=run, kind=kinds[result.plant.id])
             outcomes.append(outcome)
             if pictures and result.pose and not outcome.within_4:
                 _picture(world, result, day, (width, height), pictures / f"{run}.jpg", policy)
@@ -254,6 +269,12 @@ def loop_row(label: str, outcomes: list[Outcome]) -> str:
     )
 
 
+def kind_rows(name: str, outcomes: list[Outcome]) -> list[str]:
+    """``loop_row`` for each kind of plant among the outcomes: where a policy fails."""
+    kinds = sorted({o.kind for o in outcomes})
+    return [loop_row(f"{name} / {kind}", [o for o in outcomes if o.kind == kind]) for kind in kinds]
+
+
 def spread_line(name: str, outcomes: list[Outcome]) -> str:
     """The within-4-moves share with its 95 % interval over plant placements
     (``bench.outcomes.interval``): how far the row could move by chance."""
@@ -281,7 +302,7 @@ def camera_size(text: str) -> tuple[int, int]:
 def outcome_row(policy: str, outcome: Outcome) -> dict[str, object]:
     """One row of an outcomes file (``bench.outcomes``)."""
     flags = {name: getattr(outcome, name) for name in outcome_files.COMPARED}
-    return {"policy": policy, "run": outcome.run, **flags}
+    return {"policy": policy, "run": outcome.run, **flags, outcome_files.KIND: outcome.kind}
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -326,7 +347,7 @@ def main(argv: list[str] | None = None) -> None:
     roster = load_roster(site.roster_path, site.limits)
     size = args.size
     world = args.world if args.world == "procedural" else f"photo ({args.plants} plants)"
-    loops, frames, rows, spreads = [], [], [], []
+    loops, frames, rows, spreads, by_kind = [], [], [], [], []
     for name in args.policies:
         policy = load_policy(None if name == "learned" else name)
         outcomes, right, started = [], [], time.perf_counter()
@@ -340,12 +361,14 @@ def main(argv: list[str] | None = None) -> None:
         label = f"{name} / {world}, {size[0]}x{size[1]}"
         loops.append(loop_row(label, outcomes) + f" <!-- {time.perf_counter() - started:.0f} s -->")
         spreads.append(spread_line(name, outcomes))
+        by_kind += kind_rows(name, outcomes)
         if right:
             frames.append(frame_row(label, np.concatenate(right, axis=1)))
         print(loops[-1], flush=True)
     print("\n" + LOOP_HEADER + "\n" + "\n".join(loops))
     print("\nThe nights of one plant placement are not independent; the intervals resample placements:")
     print("\n".join(spreads))
+    print("\nBy kind of plant (photo plants: source and view):\n" + LOOP_HEADER + "\n" + "\n".join(by_kind))
     if frames:
         print("\n" + FRAME_HEADER + "\n" + "\n".join(frames))
     if args.outcomes:

@@ -10,6 +10,7 @@ import pytest
 
 from bench import outcomes
 from bench.photo_loop import main
+from rig.sim.photo_plants import plant_series
 
 SITE = str(Path(__file__).resolve().parents[1] / "configs" / "site.example.toml")
 SHORT_RUN = [
@@ -106,7 +107,15 @@ def test_the_benchmark_writes_its_outcomes_and_finds_no_change_on_the_same_run(t
         rows = list(csv.DictReader(handle))
     assert [r["run"] for r in rows] == [f"101-d0-{plant}" for plant in ("A1", "A2", "A3", "A4", "B1", "B2", "B3", "B4")]
     assert {r["centred"] for r in rows} <= {"True", "False"} and all(r["moves"].isdigit() for r in rows)
-    capsys.readouterr()
+    training = {f"{asset.source} ({asset.view})" for series in plant_series("train") for asset in series}
+    assert {r["kind"] for r in rows} <= training
+    by_kind = capsys.readouterr().out.split("By kind of plant")[1]
+    counted = {
+        line.split(" | ")[0].removeprefix("| classical / "): int(line.split(" | ")[1])
+        for line in by_kind.splitlines()
+        if line.startswith("| classical /")
+    }
+    assert counted == {kind: sum(r["kind"] == kind for r in rows) for kind in {r["kind"] for r in rows}}
     main([*SHORT_RUN, "--outcomes", str(second), "--against", str(first)])
     out = capsys.readouterr().out
     assert f"Runs whose outcome changed against {first}:\n- none\n" in out
