@@ -7,8 +7,9 @@ whose outcome changed between two such files.
 
 A row is one plant on one night of one world: its policy, its run
 (``<world seed>-d<day>-<plant>``, the name ``--pictures`` gives its final
-frame), how its final frame measured up, and what the plant is (its
-``kind``: a photo plant's source and view). ``--against`` then lists every
+frame), how its final frame measured up, what the plant is (its
+``kind``: a photo plant's source and view) and, for a run that failed, why
+(``why``: ``bench.failures``). ``--against`` then lists every
 run whose outcome differs from the older file's, so a change of a few points
 can be traced to the plants it framed and lost, and their pictures looked at.
 The file opens as it is in pandas (``pd.read_csv``): the flags are True/False.
@@ -44,6 +45,7 @@ FIELDS = (
 )
 COMPARED = FIELDS[2:]
 KIND = "kind"  # what the plant is (bench.photo_loop.plant_kind): written, but older files may lack it
+WHY = "why"  # a failed run's reason (bench.failures): written, but older files may lack it
 
 Key = tuple[str, str]  # (policy, run)
 DRAWS = 4000  # bootstrap resamples: the interval's ends move by under a point between seeds
@@ -54,9 +56,9 @@ class OutcomesFileError(ValueError):
 
 
 def to_csv(rows: list[dict[str, object]]) -> str:
-    """The rows (each with every one of ``FIELDS``, and ``KIND`` where known) as CSV text with a header."""
+    """The rows (each with every one of ``FIELDS``, and ``KIND`` and ``WHY`` where known) as CSV text with a header."""
     text = io.StringIO()
-    writer = csv.DictWriter(text, (*FIELDS, KIND), lineterminator="\n")
+    writer = csv.DictWriter(text, (*FIELDS, KIND, WHY), lineterminator="\n")
     writer.writeheader()
     writer.writerows(rows)
     return text.getvalue()

@@ -45,6 +45,7 @@ import numpy as np
 
 from bench import outcomes as outcome_files
 from bench.closed_loop import run_nights, with_seed
+from bench.failures import REASONS_HEADER, Box, failure_reason, reason_rows
 from rig import zoom
 from rig.files import atomic_write_text
 from rig.sim.photo_plants import PhotoPlant
@@ -54,7 +55,7 @@ from scheduler.rigs import sim_world
 from scheduler.roster import Roster, load_roster
 from scheduler.site import Site, load_site
 from selfcam_jax.action import DeadBands
-from selfcam_jax.classical import ClassicalPolicy, region_box, subject_pixels
+from selfcam_jax.classical import ClassicalPolicy, SubjectPixels, region_box, subject_pixels
 from selfcam_jax.policy import Policy, load_policy
 
 CENTRED_WITHIN = 0.05
@@ -75,6 +76,7 @@ class Outcome:
     moves: int
     run: str = ""  # which: "<world seed>-d<day>-<plant>", as its picture is named
     kind: str = ""  # what the plant is (``plant_kind``)
+    why: str = ""  # a failed run's reason (``bench.failures``); "" when it succeeded within 4 moves
 
     @property
     def success(self) -> bool:
@@ -160,6 +162,8 @@ def closed_loop(
             run = f"{site.sim.seed}-d{day}-{result.plant.id}"
             judged = judge_result(world, result, day, width, height)
             outcome = dataclasses.replace(judged, run=run, kind=kinds[result.plant.id])
+            if not outcome.within_4:
+                outcome = dataclasses.replace(outcome, why=_why(world, result, day, (width, height), policy, outcome))
             outcomes.append(outcome)
             if pictures and result.pose and not outcome.within_4:
                 _picture(world, result, day, (width, height), pictures / f"{run}.jpg", policy)
@@ -183,6 +187,29 @@ def _picture(
     )
 
 
+def _why(world: World, result: PlantResult, day: int, size: tuple[int, int], policy, outcome: Outcome) -> str:
+    """A failed run's reason (``bench.failures``). For the classical policy
+    it judges the subject's box the policy finds in the final view, rendered
+    again without the sensor's noise (a fresh draw would shift the noise of
+    every later frame)."""
+    if result.pose is None:
+        return failure_reason(outcome, saved=False)
+    if not isinstance(policy, ClassicalPolicy):
+        return failure_reason(outcome, saved=True)
+    view = View(result.pose.pan, result.pose.tilt, result.pose.zoom, *size)
+    pixels = subject_pixels(world.render(view, day), policy.config, policy.pixels, view.zoom)
+    return failure_reason(outcome, True, world.truth(view, day, result.plant.id).bbox_px, subject_box(pixels, size[0]))
+
+
+def subject_box(pixels: SubjectPixels, width: int) -> Box | None:
+    """The classical policy's subject box in the pixels of a frame ``width`` across; None: no subject."""
+    if pixels.region is None:
+        return None
+    scale = width / pixels.mask.shape[1]
+    x0, y0, x1, y1 = region_box(pixels.region)
+    return x0 * scale, y0 * scale, x1 * scale, y1 * scale
+
+
 def policy_view(frame: np.ndarray, policy: ClassicalPolicy, zoom_level: int = 0) -> np.ndarray:
     """A copy of the frame with what the classical policy makes of it: the
     outline of its plant mask in yellow and its subject's box in green. Beside
@@ -192,8 +219,9 @@ def policy_view(frame: np.ndarray, policy: ClassicalPolicy, zoom_level: int = 0)
     drawn = frame.copy()
     outlines, _ = cv2.findContours(pixels.mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
     cv2.drawContours(drawn, [(outline * scale).astype(np.int32) for outline in outlines], -1, (0, 255, 255), 1)
-    if pixels.region is not None:
-        x0, y0, x1, y1 = (round(v * scale) for v in region_box(pixels.region))
+    box = subject_box(pixels, frame.shape[1])
+    if box is not None:
+        x0, y0, x1, y1 = (round(v) for v in box)
         cv2.rectangle(drawn, (x0, y0), (x1, y1), (0, 255, 0), 2)
     return drawn
 
@@ -302,7 +330,8 @@ def camera_size(text: str) -> tuple[int, int]:
 def outcome_row(policy: str, outcome: Outcome) -> dict[str, object]:
     """One row of an outcomes file (``bench.outcomes``)."""
     flags = {name: getattr(outcome, name) for name in outcome_files.COMPARED}
-    return {"policy": policy, "run": outcome.run, **flags, outcome_files.KIND: outcome.kind}
+    about = {outcome_files.KIND: outcome.kind, outcome_files.WHY: outcome.why}
+    return {"policy": policy, "run": outcome.run, **flags, **about}
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -347,7 +376,7 @@ def main(argv: list[str] | None = None) -> None:
     roster = load_roster(site.roster_path, site.limits)
     size = args.size
     world = args.world if args.world == "procedural" else f"photo ({args.plants} plants)"
-    loops, frames, rows, spreads, by_kind = [], [], [], [], []
+    loops, frames, rows, spreads, by_kind, reasons = [], [], [], [], [], []
     for name in args.policies:
         policy = load_policy(None if name == "learned" else name)
         outcomes, right, started = [], [], time.perf_counter()
@@ -362,6 +391,7 @@ def main(argv: list[str] | None = None) -> None:
         loops.append(loop_row(label, outcomes) + f" <!-- {time.perf_counter() - started:.0f} s -->")
         spreads.append(spread_line(name, outcomes))
         by_kind += kind_rows(name, outcomes)
+        reasons += reason_rows(name, outcomes)
         if right:
             frames.append(frame_row(label, np.concatenate(right, axis=1)))
         print(loops[-1], flush=True)
@@ -369,6 +399,7 @@ def main(argv: list[str] | None = None) -> None:
     print("\nThe nights of one plant placement are not independent; the intervals resample placements:")
     print("\n".join(spreads))
     print("\nBy kind of plant (photo plants: source and view):\n" + LOOP_HEADER + "\n" + "\n".join(by_kind))
+    print("\nWhy the runs failed (bench/failures.py), by kind of plant:\n" + REASONS_HEADER + "\n" + "\n".join(reasons))
     if frames:
         print("\n" + FRAME_HEADER + "\n" + "\n".join(frames))
     if args.outcomes:

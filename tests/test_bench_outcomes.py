@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 
 from bench import outcomes
+from bench.failures import REASONS
 from bench.photo_loop import main
 from rig.sim.photo_plants import plant_series
 
@@ -100,6 +101,15 @@ def test_a_file_without_a_column_or_with_a_run_twice_is_refused_by_name(tmp_path
         outcomes.read_outcomes(twice)
 
 
+def table_rows(table: str) -> dict[str, list[str]]:
+    """The cells of a printed table's classical rows, by the row's name after "classical / "."""
+    return {
+        line.split(" | ")[0].removeprefix("| classical / "): line.removesuffix(" |").split(" | ")[1:]
+        for line in table.splitlines()
+        if line.startswith("| classical /")
+    }
+
+
 def test_the_benchmark_writes_its_outcomes_and_finds_no_change_on_the_same_run(tmp_path: Path, capsys):
     first, second = tmp_path / "first.csv", tmp_path / "second.csv"
     main([*SHORT_RUN, "--outcomes", str(first)])
@@ -109,13 +119,13 @@ def test_the_benchmark_writes_its_outcomes_and_finds_no_change_on_the_same_run(t
     assert {r["centred"] for r in rows} <= {"True", "False"} and all(r["moves"].isdigit() for r in rows)
     training = {f"{asset.source} ({asset.view})" for series in plant_series("train") for asset in series}
     assert {r["kind"] for r in rows} <= training
-    by_kind = capsys.readouterr().out.split("By kind of plant")[1]
-    counted = {
-        line.split(" | ")[0].removeprefix("| classical / "): int(line.split(" | ")[1])
-        for line in by_kind.splitlines()
-        if line.startswith("| classical /")
-    }
+    by_kind, why = capsys.readouterr().out.split("By kind of plant")[1].split("Why the runs failed")
+    counted = {kind: int(cells[0]) for kind, cells in table_rows(by_kind).items()}
     assert counted == {kind: sum(r["kind"] == kind for r in rows) for kind in {r["kind"] for r in rows}}
+    failed = [r for r in rows if r["within_4"] == "False"]
+    assert failed and all(r["why"] in REASONS for r in failed) and all(r["why"] == "" for r in rows if r not in failed)
+    reasons = [sum(r["why"] == reason for r in failed) for reason in REASONS]
+    assert [int(cell) for cell in table_rows(why)["all"]] == [len(failed), *reasons]
     main([*SHORT_RUN, "--outcomes", str(second), "--against", str(first)])
     out = capsys.readouterr().out
     assert f"Runs whose outcome changed against {first}:\n- none\n" in out
