@@ -150,9 +150,10 @@ def judge(world: World, view: View, day: int, plant_id: str, moves: int) -> Outc
 def closed_loop(
     site: Site, roster: Roster, policy, days: list[int], max_steps: int, pictures: Path | None = None
 ) -> list[Outcome]:
-    """Every plant of every night, judged; with ``pictures``, each failure's
-    final frame is written there with the plant's true box drawn in red (and,
-    for the classical policy, what it saw in that frame: ``policy_view``)."""
+    """Every plant of every night, judged, with each failure's reason; with
+    ``pictures``, each failure's final frame is written there with the
+    plant's true box drawn in red (and, for the classical policy, what it saw
+    in that frame: ``policy_view``)."""
     world = sim_world(site, roster)
     width, height = site.camera.width, site.camera.height
     kinds = {placed.id: plant_kind(placed) for placed in world.subjects() if placed.is_plant}
@@ -163,42 +164,59 @@ def closed_loop(
             judged = judge_result(world, result, day, width, height)
             outcome = dataclasses.replace(judged, run=run, kind=kinds[result.plant.id])
             if not outcome.within_4:
-                outcome = dataclasses.replace(outcome, why=_why(world, result, day, (width, height), policy, outcome))
+                final = final_view(world, result, day, (width, height), policy)
+                outcome = dataclasses.replace(outcome, why=_why(world, day, result.plant.id, outcome, final))
+                if pictures and final:
+                    _picture(world, day, result.plant.id, final, pictures / f"{run}.jpg")
             outcomes.append(outcome)
-            if pictures and result.pose and not outcome.within_4:
-                _picture(world, result, day, (width, height), pictures / f"{run}.jpg", policy)
     return outcomes
 
 
-def _picture(
-    world: World, result: PlantResult, day: int, size: tuple[int, int], path: Path, policy: Policy | None = None
-) -> None:
+@dataclass(frozen=True)
+class FinalView:
+    """A failed run's final view, rendered again without the sensor's noise
+    (a fresh draw would shift the noise of every later frame), and for the
+    classical policy what it finds there; both the reason and the picture
+    are read from it."""
+
+    view: View
+    frame: np.ndarray
+    pixels: SubjectPixels | None  # None: the policy does not say which pixels it took for the plant
+
+
+def final_view(world: World, result: PlantResult, day: int, size: tuple[int, int], policy: Policy) -> FinalView | None:
+    """The view the run ended on; None when the plant failed and nothing was saved."""
+    if result.pose is None:
+        return None
     view = View(result.pose.pan, result.pose.tilt, result.pose.zoom, *size)
     frame = world.render(view, day)
-    if isinstance(policy, ClassicalPolicy):
-        frame = policy_view(frame, policy, view.zoom)
-    x0, y0, x1, y1 = (int(round(v)) for v in world.truth(view, day, result.plant.id).bbox_px)
+    if not isinstance(policy, ClassicalPolicy):
+        return FinalView(view, frame, None)
+    return FinalView(view, frame, subject_pixels(frame, policy.config, policy.pixels, view.zoom))
+
+
+def _why(world: World, day: int, plant_id: str, outcome: Outcome, final: FinalView | None) -> str:
+    """A failed run's reason (``bench.failures``); for the classical policy
+    from the subject's box it finds in the final view."""
+    if final is None:
+        return failure_reason(outcome, saved=False)
+    if final.pixels is None:
+        return failure_reason(outcome, saved=True)
+    truth = world.truth(final.view, day, plant_id).bbox_px
+    return failure_reason(outcome, True, truth, subject_box(final.pixels, final.view.width))
+
+
+def _picture(world: World, day: int, plant_id: str, final: FinalView, path: Path) -> None:
+    frame = final.frame if final.pixels is None else drawn_over(final.frame, final.pixels)
+    x0, y0, x1, y1 = (int(round(v)) for v in world.truth(final.view, day, plant_id).bbox_px)
     cv2.rectangle(frame, (x0, y0), (x1, y1), (0, 0, 255), 2)
     path.parent.mkdir(parents=True, exist_ok=True)
+    width, height = final.view.width, final.view.height
     cv2.imwrite(
         str(path),
-        cv2.resize(frame, (size[0] // 2, size[1] // 2), interpolation=cv2.INTER_AREA),
+        cv2.resize(frame, (width // 2, height // 2), interpolation=cv2.INTER_AREA),
         [cv2.IMWRITE_JPEG_QUALITY, 80],
     )
-
-
-def _why(world: World, result: PlantResult, day: int, size: tuple[int, int], policy, outcome: Outcome) -> str:
-    """A failed run's reason (``bench.failures``). For the classical policy
-    it judges the subject's box the policy finds in the final view, rendered
-    again without the sensor's noise (a fresh draw would shift the noise of
-    every later frame)."""
-    if result.pose is None:
-        return failure_reason(outcome, saved=False)
-    if not isinstance(policy, ClassicalPolicy):
-        return failure_reason(outcome, saved=True)
-    view = View(result.pose.pan, result.pose.tilt, result.pose.zoom, *size)
-    pixels = subject_pixels(world.render(view, day), policy.config, policy.pixels, view.zoom)
-    return failure_reason(outcome, True, world.truth(view, day, result.plant.id).bbox_px, subject_box(pixels, size[0]))
 
 
 def subject_box(pixels: SubjectPixels, width: int) -> Box | None:
@@ -214,7 +232,11 @@ def policy_view(frame: np.ndarray, policy: ClassicalPolicy, zoom_level: int = 0)
     """A copy of the frame with what the classical policy makes of it: the
     outline of its plant mask in yellow and its subject's box in green. Beside
     the true box it tells a mask that missed leaves from a wrong choice of plant."""
-    pixels = subject_pixels(frame, policy.config, policy.pixels, zoom_level)
+    return drawn_over(frame, subject_pixels(frame, policy.config, policy.pixels, zoom_level))
+
+
+def drawn_over(frame: np.ndarray, pixels: SubjectPixels) -> np.ndarray:
+    """A copy of the frame with ``pixels`` drawn over it, as ``policy_view`` draws them."""
     scale = frame.shape[1] / pixels.mask.shape[1]
     drawn = frame.copy()
     outlines, _ = cv2.findContours(pixels.mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
